@@ -1,0 +1,308 @@
+"""rerun recordings of missions (rerun-sdk 0.41), written to ``.rrd`` files.
+
+Entity layout of one world under ``/<name>`` (``name`` e.g. ``worst_w17``)::
+
+    /<name>/building          Boxes3D     footprint boxes (static)
+    /<name>/obstacles         Boxes3D     obstacle boxes (static, if any)
+    /<name>/route             LineStrips3D planned route (static)
+    /<name>/path/true         LineStrips3D flown path, true pose (static)
+    /<name>/path/est          LineStrips3D flown path, estimated pose (static)
+    /<name>/drone/true        Points3D    true position over time (``t_s`` timeline)
+    /<name>/drone/est         Points3D    estimated position over time
+    /<name>/captures          Points3D    capture points (static)
+    /<name>/cracks/true       Points3D    true crack centres (static)
+    /<name>/cracks/found      Points3D    reported fault positions (static)
+    /<name>/series/<metric>   Scalars     position error, speed, height, phase over time
+    /<name>/info              TextDocument the world's metrics and swept values (static)
+
+Time-varying entities are sent with the batched column API
+(``rr.send_columns``); the blueprint opens on each world's 3D view with its
+time series beside it (one tab per world). Nothing spawns a viewer.
+
+``traces`` is what ``mission.run_batch_with_traces`` returns as its second
+value: a mapping or dataclass with per-world arrays ``(W, ...)`` (see
+:func:`trace_arrays` for the names read).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+APP_ID = "uavjax"
+TIMELINE = "t_s"
+
+
+def _get(obj: Any, dotted: str) -> Any:
+    for part in dotted.split("."):
+        if obj is None:
+            return None
+        if isinstance(obj, Mapping):
+            obj = obj.get(part)
+        else:
+            obj = getattr(obj, part, None)
+    return obj
+
+
+def _first(obj: Any, *names: str) -> np.ndarray | None:
+    for n in names:
+        v = _get(obj, n)
+        if v is not None:
+            return np.asarray(v)
+    return None
+
+
+def trace_arrays(traces: Any, w: int) -> dict[str, np.ndarray]:
+    """World ``w``'s arrays from ``traces``, by name (missing ones are left out).
+
+    Read: ``t_s`` (T,), ``pos_w`` (T,3), ``est_pos_w`` (T,3), ``quat_wxyz`` (T,4),
+    ``phase`` (T,), ``valid`` (T,); the route ``route.pos_w`` (N,3) /
+    ``route.mask``; the scene ``scene.box_center_w``, ``box_half_m``,
+    ``box_mask``, ``crack_center_w``, ``crack_mask``, obstacle boxes;
+    capture points ``capture_pos_w`` (K,3) / ``capture_mask``; reported
+    faults ``fault_pos_w`` (F,3) / ``fault_mask``.
+    """
+    names = {
+        "t_s": ("t_s", "traj.t_s"),
+        "pos_w": ("pos_w", "traj.pos_w"),
+        "est_pos_w": ("est_pos_w", "traj.est_pos_w"),
+        "quat_wxyz": ("quat_wxyz", "traj.quat_wxyz"),
+        "vel_w": ("vel_w", "traj.vel_w"),
+        "phase": ("phase", "traj.phase"),
+        "valid": ("valid", "traj.valid"),
+        "route_pos_w": ("route.pos_w", "route_pos_w", "waypoints.pos_w"),
+        "route_mask": ("route.mask", "route_mask", "waypoints.mask"),
+        "box_center_w": ("scene.box_center_w",),
+        "box_half_m": ("scene.box_half_m",),
+        "box_mask": ("scene.box_mask",),
+        "obs_box_center_w": ("scene.obs_box_center_w",),
+        "obs_box_half_m": ("scene.obs_box_half_m",),
+        "obs_box_mask": ("scene.obs_box_mask",),
+        "crack_center_w": ("scene.crack_center_w",),
+        "crack_mask": ("scene.crack_mask",),
+        "capture_pos_w": ("capture_pos_w", "captures.pos_w", "capture.pos_w"),
+        "capture_mask": ("capture_mask", "captures.mask", "capture.mask"),
+        "fault_pos_w": ("fault_pos_w", "faults.pos_w", "detections.pos_w", "det_pos_w"),
+        "fault_mask": ("fault_mask", "faults.mask", "detections.mask", "det_mask"),
+    }
+    out = {}
+    for key, cands in names.items():
+        v = _first(traces, *cands)
+        if v is not None and v.ndim >= 1:
+            out[key] = v[w]
+    return out
+
+
+def _masked(x: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray | None:
+    if x is None:
+        return None
+    x = np.asarray(x, np.float32).reshape(-1, x.shape[-1])
+    if mask is not None:
+        x = x[np.asarray(mask, bool).reshape(-1)]
+    return x[np.all(np.isfinite(x), axis=-1)]
+
+
+def _blueprint(names: Sequence[str]):
+    import rerun.blueprint as rrb
+
+    tabs = [
+        rrb.Horizontal(
+            rrb.Spatial3DView(origin=f"/{n}", name=f"{n} 3D", contents=[f"/{n}/**", f"- /{n}/series/**"]),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"/{n}/series", name=f"{n} time series"),
+                rrb.TextDocumentView(origin=f"/{n}/info", name=f"{n} info"),
+                row_shares=[3, 1],
+            ),
+            column_shares=[3, 2],
+            name=n,
+        )
+        for n in names
+    ]
+    root = tabs[0] if len(tabs) == 1 else rrb.Tabs(*tabs, active_tab=0)
+    return rrb.Blueprint(root, rrb.TimePanel(timeline=TIMELINE), collapse_panels=False)
+
+
+def _stream(path: str | Path, recording_id: str):
+    import rerun as rr
+
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    rec.save(str(path))
+    return rec
+
+
+def _info_text(name: str, info: Mapping[str, Any] | None) -> str:
+    lines = [f"# {name}", ""]
+    for k, v in (info or {}).items():
+        if isinstance(v, float | np.floating):
+            v = f"{float(v):.4g}"
+        lines.append(f"- **{k}**: {v}")
+    return "\n".join(lines)
+
+
+def log_world(
+    rec, name: str, arrays: Mapping[str, np.ndarray], info: Mapping[str, Any] | None = None
+) -> dict[str, int]:
+    """Log one world's arrays (from :func:`trace_arrays`) under ``/<name>``; returns rows sent per entity."""
+    import rerun as rr
+
+    rows: dict[str, int] = {}
+    root = f"/{name}"
+
+    def static(path: str, archetype) -> None:
+        rec.log(f"{root}/{path}", archetype, static=True)
+        rows[f"{root}/{path}"] = 1
+
+    boxes_c = _masked(arrays.get("box_center_w"), arrays.get("box_mask"))
+    boxes_h = _masked(arrays.get("box_half_m"), arrays.get("box_mask"))
+    if boxes_c is not None and len(boxes_c):
+        static(
+            "building",
+            rr.Boxes3D(centers=boxes_c, half_sizes=boxes_h, colors=[170, 170, 190], fill_mode="solid"),
+        )
+    obs_c = _masked(arrays.get("obs_box_center_w"), arrays.get("obs_box_mask"))
+    if obs_c is not None and len(obs_c):
+        obs_h = _masked(arrays.get("obs_box_half_m"), arrays.get("obs_box_mask"))
+        static("obstacles", rr.Boxes3D(centers=obs_c, half_sizes=obs_h, colors=[200, 120, 60]))
+    route = _masked(arrays.get("route_pos_w"), arrays.get("route_mask"))
+    if route is not None and len(route) > 1:
+        static("route", rr.LineStrips3D([route], colors=[80, 160, 255], radii=0.03))
+
+    valid = arrays.get("valid")
+    t = arrays.get("t_s")
+    if t is not None:
+        keep = np.isfinite(t) if valid is None else np.asarray(valid, bool) & np.isfinite(t)
+        t = np.asarray(t, np.float64)[keep]
+    true_p = _masked(arrays.get("pos_w")[keep], None) if t is not None and "pos_w" in arrays else None
+    est_p = _masked(arrays.get("est_pos_w")[keep], None) if t is not None and "est_pos_w" in arrays else None
+    index = [rr.TimeColumn(TIMELINE, duration=t)] if t is not None else None
+
+    for label, p, color in (("true", true_p, [40, 200, 80]), ("est", est_p, [240, 80, 80])):
+        if p is None or len(p) != len(t) or len(p) == 0:
+            continue
+        static(f"path/{label}", rr.LineStrips3D([p], colors=color, radii=0.02))
+        rec.send_columns(f"{root}/drone/{label}", indexes=index, columns=rr.Points3D.columns(positions=p))
+        rows[f"{root}/drone/{label}"] = len(p)
+
+    def series(sname: str, values: np.ndarray) -> None:
+        v = np.asarray(values, np.float64)
+        rec.send_columns(f"{root}/series/{sname}", indexes=index, columns=rr.Scalars.columns(scalars=v))
+        rows[f"{root}/series/{sname}"] = len(v)
+
+    if true_p is not None and len(true_p) == len(t) and len(t):
+        if est_p is not None and len(est_p) == len(t):
+            series("pos_err_m", np.linalg.norm(est_p - true_p, axis=-1))
+        series("height_m", true_p[:, 2])
+        if len(t) > 1:
+            speed = (
+                np.linalg.norm(np.gradient(true_p, t, axis=0), axis=-1) if np.all(np.diff(t) > 0) else None
+            )
+            if speed is not None:
+                series("speed_m_s", speed)
+    if "phase" in arrays and t is not None and len(t):
+        series("phase", np.asarray(arrays["phase"])[keep].astype(np.float64))
+
+    caps = _masked(arrays.get("capture_pos_w"), arrays.get("capture_mask"))
+    if caps is not None and len(caps):
+        static("captures", rr.Points3D(caps, colors=[255, 210, 0], radii=0.08))
+    cracks = _masked(arrays.get("crack_center_w"), arrays.get("crack_mask"))
+    if cracks is not None and len(cracks):
+        static("cracks/true", rr.Points3D(cracks, colors=[0, 0, 0], radii=0.15))
+    faults = _masked(arrays.get("fault_pos_w"), arrays.get("fault_mask"))
+    if faults is not None:
+        static("cracks/found", rr.Points3D(faults, colors=[255, 0, 255], radii=0.12))
+    static("info", rr.TextDocument(_info_text(name, info), media_type="text/markdown"))
+    return rows
+
+
+def _row_info(row: Any) -> dict[str, Any]:
+    if row is None:
+        return {}
+    if hasattr(row, "to_dict"):
+        row = row.to_dict()
+    return {k: (v.item() if isinstance(v, np.generic) else v) for k, v in dict(row).items()}
+
+
+def record_sweep(
+    path: str | Path,
+    traces: Any,
+    names: Sequence[str],
+    rows: Any = None,
+    rank_by: str = "loc_err_median_m",
+    metrics: Mapping[str, np.ndarray] | None = None,
+) -> dict[str, int]:
+    """One ``.rrd`` with several worlds of a sweep.
+
+    Args:
+      path: output ``.rrd`` file.
+      traces: ``run_batch_with_traces`` traces of ``len(names)`` worlds.
+      names: entity root of each world (e.g. ``best_w3``).
+      rows: the results-table rows of these worlds (``DataFrame``, same order), shown as info.
+      rank_by: the metric the worlds were picked by (shown first).
+      metrics: the re-flown worlds' metrics (shown beside the table's).
+
+    Returns:
+      Rows sent per entity path.
+    """
+    rec = _stream(path, recording_id=f"sweep-{Path(path).parent.name}")
+    rec.send_blueprint(_blueprint(list(names)))
+    sent: dict[str, int] = {}
+    for i, name in enumerate(names):
+        info: dict[str, Any] = {}
+        if rows is not None:
+            r = _row_info(rows.iloc[i])
+            if rank_by in r:
+                info[rank_by] = r[rank_by]
+            info.update(r)
+        if metrics is not None and rank_by in metrics:
+            info[f"{rank_by} (re-flown)"] = float(np.asarray(metrics[rank_by])[i])
+        sent.update(log_world(rec, name, trace_arrays(traces, i), info))
+    rec.flush()
+    rec.disconnect()
+    return sent
+
+
+def record_mission(
+    path: str | Path, traces: Any, world: int = 0, metrics: Mapping[str, Any] | None = None
+) -> dict[str, int]:
+    """A recording of one world (``world`` of ``traces``), for ``uavjax mission --rerun FILE``."""
+    name = f"world_{world}"
+    info = {}
+    if metrics is not None:
+        info = {k: (np.asarray(v)[world].item() if np.ndim(v) else v) for k, v in metrics.items()}
+    rec = _stream(path, recording_id=f"mission-{world}")
+    rec.send_blueprint(_blueprint([name]))
+    sent = log_world(rec, name, trace_arrays(traces, world), info)
+    rec.flush()
+    rec.disconnect()
+    return sent
+
+
+def read_recording(path: str | Path) -> dict[str, int]:
+    """Rows per entity path of a recording, read back with rerun's own reader."""
+    from rerun.chunk import RrdReader
+
+    counts: dict[str, int] = {}
+    for ch in RrdReader(str(path)).stream().to_chunks():
+        counts[ch.entity_path] = counts.get(ch.entity_path, 0) + ch.num_rows
+    return counts
+
+
+def has_blueprint(path: str | Path) -> bool:
+    """Whether the ``.rrd`` file carries a blueprint."""
+    from rerun.chunk import RrdReader
+
+    return len(RrdReader(str(path)).blueprints()) > 0
+
+
+__all__ = [
+    "record_sweep",
+    "record_mission",
+    "log_world",
+    "trace_arrays",
+    "read_recording",
+    "has_blueprint",
+]
