@@ -176,13 +176,9 @@ def stack(configs: Sequence[Any]):
     treedefs = {jax.tree_util.tree_structure(c) for c in configs}
     if len(treedefs) != 1:
         raise ConfigError("per-world configs differ in static (shape-changing) fields")
-    return jax.tree_util.tree_map(
-        lambda *xs: jnp.asarray(np.asarray(xs, dtype=np.float32)), *configs
-    )
+    return jax.tree_util.tree_map(lambda *xs: jnp.asarray(np.asarray(xs, dtype=np.float32)), *configs)
 
 
 def broadcast(config, n_worlds: int):
     """One config tree repeated for ``n_worlds`` worlds, leaves ``(W,)`` float32."""
-    return jax.tree_util.tree_map(
-        lambda x: jnp.full((n_worlds,), x, dtype=jnp.float32), config
-    )
+    return jax.tree_util.tree_map(lambda x: jnp.full((n_worlds,), x, dtype=jnp.float32), config)

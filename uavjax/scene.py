@@ -30,13 +30,21 @@ class SceneConfig:
     length_m: tuple = param((8.0, 40.0), lo=0.0, static=True, doc="footprint x extent range, m")
     width_m: tuple = param((8.0, 40.0), lo=0.0, static=True, doc="footprint y extent range, m")
     height_m: tuple = param((6.0, 30.0), lo=0.0, static=True, doc="building height range, m")
-    arm_frac: tuple = param((0.3, 0.5), lo=0.05, hi=0.95, static=True, doc="L/T/U arm thickness as a fraction of the extent")
-    shape_probs: tuple = param((0.4, 0.2, 0.2, 0.2), lo=0.0, static=True, doc="probabilities of rect, L, T, U")
-    offset_m: float = param(5.0, lo=0.0, static=True, doc="max random offset of the building centre from the origin, m")
+    arm_frac: tuple = param(
+        (0.3, 0.5), lo=0.05, hi=0.95, static=True, doc="L/T/U arm thickness as a fraction of the extent"
+    )
+    shape_probs: tuple = param(
+        (0.4, 0.2, 0.2, 0.2), lo=0.0, static=True, doc="probabilities of rect, L, T, U"
+    )
+    offset_m: float = param(
+        5.0, lo=0.0, static=True, doc="max random offset of the building centre from the origin, m"
+    )
     n_cracks: int = param(3, lo=0, hi=64, static=True, doc="cracks per world (max; padded)")
     crack_len_m: tuple = param((0.2, 3.0), lo=0.0, static=True, doc="crack length range, m")
     crack_width_mm: tuple = param((1.0, 30.0), lo=0.0, static=True, doc="crack width range, mm")
-    crack_margin_m: float = param(0.5, lo=0.0, static=True, doc="min distance of a crack centre from a wall edge, m")
+    crack_margin_m: float = param(
+        0.5, lo=0.0, static=True, doc="min distance of a crack centre from a wall edge, m"
+    )
     n_obstacle_boxes: int = param(0, lo=0, hi=32, static=True, doc="static obstacle boxes per world")
     n_obstacle_cyls: int = param(0, lo=0, hi=32, static=True, doc="static obstacle cylinders per world")
 
@@ -96,7 +104,9 @@ def _shape_geometry(shape: jax.Array, lx, ly, ax, by):
     l_b = jnp.stack([box(z, lx, z, by), box(z, ax, by, ly), far])
     l_p = jnp.array([[0, 0], [lx, 0], [lx, by], [ax, by], [ax, ly], [0, ly]] + [[0, ly]] * 2)
     t_b = jnp.stack([box(z, lx, ly - by, ly), box(cx0, cx1, z, ly - by), far])
-    t_p = jnp.array([[cx0, 0], [cx1, 0], [cx1, ly - by], [lx, ly - by], [lx, ly], [0, ly], [0, ly - by], [cx0, ly - by]])
+    t_p = jnp.array(
+        [[cx0, 0], [cx1, 0], [cx1, ly - by], [lx, ly - by], [lx, ly], [0, ly], [0, ly - by], [cx0, ly - by]]
+    )
     u_b = jnp.stack([box(z, lx, z, by), box(z, ax, by, ly), box(lx - ax, lx, by, ly)])
     u_p = jnp.array([[0, 0], [lx, 0], [lx, ly], [lx - ax, ly], [lx - ax, by], [ax, by], [ax, ly], [0, ly]])
     boxes = jnp.stack([rect_b, l_b, t_b, u_b])[shape]

@@ -1,0 +1,201 @@
+"""Foundation: MJX quadrotor under the paper's PID, batched over worlds."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+from mujoco import mjx
+
+from uavjax import control, quad, settings, sim
+from uavjax.config import ConfigError, broadcast, stack
+from uavjax.scene import sample_scenes
+
+
+def _setup(cfg_dict, n_worlds, seed=0):
+    cfg = settings.from_mapping(cfg_dict)
+    scenes = sample_scenes(jax.random.key(seed), cfg.scene, n_worlds)
+    worlds = sim.build_worlds(cfg, scenes)
+    return cfg, scenes, worlds
+
+
+def _hover_wps(home, offset, hover_s=60.0):
+    """Take off to ``home + (0,0,2)`` then go to ``home + offset`` and hold there."""
+    pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), home + offset])
+    return sim.Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
+
+
+def test_hover_holds_altitude_within_2cm():
+    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 19.0}}, 1)
+    home = scenes.home_w
+    wps = jax.vmap(
+        lambda h: sim.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0])
+    )(home)
+    st, tr = sim.fly(cfg, broadcast(cfg, 1), worlds, wps, sim.initial_states(worlds, home))
+    t, z = np.asarray(tr.t_s[0]), np.asarray(tr.pos_w[0, :, 2] - home[0, 2])
+    hold = (t > 7.9) & (t < 18.1) & np.asarray(tr.valid[0])  # after the climb has settled
+    assert hold.sum() >= 20  # 10 s at 2 Hz
+    assert np.max(np.abs(z[hold] - 3.0)) < 0.02
+
+
+def test_step_response_paper_gains():
+    """5 m step in x, y and z from hover with Kp 1.0, Kd 0.5, Ki 1e-4.
+
+    Bounds, derived from the linearised loop: with the velocity loop a first-order
+    lag tau_v = 1/vel_kp (1/3 s), the error obeys tau_v e'' + (1 + Kd) e' + Kp e = 0,
+    whose roots (-0.81, -3.69 1/s) are real: no overshoot in the linear regime, so
+    overshoot is bounded by what the integrators add (asserted < 0.1 m).  The
+    horizontal speed is clamped at max_speed (2 m/s) until Kp e - Kd v < 2, i.e.
+    e < 3 m per axis pair (|e_xy| = 5 sqrt 2 -> 4.2 m), ~1.5 s; the climb is clamped
+    at 1.5 m/s.  From there the slowest pole (0.81 1/s) brings 4 m to 0.1 m in
+    ln(40)/0.81 = 4.6 s; with the integrators' slow tail a settling bound of 10 s.
+    """
+    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 20.0, "slow_hz": 10.0}}, 1)
+    home = scenes.home_w
+    start = jnp.array([0.0, 0.0, 3.0])
+    step = jnp.array([5.0, 5.0, 5.0])
+    pts = jax.vmap(lambda h: jnp.stack([h + start, h + start + step]))(home)
+    wps = jax.vmap(lambda p: sim.Waypoints.from_list(p, hover_s=jnp.array([4.0, 100.0])))(pts)
+    st, tr = sim.fly(cfg, broadcast(cfg, 1), worlds, wps, sim.initial_states(worlds, home))
+    t = np.asarray(tr.t_s[0])
+    pos = np.asarray(tr.pos_w[0] - home[0] - start)
+    tgt = np.asarray(tr.target_w[0] - home[0] - start)
+    t0 = t[np.argmax(np.linalg.norm(tgt - np.asarray(step), axis=1) < 1e-6)]  # step time
+    after = t >= t0
+    err = pos[after] - np.asarray(step)
+    overshoot = np.max(err, axis=0)  # along +x, +y, +z beyond the target
+    assert np.all(overshoot < 0.1), overshoot
+    settled = np.all(np.abs(err) < 0.1, axis=1)
+    # settling time: first time after which the error stays inside 0.1 m
+    last_out = np.max(np.nonzero(~settled)[0]) if (~settled).any() else -1
+    t_settle = t[after][last_out + 1] - t0
+    assert t_settle < 10.0, t_settle
+    assert t_settle > 3.0  # the speed clamp alone needs > 2.5 s for 5 m
+
+
+def test_mjx_matches_mujoco_c_mj_step():
+    m, mx = quad.build_model(0, 0, 0.002)
+    n = 1000  # 2 s
+    t = np.arange(n) * 0.002
+    base = quad.MASS_KG * quad.GRAVITY / 4
+    cmd = np.stack([base * (1.02 + 0.01 * np.sin(2 * np.pi * t * f)) for f in (1.0, 1.3, 0.7, 1.1)], -1)
+    cmd = cmd.astype(np.float32)
+    d = mujoco.MjData(m)
+    d.qpos[2] = 1.0
+    ref = []
+    for k in range(n):
+        d.ctrl[:] = cmd[k]
+        mujoco.mj_step(m, d)
+        ref.append(d.qpos.copy())
+    ref = np.array(ref)
+    dx = mjx.make_data(mx)
+    dx = dx.replace(qpos=dx.qpos.at[2].set(1.0))
+
+    def step(d, c):
+        d = mjx.step(mx, d.replace(ctrl=c))
+        return d, d.qpos
+
+    _, qs = jax.jit(lambda d: jax.lax.scan(step, d, jnp.asarray(cmd)))(dx)
+    qs = np.asarray(qs)
+    assert np.linalg.norm(ref[-1, :3] - [0, 0, 1.0]) > 0.2  # the commands really moved it
+    np.testing.assert_allclose(qs[:, :3], ref[:, :3], atol=1e-4)  # m, float32 vs float64
+    np.testing.assert_allclose(qs[:, 3:], ref[:, 3:], atol=1e-4)  # quaternion
+
+
+def test_batched_worlds_differ_as_expected_and_match_single_runs():
+    """256 worlds, each a different building and a different Kp: each flies to 3 m in front of
+    its building's first box (-x face); the MJX ray distance to the face and the clearance match
+    the geometry analytically, and a higher Kp arrives sooner. Four worlds re-run one at a time
+    give the same results."""
+    w = 256
+    small = {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}
+    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 24.0}, "scene": small}, w, seed=1)
+    kp = np.linspace(0.6, 2.0, w)
+    per_world = [
+        cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=float(k)))) for k in kp
+    ]
+    params = stack(per_world)
+    home = scenes.home_w
+    c0, h0 = scenes.box_center_w[:, 0], scenes.box_half_m[:, 0]
+    stand = jnp.stack([c0[:, 0] - h0[:, 0] - 3.0, c0[:, 1], jnp.full((w,), 4.0)], -1)
+    pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), stand], 1)
+    wps = jax.vmap(lambda p: sim.Waypoints.from_list(p, hover_s=jnp.array([0.0, 2.0])))(pts)
+    st, tr = sim.fly(cfg, params, worlds, wps, sim.initial_states(worlds, home))
+    assert not bool(jnp.any(st.diverged))
+    assert bool(jnp.all(st.done))
+    pos = st.data.qpos[:, :3]
+    face_x = c0[:, 0] - h0[:, 0]
+    # Ray straight along +x from the drone: hits the -x face of box 0 at face_x.
+    body = worlds.ids[1]
+
+    def ray(mx, d, p):
+        return mjx.ray(mx, d, p, jnp.array([1.0, 0.0, 0.0]), bodyexclude=body)[0]
+
+    dist = jax.vmap(ray, in_axes=(worlds.in_axes, 0, 0))(worlds.mx, st.data, pos)
+    np.testing.assert_allclose(np.asarray(dist), np.asarray(face_x - pos[:, 0]), atol=1e-3)
+    assert float(jnp.std(dist)) < 0.1 and float(jnp.ptp(face_x)) > 10.0  # different buildings, same stand-off
+    np.testing.assert_allclose(
+        np.asarray(st.metrics.min_clearance_m), 3.0 - quad.COLLISION_RADIUS_M, atol=0.15
+    )
+    # Higher Kp arrives sooner: the fastest third beats the slowest third.
+    done_t = np.asarray(st.metrics.done_time_s)
+    assert np.mean(done_t[-85:]) < np.mean(done_t[:85]) - 0.5
+    # Same worlds one at a time.
+    for i in (0, 77, 160, 255):
+        sl = lambda x: x[i : i + 1]  # noqa: E731
+        one = sim.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
+        st1, tr1 = sim.fly(
+            cfg,
+            jax.tree_util.tree_map(sl, params),
+            one,
+            jax.tree_util.tree_map(sl, wps),
+            sim.initial_states(one, home[i : i + 1]),
+        )
+        np.testing.assert_allclose(np.asarray(st1.data.qpos[0]), np.asarray(st.data.qpos[i]), atol=1e-4)
+        np.testing.assert_allclose(float(st1.metrics.done_time_s[0]), done_t[i], atol=1e-6)
+
+
+def test_absurd_gains_diverge_without_poisoning_neighbours():
+    w = 4
+    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 8.0}}, w)
+    # A position gain so large that Kp * error overflows float32: the controller's output
+    # turns NaN and with it the MJX state. The world must be frozen and flagged.
+    bad = cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=3e38)))
+    params = stack([cfg, bad, cfg, cfg])
+    home = scenes.home_w
+    wps = jax.vmap(lambda h: _hover_wps(h, jnp.array([3.0, 0.0, 4.0])))(home)
+    st, tr = sim.fly(cfg, params, worlds, wps, sim.initial_states(worlds, home))
+    assert np.asarray(st.diverged).tolist() == [False, True, False, False]
+    good = np.asarray(st.data.qpos[[0, 2, 3], :3] - home[jnp.array([0, 2, 3])])
+    np.testing.assert_allclose(good, [[3.0, 0.0, 4.0]] * 3, atol=0.3)
+    assert np.all(np.isfinite(np.asarray(st.data.qpos)))  # the diverged world is frozen finite
+
+
+@pytest.mark.parametrize(
+    "cfg_dict, field",
+    [
+        ({"scene": {"length_m": [-5.0, 10.0]}}, "scene.length_m"),
+        ({"control": {"pid": {"kp": float("nan")}}}, "control.pid.kp"),
+        ({"control": {"pid": {"kq": 1.0}}}, "control.pid.kq"),
+        ({"control": {"max_speed_m_s": -1.0}}, "control.max_speed_m_s"),
+        ({"sim": {"dt_s": "fast"}}, "sim.dt_s"),
+        ({"sim": {"ctrl_hz": 33.0}}, "sim.ctrl_hz"),
+        ({"bogus": {}}, "bogus"),
+        ({"scene": {"height_m": [20.0, 10.0]}}, "scene.height_m"),
+    ],
+)
+def test_bad_config_names_the_field(cfg_dict, field):
+    with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
+        settings.from_mapping(cfg_dict)
+
+
+def test_mixer_inverts_allocation():
+    wrench = jnp.array([10.0, 0.05, -0.03, 0.01])
+    f = control.mix(wrench)
+    np.testing.assert_allclose(np.asarray(quad.mixer_matrix() @ f), np.asarray(wrench), rtol=1e-5, atol=1e-6)
+    # saturation: absurd torque keeps thrusts in range
+    f = control.mix(jnp.array([30.0, 5.0, 5.0, 5.0]))
+    assert float(f.min()) >= 0.0 and float(f.max()) <= quad.THRUST_MAX_N + 1e-6
+    assert math.isclose(quad.THRUST_MAX_N, 4.179, rel_tol=1e-3)
