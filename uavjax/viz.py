@@ -266,10 +266,25 @@ def record_sweep(
 
 
 def record_mission(
-    path: str | Path, traces: Any, world: int = 0, metrics: Mapping[str, Any] | None = None
+    path: str | Path,
+    traces: Any,
+    world: int = 0,
+    metrics: Mapping[str, Any] | None = None,
+    name: str | None = None,
 ) -> dict[str, int]:
-    """A recording of one world (``world`` of ``traces``), for ``uavjax mission --rerun FILE``."""
-    name = f"world_{world}"
+    """A recording of one world (index ``world`` of ``traces``), for ``uavjax mission --rerun FILE``.
+
+    Args:
+      path: output ``.rrd`` file.
+      traces: ``run_batch_with_traces`` traces.
+      world: index into the traces' world axis.
+      metrics: that call's metrics (world ``world`` shown as info).
+      name: entity root (default ``world_<world>``).
+
+    Returns:
+      Rows sent per entity path.
+    """
+    name = name or f"world_{world}"
     info = {}
     if metrics is not None:
         info = {k: (np.asarray(v)[world].item() if np.ndim(v) else v) for k, v in metrics.items()}

@@ -1,0 +1,255 @@
+"""Sweeps: file validation, expansion, per-world keys and scenes, statistics, and the runner end to end."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pandas as pd
+import pytest
+import scipy.stats
+
+from uavjax import results, sweep, viz
+from uavjax.config import ConfigError
+from uavjax.scene import wall_frames
+
+ROOT = Path(__file__).resolve().parents[1]
+BAD = sorted((ROOT / "tests" / "sweeps_bad").glob("*.toml"))
+
+
+def _plan(sweep_table: dict, **sections) -> sweep.Plan:
+    raw = dict(sections)
+    raw["sweep"] = sweep_table
+    return sweep.parse_sweep(raw)
+
+
+# --------------------------------------------------------------------------------------------------
+# Validation
+
+
+def test_bad_corpus_is_big_enough():
+    assert len(BAD) >= 10
+
+
+@pytest.mark.parametrize("path", BAD, ids=[p.stem for p in BAD])
+def test_bad_file_fails_naming_the_field(path: Path):
+    expect = re.search(r"# expect: (.*)", path.read_text())
+    assert expect, f"{path.name} has no '# expect:' line"
+    with pytest.raises(ConfigError) as e:
+        sweep.load_sweep(path)
+    msg = str(e.value)
+    assert expect.group(1) in msg, msg
+    assert msg.startswith(str(path)), msg
+
+
+def test_bad_file_fails_before_running(tmp_path):
+    def must_not_run(*a):
+        raise AssertionError("the mission ran for an invalid sweep file")
+
+    with pytest.raises(ConfigError, match=r"sweep.axes.control.pid.kp\[2\]"):
+        sweep.run_sweep(ROOT / "tests/sweeps_bad/axis_out_of_range.toml", tmp_path / "out", fn=must_not_run)
+    assert not (tmp_path / "out" / "chunks").exists()
+
+
+def test_shipped_sweeps_validate():
+    files = sorted((ROOT / "sweeps").glob("*.toml"))
+    assert {"default", "pid_gains", "filter_noise", "sensor_suites", "paper"} <= {f.stem for f in files}
+    for f in files:
+        plan = sweep.load_sweep(f)
+        assert plan.n_worlds >= 1
+
+
+def test_builtin_default_is_the_shipped_default():
+    assert (ROOT / "sweeps" / "default.toml").read_bytes() == sweep.BUILTIN.read_bytes()
+    assert sweep.load_sweep(None).n_worlds == sweep.load_sweep(ROOT / "sweeps" / "default.toml").n_worlds
+
+
+def test_setting_values_are_range_checked_per_world():
+    with pytest.raises(ConfigError, match=r"sweep.axes.follow.accept_m\[1\] = 0.0: follow.accept_m: must be > 0"):
+        _plan({"axes": {"follow.accept_m": [1.0, 0.0]}})
+    with pytest.raises(ConfigError, match=r"sweep.axes.control.max_speed_m_s: expected a list"):
+        _plan({"axes": {"control.max_speed_m_s": 2.0}})
+
+
+# --------------------------------------------------------------------------------------------------
+# Expansion
+
+
+def test_grid_expansion_order_and_world_configs():
+    plan = _plan(
+        {"buildings": 2, "crack_placements": 3, "noise_seeds": 2, "axes": {"control.pid.kp": [0.5, 2.0], "control.pid.kd": [0.1, 0.3, 0.9]}},
+        control={"max_speed_m_s": 3.0},
+    )
+    assert len(plan.settings) == 6 and plan.n_worlds == 6 * 12
+    assert plan.settings[0] == {"control.pid.kp": 0.5, "control.pid.kd": 0.1}
+    assert plan.settings[5] == {"control.pid.kp": 2.0, "control.pid.kd": 0.9}
+    w = np.arange(plan.n_worlds)
+    ix = plan.world_index(w)
+    recon = ((ix["setting"] * 2 + ix["building"]) * 3 + ix["crack_placement"]) * 2 + ix["noise_seed"]
+    np.testing.assert_array_equal(recon, w)
+    c = plan.world_config(37)  # setting 37 // 12 = 3 -> kp 2.0, kd 0.1
+    assert (c.control.pid.kp, c.control.pid.kd, c.control.max_speed_m_s) == (2.0, 0.1, 3.0)
+    params, _, keys = sweep.world_inputs(plan, np.array([0, 37, 71]))
+    np.testing.assert_allclose(params.control.pid.kp, [0.5, 2.0, 2.0])
+    np.testing.assert_allclose(params.control.pid.kd, [0.1, 0.1, 0.9])
+    np.testing.assert_allclose(params.control.max_speed_m_s, [3.0, 3.0, 3.0])
+    assert keys.shape == (3,)
+
+
+def test_random_expansion_is_seeded_and_in_bounds():
+    table = {
+        "mode": "random",
+        "samples": 200,
+        "seed": 3,
+        "axes": {
+            "control.pid.kp": {"uniform": [0.5, 2.0]},
+            "control.pid.ki": {"log_uniform": [1e-5, 1e-2]},
+            "control.pid.kd": [0.1, 0.5],
+        },
+    }
+    a, b = _plan(table), _plan(table)
+    assert a.settings == b.settings
+    kp = np.array([s["control.pid.kp"] for s in a.settings])
+    ki = np.array([s["control.pid.ki"] for s in a.settings])
+    kd = np.array([s["control.pid.kd"] for s in a.settings])
+    assert kp.min() >= 0.5 and kp.max() <= 2.0
+    assert ki.min() >= 1e-5 and ki.max() <= 1e-2
+    assert set(kd) == {0.1, 0.5}
+    # log-uniform: log10(ki) uniform on [-5, -2] (KS test against the exact distribution)
+    assert scipy.stats.kstest(np.log10(ki), scipy.stats.uniform(-5, 3).cdf).pvalue > 1e-3
+    assert scipy.stats.kstest(kp, scipy.stats.uniform(0.5, 1.5).cdf).pvalue > 1e-3
+    other = _plan(dict(table, seed=4))
+    assert other.settings != a.settings
+
+
+def test_world_inputs_do_not_depend_on_the_batch():
+    plan = _plan({"buildings": 3, "crack_placements": 2, "noise_seeds": 2, "axes": {"control.pid.kp": [0.5, 1.0]}})
+    full_p, full_s, full_k = sweep.world_inputs(plan, np.arange(plan.n_worlds))
+    sub = np.array([17, 3, 9])
+    p, s, k = sweep.world_inputs(plan, sub)
+    np.testing.assert_array_equal(jax.random.key_data(k), jax.random.key_data(full_k)[sub])
+    for a, b in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(full_s), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[sub])
+    np.testing.assert_array_equal(p.control.pid.kp, full_p.control.pid.kp[sub])
+    ix = plan.world_index(np.arange(plan.n_worlds))
+    fp = np.asarray(full_s.fp_xy_w)
+    cr = np.asarray(full_s.crack_center_w)
+    kd = jax.random.key_data(full_k)
+    for i in range(plan.n_worlds):
+        for j in range(plan.n_worlds):
+            same_b = ix["building"][i] == ix["building"][j]
+            same_bc = same_b and ix["crack_placement"][i] == ix["crack_placement"][j]
+            same_bcn = same_bc and ix["noise_seed"][i] == ix["noise_seed"][j]
+            assert np.array_equal(fp[i], fp[j]) == same_b
+            assert np.array_equal(cr[i], cr[j]) == same_bc
+            assert np.array_equal(kd[i], kd[j]) == same_bcn  # noise shared across settings only
+
+
+def test_place_cracks_lie_on_their_walls_with_length_weighted_walls():
+    cfg = sweep.parse_sweep({"scene": {"n_cracks": 64, "crack_margin_m": 0.5}}).cfg.scene
+    n = 64
+    kb = jax.random.split(jax.random.key(1), 1)
+    kb = jax.numpy.repeat(kb, n, axis=0)  # one building
+    kc = jax.random.split(jax.random.key(2), n)
+    sc = sweep.world_scenes(cfg, kb, kc)
+    p0, _, length, tangent, normal, wmask = (np.asarray(x) for x in wall_frames(sc.fp_xy_w[0], sc.fp_mask[0]))
+    wall = np.asarray(sc.crack_wall).ravel()
+    uv = np.asarray(sc.crack_uv_m).reshape(-1, 2)
+    c = np.asarray(sc.crack_center_w).reshape(-1, 3)
+    h = float(sc.height_m[0])
+    # on the wall line, inside its margins, at a height inside the margins
+    rel = c[:, :2] - p0[wall]
+    np.testing.assert_allclose(np.sum(rel * normal[wall], -1), 0.0, atol=1e-4)
+    np.testing.assert_allclose(np.sum(rel * tangent[wall], -1), uv[:, 0], atol=1e-4)
+    assert np.all(uv[:, 0] >= 0.5 - 1e-5) and np.all(uv[:, 0] <= length[wall] - 0.5 + 1e-4)
+    assert np.all(c[:, 2] >= 0.5) and np.all(c[:, 2] <= h - 0.5) and np.allclose(c[:, 2], uv[:, 1])
+    # wall frequencies follow usable length (chi-square against the exact probabilities)
+    usable = np.where(wmask, np.maximum(length - 1.0, 0.0), 0.0)
+    prob = usable / usable.sum()
+    counts = np.bincount(wall, minlength=len(prob))
+    keep = prob > 0
+    assert counts[~keep].sum() == 0
+    assert scipy.stats.chisquare(counts[keep], prob[keep] * counts.sum()).pvalue > 1e-3
+    # building unchanged by the crack key
+    np.testing.assert_array_equal(np.asarray(sc.fp_xy_w[0]), np.asarray(sc.fp_xy_w[-1]))
+
+
+def test_building_columns_match_shapely():
+    shapely = pytest.importorskip("shapely.geometry")
+    plan = _plan({"buildings": 12})
+    _, sc, _ = sweep.world_inputs(plan, np.arange(12))
+    cols = sweep.building_columns(sc)
+    for i in range(12):
+        m = np.asarray(sc.fp_mask[i])
+        poly = shapely.Polygon(np.asarray(sc.fp_xy_w[i])[m])
+        x0, y0, x1, y1 = poly.bounds
+        assert math.isclose(cols["building_area_m2"][i], poly.area, rel_tol=1e-5)
+        assert math.isclose(cols["building_perimeter_m"][i], poly.length, rel_tol=1e-5)
+        assert math.isclose(cols["building_length_m"][i], x1 - x0, rel_tol=1e-6)
+        assert math.isclose(cols["building_width_m"][i], y1 - y0, rel_tol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------
+# Statistics
+
+
+def test_bootstrap_ci_agrees_with_scipy():
+    rng = np.random.default_rng(0)
+    x = rng.lognormal(0.0, 0.5, 80)
+    for stat in (np.mean, np.median):
+        lo, hi = results.bootstrap_ci(x, stat, n_boot=4000, rng=np.random.default_rng(1))
+        ref = scipy.stats.bootstrap((x,), stat, n_resamples=4000, method="percentile", random_state=2)
+        assert abs(lo - ref.confidence_interval.low) < 0.03 * x.std()
+        assert abs(hi - ref.confidence_interval.high) < 0.03 * x.std()
+    # mean of normal data: CI near mean +- 1.96 sigma / sqrt(n)
+    y = rng.normal(5.0, 2.0, 400)
+    lo, hi = results.bootstrap_ci(y, np.mean, n_boot=4000)
+    half = 1.96 * y.std(ddof=1) / math.sqrt(len(y))
+    assert abs((hi - lo) / 2 - half) < 0.1 * half
+    assert math.isnan(results.bootstrap_ci(np.array([np.nan]))[0])
+
+
+def test_summary_statistics_per_setting():
+    rng = np.random.default_rng(5)
+    df = pd.DataFrame(
+        {
+            "world": np.arange(40),
+            "setting": np.repeat([0, 1], 20),
+            "control.pid.kp": np.repeat([0.5, 1.0], 20),
+            "building_height_m": rng.uniform(5, 6, 40),
+            "loc_err_median_m": np.r_[rng.normal(1.0, 0.1, 19), np.nan, rng.normal(2.0, 0.1, 20)],
+            "collisions": rng.integers(0, 2, 40),
+        }
+    )
+    s = results.summarize(df, ["control.pid.kp"], n_boot=500, seed=1)
+    assert set(s["metric"]) == {"loc_err_median_m", "collisions"}
+    r = s[(s["setting"] == 0) & (s["metric"] == "loc_err_median_m")].iloc[0]
+    v = df["loc_err_median_m"][:19].to_numpy()
+    assert (r["n"], r["n_valid"]) == (20, 19)
+    assert math.isclose(r["mean"], v.mean()) and math.isclose(r["median"], np.median(v))
+    assert math.isclose(r["p95"], np.quantile(v, 0.95))
+    assert r["mean_lo"] < r["mean"] < r["mean_hi"] and r["median_lo"] <= r["median"] <= r["median_hi"]
+    assert results.summarize(df, ["control.pid.kp"], n_boot=500, seed=1).equals(s)
+
+
+def test_pick_worlds():
+    df = pd.DataFrame({"world": [0, 1, 2, 3, 4], "loc_err_median_m": [0.5, np.nan, 0.1, 0.9, 0.3]})
+    assert results.pick_worlds(df, "loc_err_median_m") == {"best": 2, "median": 0, "worst": 1}
+    df["recall"] = [0.2, 0.9, 0.5, 0.1, 1.0]
+    assert results.pick_worlds(df, "recall") == {"best": 4, "median": 2, "worst": 3}
+
+
+def test_auto_chunk_size_divides_the_work_evenly():
+    cfg = sweep.load_sweep(None).cfg
+    cpu = jax.devices()[0]
+    assert sweep.auto_chunk_size(cfg, 10, [cpu]) == 10
+    size = sweep.auto_chunk_size(cfg, 1000, [cpu])
+    assert size <= sweep.CPU_CHUNK_CAP and math.ceil(1000 / size) * size - 1000 < math.ceil(1000 / size)
+    assert sweep.auto_chunk_size(cfg, 10, [cpu] * 4) == 12

@@ -1,0 +1,95 @@
+"""rerun recordings: written with the column API, read back with rerun's own reader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+from rerun.chunk import RrdReader
+
+from uavjax import viz
+
+
+def _traces(n_worlds=3, n_ticks=25, n_valid=(25, 18, 7)):
+    """Synthetic traces with the layout ``mission.run_batch_with_traces`` returns."""
+    rng = np.random.default_rng(0)
+    t = np.tile(np.arange(n_ticks) * 0.5, (n_worlds, 1))
+    ang = t / 3.0
+    pos = np.stack([8 * np.cos(ang), 8 * np.sin(ang), 1 + 0.1 * t], -1)
+    valid = np.arange(n_ticks)[None] < np.asarray(n_valid)[:, None]
+    box_mask = np.array([[True, False, False], [True, True, False], [True, True, True]])
+    return {
+        "t_s": t,
+        "pos_w": pos,
+        "est_pos_w": pos + rng.normal(0, 0.1, pos.shape),
+        "quat_wxyz": np.tile([1.0, 0, 0, 0], (n_worlds, n_ticks, 1)),
+        "phase": np.ones((n_worlds, n_ticks), np.int32),
+        "valid": valid,
+        "route": {"pos_w": pos[:, ::5], "mask": np.tile([True] * 4 + [False], (n_worlds, 1))},
+        "scene": {
+            "box_center_w": rng.normal(0, 1, (n_worlds, 3, 3)),
+            "box_half_m": np.ones((n_worlds, 3, 3)),
+            "box_mask": box_mask,
+            "crack_center_w": rng.normal(0, 3, (n_worlds, 2, 3)),
+            "crack_mask": np.ones((n_worlds, 2), bool),
+        },
+        "capture_pos_w": pos[:, ::4],
+        "capture_mask": np.ones((n_worlds, 7), bool),
+        "fault_pos_w": rng.normal(0, 3, (n_worlds, 4, 3)),
+        "fault_mask": np.array([[True, True, False, False]] * n_worlds),
+    }
+
+
+def test_record_sweep_reads_back(tmp_path):
+    tr = _traces()
+    path = tmp_path / "recording.rrd"
+    rows = pd.DataFrame({"world": [4, 9, 1], "loc_err_median_m": [0.1, 0.5, 2.0]})
+    sent = viz.record_sweep(path, tr, ["best_w4", "median_w9", "worst_w1"], rows)
+    counts = viz.read_recording(path)
+    assert viz.has_blueprint(path)
+    for name, n in (("best_w4", 25), ("median_w9", 18), ("worst_w1", 7)):
+        for ent in ("drone/true", "drone/est", "series/pos_err_m", "series/height_m", "series/phase"):
+            assert counts[f"/{name}/{ent}"] == n, (name, ent)
+        for ent in ("building", "route", "path/true", "path/est", "captures", "cracks/true", "cracks/found", "info"):
+            assert counts[f"/{name}/{ent}"] == 1, (name, ent)
+    assert {k: v for k, v in counts.items() if k != "/__properties"} == sent
+
+
+def test_record_content_matches_the_traces(tmp_path):
+    tr = _traces()
+    path = tmp_path / "one.rrd"
+    viz.record_mission(path, tr, world=1, metrics={"recall": np.array([0.0, 0.5, 1.0])})
+    by_entity = {}
+    for ch in RrdReader(str(path)).stream().to_chunks():
+        by_entity.setdefault(ch.entity_path, []).append(ch.to_record_batch())
+    # true positions over time: 18 valid ticks of world 1, in time order
+    rb = by_entity["/world_1/drone/true"][0]
+    t = np.asarray(rb.column("t_s").cast("int64").to_pylist(), np.float64) * 1e-9
+    np.testing.assert_allclose(t, tr["t_s"][1, :18])
+    pos = np.array([p[0] for p in rb.column("Points3D:positions").to_pylist()])
+    np.testing.assert_allclose(pos, tr["pos_w"][1, :18], rtol=1e-6)
+    # two building boxes (masked), 4 route points, 2 found faults
+    boxes = by_entity["/world_1/building"][0].column("Boxes3D:centers").to_pylist()[0]
+    assert len(boxes) == 2
+    strip = by_entity["/world_1/route"][0].column("LineStrips3D:strips").to_pylist()[0][0]
+    assert len(strip) == 4
+    faults = by_entity["/world_1/cracks/found"][0].column("Points3D:positions").to_pylist()[0]
+    assert len(faults) == 2
+    text = by_entity["/world_1/info"][0].column("TextDocument:text").to_pylist()[0][0]
+    assert "recall" in text and "0.5" in text
+
+
+def test_trace_arrays_skip_missing_fields():
+    tr = {"t_s": np.zeros((2, 3)), "pos_w": np.zeros((2, 3, 3)), "valid": np.ones((2, 3), bool)}
+    arr = viz.trace_arrays(tr, 1)
+    assert set(arr) == {"t_s", "pos_w", "valid"}
+
+
+@pytest.mark.parametrize("n_valid", [0, 1])
+def test_short_or_empty_flights_still_record(tmp_path, n_valid):
+    tr = _traces(n_valid=(n_valid, n_valid, n_valid))
+    path = tmp_path / "short.rrd"
+    viz.record_mission(path, tr, world=0)
+    counts = viz.read_recording(path)
+    assert counts["/world_0/building"] == 1
+    assert counts.get("/world_0/drone/true", 0) == n_valid
