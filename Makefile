@@ -1,0 +1,27 @@
+# Quick start:  make run   (set up .venv, run the built-in default sweep)
+#               make test  (set up .venv, run ruff and the test suite)
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+.PHONY: setup run test lint bench
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/uavjax sweep sweeps/default.toml --out runs/default
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+test: $(STAMP) lint
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra
+
+bench: $(STAMP)
+	$(BIN)/uavjax bench --worlds 256,1024 --steps 500

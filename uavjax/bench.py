@@ -1,0 +1,144 @@
+"""``uavjax bench``: throughput of the batched closed loop, one JSON object per line.
+
+Stages:
+  ``mjx_step``     bare ``mjx.step`` of the quadrotor world, constant rotor commands
+  ``closed_loop``  the full flight loop of ``sim.fly`` (PID cascade, mixer, drag,
+                   contacts, metrics, divergence checks), flying a long leg
+  ``crazyflow``    crazyflow's own batched attitude-control sim on the same device,
+                   reported with its ratio to ``closed_loop`` (only if installed)
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+
+from uavjax import quad, settings, sim
+from uavjax.config import broadcast
+from uavjax.scene import sample_scenes
+
+
+def _device() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{getattr(d, 'device_kind', '')}"
+
+
+def _timed(fn, *args):
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    compile_s = time.perf_counter() - t0
+    jax.block_until_ready(compiled(*args))  # warm-up
+    t0 = time.perf_counter()
+    jax.block_until_ready(compiled(*args))
+    return compile_s, time.perf_counter() - t0
+
+
+def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dict:
+    """World-steps/s of the closed loop over ``n_steps`` physics steps."""
+    base = settings.from_mapping({})
+    dt = base.sim.dt_s
+    per_slow = base.sim.n_sub * base.sim.n_ctrl_per_slow
+    n_steps = max(per_slow, (n_steps // per_slow) * per_slow)
+    cfg = settings.from_mapping({"sim": {"max_time_s": n_steps * dt, "contacts": contacts}})
+    scenes = sample_scenes(jax.random.key(0), cfg.scene, n_worlds)
+    worlds = sim.build_worlds(cfg, scenes)
+    home = scenes.home_w
+    far = jnp.array([300.0, 300.0, 20.0])  # never reached: every world flies all steps
+    wps = jax.vmap(lambda h: sim.Waypoints.from_list(jnp.stack([h + jnp.array([0.0, 0.0, 2.0]), h + far])))(home)
+    state = sim.initial_states(worlds, home)
+    params = broadcast(cfg, n_worlds)
+    rollout = jax.vmap(sim.make_rollout(cfg, *worlds.ids), in_axes=(worlds.in_axes, 0, 0, 0))
+    compile_s, run_s = _timed(rollout, worlds.mx, params, wps, state)
+    return dict(
+        stage="closed_loop" if contacts else "closed_loop_nocontact",
+        n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / run_s,
+        compile_s=compile_s, run_s=run_s, device=_device(),
+    )
+
+
+def bench_mjx_step(n_worlds: int, n_steps: int) -> dict:
+    """World-steps/s of bare ``mjx.step`` (hover thrust, no control)."""
+    m, mx = quad.build_model(0, 0, 0.002)
+    scenes = sample_scenes(jax.random.key(0), settings.from_mapping({}).scene, n_worlds)
+    mxb, axes = quad.world_models(mx, scenes)
+    d0 = jax.vmap(sim.init_state, in_axes=(None, 0))(mx, scenes.home_w).data
+    hover = jnp.full((4,), quad.MASS_KG * quad.GRAVITY / 4 * 1.01)
+
+    def run(mxb, d0):
+        def one(mxw, d):
+            def body(d, _):
+                return sim.mjx.step(mxw, d.replace(ctrl=hover)), None
+
+            return jax.lax.scan(body, d, None, n_steps)[0]
+
+        return jax.vmap(one, in_axes=(axes, 0))(mxb, d0)
+
+    compile_s, run_s = _timed(run, mxb, d0)
+    return dict(
+        stage="mjx_step", n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / run_s,
+        compile_s=compile_s, run_s=run_s, device=_device(),
+    )
+
+
+def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
+    """crazyflow's batched sim (attitude control) on the same device, or None if not installed."""
+    try:
+        from crazyflow.sim import Sim  # type: ignore[import-not-found]
+    except Exception:  # noqa: BLE001 - any import failure means "not available"
+        return None
+    s = Sim(n_worlds=n_worlds, control="attitude", freq=500, device=jax.devices()[0].platform)
+    cmd = jnp.zeros((n_worlds, s.n_drones, 4)).at[..., 3].set(0.3)
+    s.reset()
+    s.attitude_control(cmd)
+    t0 = time.perf_counter()
+    for _ in range(2):  # crazyflow's step compiles on its first two calls
+        s.step(n_steps)
+        jax.block_until_ready(s.data.states.pos)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    s.step(n_steps)
+    jax.block_until_ready(s.data.states.pos)
+    run_s = time.perf_counter() - t0
+    return dict(
+        stage="crazyflow", n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / run_s,
+        compile_s=compile_s, run_s=run_s, device=_device(),
+    )
+
+
+def run(world_counts, n_steps: int, stages=("mjx_step", "closed_loop", "crazyflow"), out=print) -> list[dict]:
+    rows = []
+    for w in world_counts:
+        loop = None
+        for stage in stages:
+            if stage == "mjx_step":
+                row = bench_mjx_step(w, n_steps)
+            elif stage == "closed_loop":
+                row = loop = bench_closed_loop(w, n_steps)
+            elif stage == "closed_loop_nocontact":
+                row = bench_closed_loop(w, n_steps, contacts=False)
+            elif stage == "crazyflow":
+                row = bench_crazyflow(w, n_steps)
+                if row is None:
+                    out(json.dumps(dict(stage="crazyflow", n_worlds=w, skipped="crazyflow not installed")))
+                    continue
+                if loop is not None:
+                    row["ratio_uavjax_over_crazyflow"] = loop["world_steps_per_s"] / row["world_steps_per_s"]
+            else:
+                raise ValueError(f"unknown bench stage {stage!r}")
+            rows.append(row)
+            out(json.dumps(row))
+    return rows
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("bench", help="throughput of the batched loop (JSON lines)")
+    p.add_argument("--worlds", default="256,1024", help="comma-separated world counts")
+    p.add_argument("--steps", type=int, default=500, help="physics steps per run")
+    p.add_argument(
+        "--stages", default="mjx_step,closed_loop,crazyflow",
+        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, mission",
+    )
+    p.set_defaults(func=lambda a: run([int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(",")) and 0)
