@@ -30,13 +30,11 @@ def _hover_wps(home, offset, hover_s=60.0):
 def test_hover_holds_altitude_within_2cm():
     cfg, scenes, worlds = _setup({"sim": {"max_time_s": 19.0}}, 1)
     home = scenes.home_w
-    wps = jax.vmap(
-        lambda h: sim.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0])
-    )(home)
+    wps = jax.vmap(lambda h: sim.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
     st, tr = sim.fly(cfg, broadcast(cfg, 1), worlds, wps, sim.initial_states(worlds, home))
     t, z = np.asarray(tr.t_s[0]), np.asarray(tr.pos_w[0, :, 2] - home[0, 2])
     hold = (t > 7.9) & (t < 18.1) & np.asarray(tr.valid[0])  # after the climb has settled
-    assert hold.sum() >= 20  # 10 s at 2 Hz
+    assert hold.sum() >= 50  # 10 s at 5 Hz
     assert np.max(np.abs(z[hold] - 3.0)) < 0.02
 
 
@@ -52,7 +50,7 @@ def test_step_response_paper_gains():
     at 1.5 m/s.  From there the slowest pole (0.81 1/s) brings 4 m to 0.1 m in
     ln(40)/0.81 = 4.6 s; with the integrators' slow tail a settling bound of 10 s.
     """
-    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 20.0, "slow_hz": 10.0}}, 1)
+    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 20.0, "record_hz": 10.0}}, 1)
     home = scenes.home_w
     start = jnp.array([0.0, 0.0, 3.0])
     step = jnp.array([5.0, 5.0, 5.0])
@@ -113,9 +111,7 @@ def test_batched_worlds_differ_as_expected_and_match_single_runs():
     small = {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}
     cfg, scenes, worlds = _setup({"sim": {"max_time_s": 24.0}, "scene": small}, w, seed=1)
     kp = np.linspace(0.6, 2.0, w)
-    per_world = [
-        cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=float(k)))) for k in kp
-    ]
+    per_world = [cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=float(k)))) for k in kp]
     params = stack(per_world)
     home = scenes.home_w
     c0, h0 = scenes.box_center_w[:, 0], scenes.box_half_m[:, 0]
@@ -136,9 +132,7 @@ def test_batched_worlds_differ_as_expected_and_match_single_runs():
     dist = jax.vmap(ray, in_axes=(worlds.in_axes, 0, 0))(worlds.mx, st.data, pos)
     np.testing.assert_allclose(np.asarray(dist), np.asarray(face_x - pos[:, 0]), atol=1e-3)
     assert float(jnp.std(dist)) < 0.1 and float(jnp.ptp(face_x)) > 10.0  # different buildings, same stand-off
-    np.testing.assert_allclose(
-        np.asarray(st.metrics.min_clearance_m), 3.0 - quad.COLLISION_RADIUS_M, atol=0.15
-    )
+    np.testing.assert_allclose(np.asarray(st.metrics.min_clearance_m), 3.0 - quad.COLLISION_RADIUS_M, atol=0.15)
     # Higher Kp arrives sooner: the fastest third beats the slowest third.
     done_t = np.asarray(st.metrics.done_time_s)
     assert np.mean(done_t[-85:]) < np.mean(done_t[:85]) - 0.5

@@ -141,9 +141,13 @@ def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_
     return AttitudeCmd(rot_des=rot_des, thrust_w=f_w), st.replace(vel_int_m_s2=new_int)
 
 
-def attitude_rate_control(cfg: ControlConfig, cmd: AttitudeCmd, quat_wxyz, angvel_b):
-    """Geometric attitude P + rate P -> rotor thrusts (4,) N, saturated."""
-    rot = quat_to_rot(quat_wxyz)
+def attitude_rate_control(cfg: ControlConfig, cmd: AttitudeCmd, rot: jax.Array, angvel_b: jax.Array):
+    """Geometric attitude P + rate P -> rotor thrusts (4,) N, saturated.
+
+    Args:
+      rot: (3,3) attitude (body->world) the loop believes.
+      angvel_b: (3,) body rates, rad/s.
+    """
     e_mat = cmd.rot_des.T @ rot - rot.T @ cmd.rot_des
     e_rot = 0.5 * jnp.array([e_mat[2, 1], e_mat[0, 2], e_mat[1, 0]])
     gains = jnp.array([cfg.att_kp, cfg.att_kp, cfg.yaw_kp])

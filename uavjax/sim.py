@@ -17,6 +17,8 @@ cannot poison the others.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import struct
@@ -34,7 +36,8 @@ class SimConfig:
 
     dt_s: float = param(0.002, lo=1e-4, hi=0.01, static=True, doc="physics step, s (500 Hz)")
     ctrl_hz: float = param(50.0, lo=1.0, static=True, doc="outer control rate, Hz")
-    slow_hz: float = param(2.0, lo=0.01, static=True, doc="record / camera tick rate, Hz")
+    slow_hz: float = param(0.5, lo=0.01, static=True, doc="camera tick rate, Hz (captures happen on these ticks)")
+    record_hz: float = param(5.0, lo=0.01, static=True, doc="trajectory record / lidar tick rate, Hz")
     max_time_s: float = param(600.0, lo=0.0, lo_open=True, static=True, doc="mission horizon, s")
     contacts: bool = param(True, static=True, doc="MJX contact dynamics on (collisions are physical)")
 
@@ -43,9 +46,12 @@ class SimConfig:
         sub = 1.0 / (self.ctrl_hz * self.dt_s)
         if abs(sub - round(sub)) > 1e-6:
             raise ConfigError(f"{p}ctrl_hz: 1/(ctrl_hz*dt_s) must be an integer, got {sub:g}")
-        per = self.ctrl_hz / self.slow_hz
+        per = self.ctrl_hz / self.record_hz
         if abs(per - round(per)) > 1e-6:
-            raise ConfigError(f"{p}slow_hz: ctrl_hz/slow_hz must be an integer, got {per:g}")
+            raise ConfigError(f"{p}record_hz: ctrl_hz/record_hz must be an integer, got {per:g}")
+        per = self.record_hz / self.slow_hz
+        if abs(per - round(per)) > 1e-6:
+            raise ConfigError(f"{p}slow_hz: record_hz/slow_hz must be an integer, got {per:g}")
 
     @property
     def n_sub(self) -> int:
@@ -54,6 +60,10 @@ class SimConfig:
     @property
     def n_ctrl_per_slow(self) -> int:
         return round(self.ctrl_hz / self.slow_hz)
+
+    @property
+    def n_rec_per_slow(self) -> int:
+        return round(self.record_hz / self.slow_hz)
 
     @property
     def n_slow(self) -> int:
@@ -66,13 +76,9 @@ class FollowConfig:
 
     accept_m: float = param(1.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius, m")
     precise_m: float = param(0.15, lo=0.0, lo_open=True, doc="acceptance radius at hover/final waypoints, m")
-    precise_speed_m_s: float = param(
-        0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s"
-    )
+    precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
     max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
-    max_range_m: float = param(
-        2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m"
-    )
+    max_range_m: float = param(2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m")
     max_angvel_rad_s: float = param(40.0, lo=0.0, lo_open=True, doc="body rate that flags divergence, rad/s")
 
 
@@ -137,6 +143,10 @@ class SimState:
     done: jax.Array  # () bool
     diverged: jax.Array  # () bool
     metrics: Metrics
+    tick: jax.Array  # () int32, control ticks since the start
+    est: Any = None  # estimator state (Hooks.nav), if any
+    avoid: Any = None  # avoidance / lidar state (Hooks.avoid, Hooks.mid), if any
+    aux: Any = None  # slow-stage state (Hooks.slow: capture buffer), if any
 
 
 @struct.dataclass
@@ -148,6 +158,7 @@ class Trajectory:
     vel_w: jax.Array  # (T, 3)
     quat_wxyz: jax.Array  # (T, 4)
     target_w: jax.Array  # (T, 3)
+    est_pos_w: jax.Array  # (T, 3) position the drone believed (truth when flying on truth)
     phase: jax.Array  # (T,) int32
     valid: jax.Array  # (T,) bool (False after the loop stopped)
 
@@ -179,6 +190,7 @@ def init_state(mx: mjx.Model, home_w: jax.Array) -> SimState:
             phase_time_s=jnp.zeros(6),
             done_time_s=inf,
         ),
+        tick=jnp.array(0, jnp.int32),
     )
 
 
@@ -225,18 +237,43 @@ def physics_step(mx: mjx.Model, d: mjx.Data, thrust_n: jax.Array, drag_n_s_m: ja
 
 def _finite_tree(tree) -> jax.Array:
     leaves = [
-        jnp.all(jnp.isfinite(x))
-        for x in jax.tree_util.tree_leaves(tree)
-        if jnp.issubdtype(x.dtype, jnp.floating)
+        jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
     ]
     return jnp.all(jnp.stack(leaves))
 
 
-def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int):
+@struct.dataclass
+class Hooks:
+    """Optional stages plugged into the loop (all static Python callables; None = absent).
+
+    nav(params, state, d, tick) -> (Nav, state)               at every control tick (estimator)
+    avoid(params, state, nav, vel_sp_w, target_w, dt) -> (vel_sp_w, state)   at every control tick
+    mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
+    slow(params, mx, s: SimState, wps) -> aux                at every slow tick (e.g. camera capture)
+    """
+
+    nav: Any = struct.field(pytree_node=False, default=None)
+    avoid: Any = struct.field(pytree_node=False, default=None)
+    mid: Any = struct.field(pytree_node=False, default=None)
+    slow: Any = struct.field(pytree_node=False, default=None)
+
+
+def _attitude_for_inner(q_true0, q_nav, q_true):
+    """Attitude the inner loop sees: the truth carrying the tick's estimation error.
+
+    Between control ticks the estimate is propagated by the (here ideal) gyro, so
+    its error w.r.t. the truth stays the one of the last estimator update.
+    """
+    r_err = control.quat_to_rot(q_true0).T @ control.quat_to_rot(q_nav)
+    return control.quat_to_rot(q_true) @ r_err
+
+
+def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks = Hooks()):
     """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
 
     ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the
-    per-world config tree with ``control`` and ``follow`` sections.
+    per-world config tree with ``control`` and ``follow`` sections (and what the
+    hooks read).
     """
     sim: SimConfig = cfg.sim
     dt = sim.dt_s
@@ -246,7 +283,11 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
     def ctrl_tick(mx, params, wps: Waypoints, s: SimState) -> SimState:
         cc, fc = params.control, params.follow
         d0 = s.data
-        nav = truth_nav(d0)
+        truth = truth_nav(d0)
+        if hooks.nav is None:
+            nav, est = truth, s.est
+        else:
+            nav, est = hooks.nav(params, s.est, d0, s.tick)
         n = jnp.sum(wps.mask)
         i = jnp.minimum(s.wp_idx, n - 1)
         target = wps.pos_w[i]
@@ -254,9 +295,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         precise = (wps.hover_s[i] > 0) | is_last
         dist = jnp.linalg.norm(nav.pos_w - target)
         speed = jnp.linalg.norm(nav.vel_w)
-        reached = jnp.where(
-            precise, (dist < fc.precise_m) & (speed < fc.precise_speed_m_s), dist < fc.accept_m
-        )
+        reached = jnp.where(precise, (dist < fc.precise_m) & (speed < fc.precise_speed_m_s), dist < fc.accept_m)
         hold = jnp.where(reached, s.hold_s + dt_c, 0.0)
         complete = reached & (hold >= wps.hover_s[i])
         done_now = complete & is_last & ~s.done
@@ -264,21 +303,23 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         done = s.done | done_now
 
         vel_sp, cst = control.position_pid(cc, s.ctrl, nav.pos_w, nav.vel_w, target, jnp.zeros(3), dt_c)
+        avoid = s.avoid
+        if hooks.avoid is not None:
+            vel_sp, avoid = hooks.avoid(params, s.avoid, nav, vel_sp, target, dt_c)
         att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, wps.yaw_rad[i], dt_c)
 
         def phys(carry, _):
             d, energy, contact_steps = carry
             dn = truth_nav(d)
-            f = control.attitude_rate_control(cc, att_cmd, dn.quat_wxyz, dn.angvel_b)
+            rot = _attitude_for_inner(truth.quat_wxyz, nav.quat_wxyz, dn.quat_wxyz)
+            f = control.attitude_rate_control(cc, att_cmd, rot, dn.angvel_b)
             f = jnp.where(done, 0.0, f)
             d = physics_step(mx, d, f, cc.drag_n_s_m, quad_body)
             energy = energy + quad.rotor_power_w(d.act) * dt
             contact_steps = contact_steps | hull_contact(d, hull_geom)
             return (d, energy, contact_steps), None
 
-        (d1, energy, touching), _ = jax.lax.scan(
-            phys, (d0, s.metrics.energy_j, jnp.array(False)), None, sim.n_sub
-        )
+        (d1, energy, touching), _ = jax.lax.scan(phys, (d0, s.metrics.energy_j, jnp.array(False)), None, sim.n_sub)
 
         p1 = d1.qpos[0:3]
         bad = ~_finite_tree((d1.qpos, d1.qvel, d1.act))
@@ -294,8 +335,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         phase = wps.phase[i]
         clear = clearance_m(mx, d1.qpos[0:3], n_boxes, n_obs_cyls)
         metrics = Metrics(
-            path_length_m=m.path_length_m
-            + jnp.where(diverged, 0.0, jnp.linalg.norm(d1.qpos[0:3] - nav.pos_w)),
+            path_length_m=m.path_length_m + jnp.where(diverged, 0.0, jnp.linalg.norm(d1.qpos[0:3] - truth.pos_w)),
             energy_j=jnp.where(diverged, m.energy_j, energy),
             collisions=m.collisions + (touching & ~m.in_contact & ~diverged).astype(jnp.int32),
             in_contact=touching,
@@ -303,7 +343,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
             phase_time_s=m.phase_time_s.at[phase].add(jnp.where(done | diverged, 0.0, dt_c)),
             done_time_s=jnp.where(done_now, s.t_s + dt_c, m.done_time_s),
         )
-        return SimState(
+        return s.replace(
             data=d1,
             ctrl=keep(cst, s.ctrl),
             wp_idx=wp_idx,
@@ -312,39 +352,57 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
             done=done,
             diverged=diverged,
             metrics=metrics,
+            est=keep(est, s.est),
+            avoid=keep(avoid, s.avoid),
+            tick=s.tick + 1,
         )
+
+    n_rec = sim.n_rec_per_slow
+    n_ctrl = sim.n_ctrl_per_slow // n_rec
 
     def rollout(mx, params, wps: Waypoints, state: SimState):
         n_slow = sim.n_slow
+        t_all = n_slow * n_rec
         traj0 = Trajectory(
-            t_s=jnp.zeros(n_slow),
-            pos_w=jnp.zeros((n_slow, 3)),
-            vel_w=jnp.zeros((n_slow, 3)),
-            quat_wxyz=jnp.zeros((n_slow, 4)),
-            target_w=jnp.zeros((n_slow, 3)),
-            phase=jnp.zeros(n_slow, jnp.int32),
-            valid=jnp.zeros(n_slow, bool),
+            t_s=jnp.zeros(t_all),
+            pos_w=jnp.zeros((t_all, 3)),
+            vel_w=jnp.zeros((t_all, 3)),
+            quat_wxyz=jnp.zeros((t_all, 4)),
+            target_w=jnp.zeros((t_all, 3)),
+            est_pos_w=jnp.zeros((t_all, 3)),
+            phase=jnp.zeros(t_all, jnp.int32),
+            valid=jnp.zeros(t_all, bool),
         )
 
         def cond(c):
             k, s, _ = c
             return (k < n_slow) & ~(s.done | s.diverged)
 
+        def rec_tick(s, _):
+            s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x), s)
+            if hooks.mid is not None:
+                s = s.replace(avoid=hooks.mid(params, mx, s.data, s.avoid, s.tick))
+            d = s.data
+            i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
+            est_pos = d.qpos[0:3] if hooks.nav is None else s.est.nav_pos_w
+            row = Trajectory(
+                t_s=s.t_s,
+                pos_w=d.qpos[0:3],
+                vel_w=d.qvel[0:3],
+                quat_wxyz=d.qpos[3:7],
+                target_w=wps.pos_w[i],
+                est_pos_w=est_pos,
+                phase=wps.phase[i],
+                valid=jnp.array(True),
+            )
+            return s, row
+
         def body(c):
             k, s, tr = c
-            s = jax.lax.fori_loop(0, sim.n_ctrl_per_slow, lambda _, x: ctrl_tick(mx, params, wps, x), s)
-            d = s.data
-            n = jnp.sum(wps.mask)
-            i = jnp.minimum(s.wp_idx, n - 1)
-            tr = Trajectory(
-                t_s=tr.t_s.at[k].set(s.t_s),
-                pos_w=tr.pos_w.at[k].set(d.qpos[0:3]),
-                vel_w=tr.vel_w.at[k].set(d.qvel[0:3]),
-                quat_wxyz=tr.quat_wxyz.at[k].set(d.qpos[3:7]),
-                target_w=tr.target_w.at[k].set(wps.pos_w[i]),
-                phase=tr.phase.at[k].set(wps.phase[i]),
-                valid=tr.valid.at[k].set(True),
-            )
+            s, rows = jax.lax.scan(rec_tick, s, None, n_rec)
+            if hooks.slow is not None:
+                s = hooks.slow(params, mx, s, wps)
+            tr = jax.tree_util.tree_map(lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 0), tr, rows)
             return k + 1, s, tr
 
         _, state, traj = jax.lax.while_loop(cond, body, (jnp.array(0), state, traj0))
@@ -380,10 +438,10 @@ def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
 _JIT_CACHE: dict = {}
 
 
-def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState):
+def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks = Hooks()):
     """Batched rollout, compiled once per static config. Returns ``(SimState, Trajectory)``."""
-    key = (cfg.sim, jax.tree_util.tree_structure(params), worlds.ids)
+    key = (cfg.sim, jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(state), worlds.ids, hooks)
     if key not in _JIT_CACHE:
-        rollout = make_rollout(cfg, *worlds.ids)
+        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks)
         _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0)))
     return _JIT_CACHE[key](worlds.mx, params, wps, state)
