@@ -1,0 +1,957 @@
+"""Route planning: buffered footprint, inspection laps, fault visits, wall coverage.
+
+Everything here is a pure single-world JAX function (``jax.vmap`` it over
+worlds) with static shapes: variable-length results are padded and masked.
+
+Buffered footprint
+  The outward offset of the footprint polygon by ``buffer_m``. Convex corners
+  get a join: ``"manhattan"`` (the paper's L1 offset; a chamfer, shapely's
+  ``join_style="bevel"``), ``"square"`` (L-inf; a mitre) or ``"round"``
+  (``corner_points`` points on the arc, shapely's ``quad_segs =
+  corner_points - 1``). It is computed as GEOS does: the raw offset curve
+  (offset edges, joins, and a detour through the vertex at concave corners)
+  is cut at its self-intersections, and the pieces that lie strictly inside
+  the union of the footprint, the edge bands and the corner pieces are
+  dropped. So narrow courts (a U court narrower than two buffers) fill in.
+
+Inspection route (:func:`plan_inspection`)
+  Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
+  the buffered polygon nearest home); fly laps counter-clockwise around the
+  buffered polygon at altitudes ``min_alt_m ... H - d tan(vfov/2 - pitch)``
+  (the last lap's image reaches the roof line), spaced by at most
+  ``(1 - overlap)`` times the image's vertical footprint on the wall at the
+  stand-off ``d``; climb at the lap start; fly back above home; land. Every
+  leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
+  camera) faces the nearest wall point, so it turns smoothly along chamfers
+  and arcs; at a concave corner vertex it takes the bisector.
+
+Fault visits (:func:`plan_fault_visits`)
+  Viewpoints at ``fault_standoff_m`` along the nearest wall's outward normal
+  (pushed out to the stand-off polygon if a second wall is closer), joined
+  by shortest paths on the visibility graph of the buffered polygon's
+  vertices, start and viewpoints (edges must not enter the footprint
+  buffered by ``min(buffer, standoff) - 1 cm``); all-pairs shortest paths by
+  Floyd-Warshall; order nearest-neighbour then 2-opt; altitude linear in the
+  path length along each leg; hover ``hover_s`` at each viewpoint.
+
+Coverage (:func:`coverage`)
+  Fraction of the wall area (footprint walls x height, on a grid) seen by at
+  least one capture: inside the pinhole frustum, facing the camera, not
+  occluded by the building's boxes, and with a ground sampling distance
+  ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
+  ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
+  a head-on GSD equals ``uavjax.camera.gsd_m``).
+
+Capture interval default (2 s, the paper flies 10 s): at 2 m/s that is a
+capture every 4 m along a lap. With a GSD limit of ~1.5x the head-on GSD at
+the stand-off (e.g. 15 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px;
+27 mm/px for 256 px / 60 deg, head-on 18 mm/px) each capture sees a disc of
+radius ~2.5-3.3 m on the wall, so 4 m along-lap and the overlap-0.3 lap
+spacing (2.4-4.2 m) leave no gaps; tests/test_planning.py measures coverage
+>= 0.9 for both cameras (and far less at 10 s). A max GSD of 5 mm/px cannot
+be met at a 4 m stand-off with such cameras (it needs <= 1.6 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from uavjax.config import ConfigError, param
+from uavjax.scene import Scene, wall_frames
+
+TAKEOFF, INSPECT, RETURN, VISIT, LAND, DONE = 0, 1, 2, 3, 4, 5
+PHASE_NAMES = ("takeoff", "inspect", "return", "visit", "land", "done")
+CORNER_STYLES = ("manhattan", "square", "round")
+CAPTURE_MODES = ("time", "distance")
+SHAPELY_JOIN = {"manhattan": "bevel", "square": "mitre", "round": "round"}
+
+_PROBE_M = 1e-3  # a raw offset piece is kept iff the point this far to its right is outside the buffer
+_SPLIT_EPS_M = 1e-4  # self-intersections this close to a segment end are ignored
+_VIS_EPS_M = 0.01  # visibility obstacle = footprint buffered by clearance minus this
+_TIE_M = 1e-3  # nearest-wall ties (concave corners) within this distance are averaged
+
+
+@struct.dataclass
+class RouteConfig:
+    """Inspection and fault-visit route parameters (per-world floats unless static)."""
+
+    buffer_m: float = param(4.0, lo=0.0, lo_open=True, doc="stand-off of the inspection laps from the wall, m")
+    corner_style: str = param(
+        "manhattan", choices=CORNER_STYLES, static=True, doc="convex-corner join: L1 chamfer, L-inf mitre, arc"
+    )
+    corner_points: int = param(5, lo=2, hi=64, static=True, doc="points per rounded corner (round style)")
+    spacing_m: float = param(2.0, lo=0.0, lo_open=True, doc="max distance between consecutive waypoints, m")
+    min_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="altitude of the first lap, m")
+    overlap: float = param(0.3, lo=0.0, hi=0.9, doc="vertical image overlap between laps, fraction")
+    max_waypoints: int = param(2048, lo=4, hi=1 << 20, static=True, doc="padded waypoint count")
+    max_laps: int = param(16, lo=1, hi=256, static=True, doc="max inspection laps")
+    takeoff_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="take-off / return altitude above home, m")
+    land_alt_m: float = param(0.2, lo=0.0, doc="height of the final landing waypoint above home, m")
+    fault_standoff_m: float = param(0.0, lo=0.0, doc="fault viewpoint distance from the wall, m (0: buffer_m)")
+    hover_s: float = param(2.0, lo=0.0, doc="hover time at each fault viewpoint, s")
+    max_faults: int = param(16, lo=1, hi=256, static=True, doc="fault slots of a fault-visit route")
+    capture_mode: str = param("time", choices=CAPTURE_MODES, static=True, doc="capture by time or by distance")
+    capture_interval_s: float = param(2.0, lo=0.0, lo_open=True, doc="time between captures, s (paper: 10)")
+    capture_spacing_m: float = param(4.0, lo=0.0, lo_open=True, doc="distance between captures, m")
+
+    def check(self, path: str = "") -> None:
+        """Validate concrete values (traced leaves are skipped); raises ConfigError naming the field."""
+        p = f"{path}." if path else ""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            meta = f.metadata
+            where = f"{p}{f.name}"
+            if meta.get("choices") is not None:
+                if v not in meta["choices"]:
+                    raise ConfigError(f"{where}: {v!r} is not one of {list(meta['choices'])}")
+                continue
+            if isinstance(v, jax.core.Tracer):
+                continue
+            if meta.get("static") and isinstance(f.default, int):
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                    raise ConfigError(f"{where}: expected an integer, got {v!r}")
+            try:
+                arr = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"{where}: expected a number, got {v!r}") from e
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{where}: must be finite, got {v!r}")
+            lo, hi = meta.get("lo"), meta.get("hi")
+            if lo is not None and np.any(arr <= lo if meta.get("lo_open") else arr < lo):
+                raise ConfigError(f"{where}: must be {'>' if meta.get('lo_open') else '>='} {lo}, got {v!r}")
+            if hi is not None and np.any(arr > hi):
+                raise ConfigError(f"{where}: must be <= {hi}, got {v!r}")
+
+
+@struct.dataclass
+class Route:
+    """A padded waypoint route of one world (batched: leading ``(W,)`` axis)."""
+
+    pos_w: jax.Array  # (N, 3) m, waypoints (padding repeats the last one)
+    yaw_rad: jax.Array  # (N,) rad, body (= camera) yaw at the waypoint
+    phase: jax.Array  # (N,) int32, TAKEOFF / INSPECT / RETURN / VISIT / LAND (DONE on padding)
+    capture: jax.Array  # (N,) bool, inspection-lap waypoints (and fault viewpoints)
+    hover_s: jax.Array  # (N,) s, hover time at the waypoint (fault viewpoints)
+    fault_index: jax.Array  # (N,) int32, fault seen from this viewpoint, -1 elsewhere
+    mask: jax.Array  # (N,) bool, valid waypoints
+    n: jax.Array  # () int32, number of valid waypoints
+    overflow: jax.Array  # () bool, the route needed more than N waypoints (it is truncated)
+    n_laps: jax.Array  # () int32, inspection laps (0 for a fault-visit route)
+    fault_skipped: jax.Array  # (max_faults,) bool, faults with no collision-free path (visits only)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _check_style(corner_style: str, corner_points: int) -> None:
+    if corner_style not in CORNER_STYLES:
+        raise ConfigError(f"corner_style: {corner_style!r} is not one of {list(CORNER_STYLES)}")
+    if not isinstance(corner_points, int) or corner_points < 2:
+        raise ConfigError(f"corner_points: must be an integer >= 2, got {corner_points!r}")
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_camera(vfov_rad, mount_pitch_rad) -> None:
+    if _concrete(vfov_rad):
+        v = np.asarray(vfov_rad, np.float64)
+        if not np.all((v > 0) & (v < math.pi)):
+            raise ConfigError(f"vfov_rad: must be in (0, pi), got {vfov_rad!r}")
+        if _concrete(mount_pitch_rad):
+            t = np.asarray(mount_pitch_rad, np.float64)
+            if not np.all(np.abs(t) + v / 2 < math.pi / 2):
+                raise ConfigError(
+                    f"mount_pitch_rad: |pitch| + vfov/2 must be < 90 deg (the image must cut the wall), "
+                    f"got pitch {mount_pitch_rad!r}, vfov {vfov_rad!r}"
+                )
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def point_in_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array) -> jax.Array:
+    """Crossing-number test of points ``xy (..., 2)`` against a padded polygon ``(P, 2)``; ``(...,)`` bool."""
+    a, b, _, _, _, m = wall_frames(poly_xy, poly_mask)
+    x, y = xy[..., None, 0], xy[..., None, 1]
+    ay, by = a[:, 1], b[:, 1]
+    straddle = (ay > y) != (by > y)
+    dy = jnp.where(jnp.abs(by - ay) < 1e-12, 1e-12, by - ay)
+    x_at = a[:, 0] + (y - ay) * (b[:, 0] - a[:, 0]) / dy
+    hits = straddle & (x < x_at) & m
+    return (jnp.sum(hits, axis=-1) % 2) == 1
+
+
+def closest_on_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array):
+    """Nearest boundary point of a padded polygon to ``xy (..., 2)``.
+
+    Returns:
+      point (..., 2), edge index (...,) int32, distance (...,) m.
+    """
+    a, _, length, tangent, _, m = wall_frames(poly_xy, poly_mask)
+    rel = xy[..., None, :] - a
+    u = jnp.clip(_dot(rel, tangent), 0.0, length)
+    c = a + u[..., None] * tangent
+    dist = jnp.where(m, jnp.linalg.norm(xy[..., None, :] - c, axis=-1), jnp.inf)
+    e = jnp.argmin(dist, axis=-1)
+    point = jnp.take_along_axis(c, e[..., None, None], axis=-2)[..., 0, :]
+    return point, e.astype(jnp.int32), jnp.min(dist, axis=-1)
+
+
+def facing_yaw(xy: jax.Array, fp_xy_w: jax.Array, fp_mask: jax.Array) -> jax.Array:
+    """Yaw (rad) at points ``xy (..., 2)`` facing the nearest footprint wall point.
+
+    Exact ties (a concave corner's two walls) within 1 mm are averaged (the bisector).
+    """
+    a, _, length, tangent, _, m = wall_frames(fp_xy_w, fp_mask)
+    rel = xy[..., None, :] - a
+    u = jnp.clip(_dot(rel, tangent), 0.0, length)
+    c = a + u[..., None] * tangent
+    vec = c - xy[..., None, :]
+    dist = jnp.where(m, jnp.linalg.norm(vec, axis=-1), jnp.inf)
+    w = (dist <= jnp.min(dist, axis=-1, keepdims=True) + _TIE_M) & m
+    unit = vec / jnp.maximum(dist, 1e-9)[..., None]
+    s = jnp.sum(jnp.where(w[..., None], unit, 0.0), axis=-2)
+    return jnp.arctan2(s[..., 1], s[..., 0])
+
+
+# ----------------------------------------------------------------------------- buffered footprint
+
+
+def _join_segments(corner_style: str, corner_points: int) -> int:
+    return max(corner_points - 1, 2) if corner_style == "round" else 2
+
+
+def buffer_size(corner_style: str, corner_points: int = 5, n_verts: int = 8) -> int:
+    """Static vertex count ``P`` of :func:`buffer_footprint`'s padded output."""
+    _check_style(corner_style, corner_points)
+    return n_verts * (_join_segments(corner_style, corner_points) + 2)
+
+
+def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan", corner_points: int = 5):
+    """Outward offset of a CCW footprint polygon.
+
+    Args:
+      fp_xy_w: (V, 2) m, CCW polygon padded by repeating the last valid vertex.
+      fp_mask: (V,) bool.
+      buffer_m: () m, offset distance (> 0).
+      corner_style: "manhattan" (chamfer = shapely bevel), "square" (mitre), "round".
+      corner_points: points per rounded corner (arc end points included).
+
+    Returns:
+      poly_xy (P, 2) m, CCW, padded by repeating the last valid vertex; poly_mask (P,) bool.
+      ``P = buffer_size(corner_style, corner_points, V)``.
+    """
+    _check_style(corner_style, corner_points)
+    fp = jnp.asarray(fp_xy_w, jnp.float32)
+    fmask = jnp.asarray(fp_mask, bool)
+    d = jnp.asarray(buffer_m, jnp.float32)
+    nv = fp.shape[0]
+    nj = _join_segments(corner_style, corner_points)
+    p0, p1, length, tang, nrm, emask = wall_frames(fp, fmask)
+    n = jnp.sum(fmask)
+    idx = jnp.arange(nv)
+    prev = jnp.where(idx == 0, n - 1, idx - 1)
+    na, nb, ta, tb = nrm[prev], nrm, tang[prev], tang
+    turn_s = _cross(ta, tb)
+    turn_c = _dot(ta, tb)
+    convex = turn_s > 1e-6
+    concave = turn_s < -1e-6
+    vmask = fmask & emask & emask[prev]
+    a0 = fp + d * na
+    a1 = fp + d * nb
+    k = jnp.arange(nj + 1)[None, :, None]  # (1, J+1, 1)
+    if corner_style == "manhattan":
+        conv = jnp.where(k == 0, a0[:, None], a1[:, None])
+    elif corner_style == "square":
+        mitre = fp + d * (na + nb) / jnp.maximum(1.0 + _dot(na, nb), 1e-6)[:, None]
+        conv = jnp.where(k == 0, a0[:, None], jnp.where(k == 1, mitre[:, None], a1[:, None]))
+    else:
+        steps = corner_points - 1
+        kk = jnp.minimum(jnp.arange(nj + 1), steps)
+        ang = jnp.arctan2(na[:, 1], na[:, 0])[:, None] + jnp.arctan2(turn_s, turn_c)[:, None] * kk / steps
+        conv = fp[:, None] + d * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
+        conv = jnp.where(k == 0, a0[:, None], jnp.where((kk == steps)[None, :, None], a1[:, None], conv))
+    conc = jnp.where(k == 0, a0[:, None], jnp.where(k == 1, fp[:, None], a1[:, None]))
+    flat = jnp.where(k == 0, a0[:, None], a1[:, None])
+    join = jnp.where(convex[:, None, None], conv, jnp.where(concave[:, None, None], conc, flat))
+    pts = jnp.concatenate([join, (p1 + d * nb)[:, None]], axis=1)  # (V, J+2, 2)
+    sa = pts[:, :-1].reshape(-1, 2)
+    sb = pts[:, 1:].reshape(-1, 2)
+    r = sb - sa
+    rlen = jnp.linalg.norm(r, axis=-1)
+    smask = jnp.repeat(vmask, nj + 1) & (rlen > 1e-7)
+    ns = sa.shape[0]
+
+    # Self-intersections: split parameters along every raw segment. Collinear
+    # same-direction overlaps (e.g. two mitres over a narrow court) split at the
+    # other segment's end points, and the copy with the higher index is dropped.
+    w = sa[None, :, :] - sa[:, None, :]  # (a, b, 2): start_b - start_a
+    den = _cross(r[:, None, :], r[None, :, :])
+    den_s = jnp.where(jnp.abs(den) < 1e-12, 1e-12, den)
+    t = _cross(w, r[None, :, :]) / den_s
+    u = _cross(w, r[:, None, :]) / den_s
+    la, lb = rlen[:, None], rlen[None, :]
+    pair = smask[:, None] & smask[None, :] & ~jnp.eye(ns, dtype=bool)
+    parallel = jnp.abs(den) <= 1e-9 * la * lb
+
+    def interior(tt, ll):
+        return (tt * ll > _SPLIT_EPS_M) & ((1 - tt) * ll > _SPLIT_EPS_M)
+
+    crossing = pair & ~parallel & interior(t, la) & (u * lb > -_SPLIT_EPS_M) & ((1 - u) * lb > -_SPLIT_EPS_M)
+    w_end = w + r[None, :, :]  # end_b - start_a
+    off = jnp.maximum(jnp.abs(_cross(r[:, None, :], w)), jnp.abs(_cross(r[:, None, :], w_end))) / la
+    same = pair & parallel & (off < _SPLIT_EPS_M) & (_dot(r[:, None, :], r[None, :, :]) > 0)
+    rr = jnp.maximum(la**2, 1e-18)
+    tb0 = _dot(w, r[:, None, :]) / rr
+    tb1 = _dot(w_end, r[:, None, :]) / rr
+    cand = jnp.concatenate(
+        [
+            jnp.where(crossing, t, jnp.where(same & interior(tb0, la), tb0, 1.0)),
+            jnp.where(same & interior(tb1, la), tb1, 1.0),
+        ],
+        axis=1,
+    )
+    ts = jnp.sort(cand, axis=1)
+    bounds = jnp.concatenate([jnp.zeros((ns, 1)), ts, jnp.ones((ns, 1))], axis=1)  # (S, 2S+2)
+    t0, t1 = bounds[:, :-1], bounds[:, 1:]
+    start = sa[:, None] + t0[..., None] * r[:, None]
+    mid = sa[:, None] + (0.5 * (t0 + t1))[..., None] * r[:, None]
+    sub_len = (t1 - t0) * rlen[:, None]
+    on_b = _dot(mid[:, :, None, :] - sa[None, None], r[None, None]) / jnp.maximum(rlen**2, 1e-18)[None, None]
+    earlier = jnp.arange(ns)[None, :] < jnp.arange(ns)[:, None]  # (a, b): b < a
+    dup = jnp.any((same & earlier)[:, None, :] & interior(on_b, rlen[None, None]), axis=-1)
+    keep = smask[:, None] & (sub_len > _SPLIT_EPS_M) & ~dup
+
+    # Keep a piece iff a point just outside it (to its right, the exterior side of a CCW
+    # boundary) is outside footprint U edge bands U convex-corner pieces: a piece inside
+    # the union, even on a seam between two of its parts, fails that test.
+    piece = jnp.concatenate([fp[:, None], join], axis=1)  # (V, J+2, 2), convex, CCW
+    right = jnp.stack([r[:, 1], -r[:, 0]], axis=-1) / jnp.maximum(rlen, 1e-9)[:, None]
+    probe = (mid + _PROBE_M * right[:, None]).reshape(-1, 2)
+    grow = 0.5 * _PROBE_M
+    inside = point_in_polygon(probe, fp, fmask)
+    rel = probe[:, None, :] - p0[None]
+    along = _dot(rel, tang[None])
+    perp = _dot(rel, nrm[None])
+    in_band = emask & (along > -grow) & (along < length + grow) & (jnp.abs(perp) < d + grow)
+    c0, c1 = piece, jnp.roll(piece, -1, axis=1)
+    ce = c1 - c0
+    celen = jnp.linalg.norm(ce, axis=-1)
+    sd = _cross(ce[None], probe[:, None, None, :] - c0[None]) / jnp.maximum(celen, 1e-9)[None]
+    sd = jnp.where(celen[None] > 1e-7, sd, jnp.inf)
+    in_piece = (vmask & convex)[None] & (jnp.min(sd, axis=-1) > -grow)
+    inside = inside | jnp.any(in_band, axis=-1) | jnp.any(in_piece, axis=-1)
+    keep = keep.reshape(-1) & ~inside
+
+    npts = buffer_size(corner_style, corner_points, nv)
+    count = jnp.sum(keep)
+    slot = jnp.where(keep, jnp.cumsum(keep) - 1, npts)
+    out = jnp.zeros((npts, 2), jnp.float32).at[slot].set(start.reshape(-1, 2), mode="drop")
+    valid = jnp.arange(npts) < count
+    out = jnp.where(valid[:, None], out, out[jnp.clip(count - 1, 0, npts - 1)])
+    return out, valid
+
+
+# ----------------------------------------------------------------------------- route assembly
+
+
+def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int):
+    """Densify a padded polyline of key points into ``n_max`` waypoints.
+
+    Each valid leg gets ``ceil(length / spacing)`` pieces; a zero-length leg is
+    dropped unless its start point carries a hover, a fault or a phase change.
+    Interior points take the phase of the leg's end and capture only where both
+    ends capture. Returns the route fields (without yaw) and the overflow flag.
+    """
+    order = jnp.argsort(~kp_valid, stable=True)
+    pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
+    hover, fault = kp_hover[order], kp_fault[order]
+    nk = jnp.sum(kp_valid)
+    i = jnp.arange(pos.shape[0])
+    nxt = jnp.minimum(i + 1, nk - 1)
+    seg = pos[nxt] - pos
+    ln = jnp.linalg.norm(seg, axis=-1)
+    sticky = (hover > 0) | (fault >= 0) | (phase[nxt] != phase)
+    pieces = jnp.ceil(ln / spacing_m - 1e-5).astype(jnp.int32)
+    nsub = jnp.where(ln > 1e-3, jnp.maximum(pieces, 1), sticky.astype(jnp.int32))
+    nsub = jnp.where(i < nk - 1, nsub, (i == nk - 1).astype(jnp.int32))
+    cum = jnp.cumsum(nsub)
+    total = cum[-1]
+    n_valid = jnp.minimum(total, n_max)
+    k = jnp.minimum(jnp.arange(n_max), n_valid - 1)
+    j = jnp.clip(jnp.searchsorted(cum, k, side="right", method="compare_all"), 0, pos.shape[0] - 1)
+    first = cum[j] - nsub[j]
+    frac = (k - first) / jnp.maximum(nsub[j], 1)
+    wp = pos[j] + frac[:, None] * seg[j]
+    at_key = k == first
+    jn = nxt[j]
+    mask = jnp.arange(n_max) < n_valid
+    phase_w = jnp.where(at_key, phase[j], phase[jn])
+    cap_w = jnp.where(at_key, cap[j], cap[j] & cap[jn])
+    return dict(
+        pos_w=wp,
+        phase=jnp.where(mask, phase_w, DONE).astype(jnp.int32),
+        capture=mask & cap_w,
+        hover_s=jnp.where(mask & at_key, hover[j], 0.0),
+        fault_index=jnp.where(mask & at_key, fault[j], -1).astype(jnp.int32),
+        mask=mask,
+        n=n_valid.astype(jnp.int32),
+        overflow=total > n_max,
+    )
+
+
+def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
+    """Inspection lap altitudes.
+
+    The image of a camera at stand-off ``d = buffer_m`` spans the wall from
+    ``z - d tan(pitch + vfov/2)`` to ``z + d tan(vfov/2 - pitch)``; laps are
+    spaced evenly from ``min_alt_m`` to the altitude whose image top is the
+    roof line, at most ``(1 - overlap)`` times that span apart.
+
+    Returns:
+      alt_m (max_laps,) m (padding repeats the last lap); n_laps () int32.
+    """
+    d = cfg.buffer_m
+    half = 0.5 * vfov_rad
+    lim = 0.5 * jnp.pi - 1e-3
+    below = d * jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim))
+    above = d * jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
+    step = jnp.maximum((1.0 - cfg.overlap) * (below + above), 1e-3)
+    z0 = jnp.asarray(cfg.min_alt_m, jnp.float32)
+    z_top = jnp.maximum(height_m - above, z0)
+    need = 1 + jnp.ceil((z_top - z0) / step - 1e-4).astype(jnp.int32)
+    n_laps = jnp.clip(need, 1, cfg.max_laps)
+    lap = jnp.minimum(jnp.arange(cfg.max_laps), n_laps - 1)
+    alt = z0 + (z_top - z0) * lap / jnp.maximum(n_laps - 1, 1)
+    return alt, n_laps
+
+
+def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> Route:
+    """Inspection route of one world: take-off, laps around the buffered footprint, return, land.
+
+    Args:
+      scene: one world's :class:`uavjax.scene.Scene`.
+      cfg: route parameters.
+      vfov_rad: () camera vertical field of view, rad.
+      mount_pitch_rad: () camera pitch below body +x, rad (positive = down).
+
+    Returns:
+      :class:`Route` with ``cfg.max_waypoints`` slots.
+    """
+    cfg.check()
+    _check_camera(vfov_rad, mount_pitch_rad)
+    poly, pmask = buffer_footprint(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.corner_style, cfg.corner_points)
+    npoly = poly.shape[0]
+    n = jnp.sum(pmask)
+    home = jnp.asarray(scene.home_w, jnp.float32)
+    q, e, _ = closest_on_polygon(home[:2], poly, pmask)
+    k = jnp.arange(npoly + 2)
+    ring = poly[(e + k) % n]
+    lap_xy = jnp.where(((k == 0) | (k == n + 1))[:, None], q, ring)
+    lap_ok = k <= n + 1
+    alt, n_laps = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
+    nl = cfg.max_laps
+    laps = jnp.concatenate(
+        [jnp.broadcast_to(lap_xy, (nl, npoly + 2, 2)), jnp.broadcast_to(alt[:, None, None], (nl, npoly + 2, 1))],
+        axis=-1,
+    ).reshape(-1, 3)
+    laps_ok = ((jnp.arange(nl) < n_laps)[:, None] & lap_ok[None]).reshape(-1)
+    up = jnp.array([home[0], home[1], cfg.takeoff_alt_m])
+    down = jnp.array([home[0], home[1], cfg.land_alt_m])
+    kp = jnp.concatenate([up[None], laps, up[None], down[None]])
+    nkl = laps.shape[0]
+    valid = jnp.concatenate([jnp.ones(1, bool), laps_ok, jnp.ones(2, bool)])
+    phase = jnp.concatenate([jnp.full(1, TAKEOFF), jnp.full(nkl, INSPECT), jnp.array([RETURN, LAND])]).astype(jnp.int32)
+    cap = jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)])
+    f = _assemble(
+        kp, valid, phase, cap, jnp.zeros(kp.shape[0]), jnp.full(kp.shape[0], -1), cfg.spacing_m, cfg.max_waypoints
+    )
+    yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
+    return Route(
+        yaw_rad=yaw,
+        n_laps=n_laps.astype(jnp.int32),
+        fault_skipped=jnp.zeros(cfg.max_faults, bool),
+        **f,
+    )
+
+
+# ----------------------------------------------------------------------------- fault visits
+
+
+def segment_blocked(a, b, poly_xy, poly_mask, n_samples: int = 4):
+    """Whether segments ``a -> b`` (..., 2) enter the interior of a padded polygon; (...,) bool.
+
+    A proper crossing of any polygon edge, or one of ``n_samples`` points along
+    the segment inside the polygon (catches passing exactly through a vertex).
+    """
+    q0, q1, _, _, _, qm = wall_frames(poly_xy, poly_mask)
+    a_, b_ = a[..., None, :], b[..., None, :]
+    ab = b_ - a_
+    o1 = _cross(ab, q0 - a_)
+    o2 = _cross(ab, q1 - a_)
+    o3 = _cross(q1 - q0, a_ - q0)
+    o4 = _cross(q1 - q0, b_ - q0)
+    crosses = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
+    ts = (jnp.arange(n_samples) + 0.5) / n_samples
+    samples = a[..., None, :] + ts[:, None] * (b - a)[..., None, :]
+    inside = jnp.any(point_in_polygon(samples, poly_xy, poly_mask), axis=-1)
+    return crosses | inside
+
+
+def shortest_paths(weights: jax.Array):
+    """Floyd-Warshall on a dense ``(M, M)`` weight matrix (``inf`` = no edge).
+
+    Returns:
+      dist (M, M); next_hop (M, M) int32 (first node after ``i`` on the way to ``j``, -1 if none).
+    """
+    m = weights.shape[0]
+    nxt = jnp.where(jnp.isfinite(weights), jnp.arange(m, dtype=jnp.int32)[None, :], -1)
+
+    def body(kk, carry):
+        dist, hop = carry
+        via = dist[:, kk][:, None] + dist[kk, :][None, :]
+        better = via < dist
+        return jnp.where(better, via, dist), jnp.where(better, hop[:, kk][:, None], hop)
+
+    return jax.lax.fori_loop(0, m, body, (weights, nxt))
+
+
+def _path_nodes(hop, u, v, m: int):
+    """Nodes (m,) of the path u -> v from a next-hop matrix, and their validity (m,)."""
+
+    def step(cur, _):
+        nx = jnp.where(cur == v, v, hop[jnp.maximum(cur, 0), v])
+        nx = jnp.where(nx < 0, v, nx)
+        return nx, nx
+
+    _, rest = jax.lax.scan(step, u, None, length=m - 1)
+    path = jnp.concatenate([jnp.atleast_1d(u), rest])
+    hits = jnp.cumsum(path == v)
+    valid = (hits == 0) | ((path == v) & (hits == 1))
+    return path, valid
+
+
+def _tour(cost, active, n_iter: int):
+    """Closed tour from node 0 over the active nodes ``1..F``: nearest neighbour, then 2-opt.
+
+    Returns:
+      seq (F+2,) int32 node indices ``[0, v1, .., vk, 0, 0, ..]``; k () int32.
+    """
+    nf = active.shape[0]
+
+    def nn_step(i, carry):
+        cur, seen, seq = carry
+        c = jnp.where(active & ~seen, cost[cur, 1:], jnp.inf)
+        best = jnp.argmin(c)
+        ok = jnp.isfinite(c[best])
+        seq = seq.at[i + 1].set(jnp.where(ok, best + 1, 0))
+        seen = seen.at[best].set(seen[best] | ok)
+        return jnp.where(ok, best + 1, cur), seen, seq
+
+    _, _, seq = jax.lax.fori_loop(0, nf, nn_step, (0, jnp.zeros(nf, bool), jnp.zeros(nf + 2, jnp.int32)))
+    k = jnp.sum(active)
+    pos = jnp.arange(nf + 2)
+
+    def two_opt(carry):
+        seq, _, it = carry
+        s = seq
+        sp, sn = jnp.roll(s, 1), jnp.roll(s, -1)
+        i, j = pos[:, None], pos[None, :]
+        delta = (
+            cost[sp[:, None], s[None, :]] + cost[s[:, None], sn[None, :]] - cost[sp, s][:, None] - cost[s, sn][None, :]
+        )
+        ok = (i >= 1) & (i < j) & (j <= k)
+        delta = jnp.where(ok, delta, jnp.inf)
+        flat = jnp.argmin(delta)
+        bi, bj = flat // (nf + 2), flat % (nf + 2)
+        improve = delta[bi, bj] < -1e-6
+        rev = jnp.where((pos >= bi) & (pos <= bj), bi + bj - pos, pos)
+        seq = jnp.where(improve, s[rev], s)
+        return seq, improve, it + 1
+
+    seq, _, _ = jax.lax.while_loop(lambda c: c[1] & (c[2] < n_iter), two_opt, (seq, jnp.array(True), 0))
+    return seq, k
+
+
+def _viewpoints(fp_xy_w, fp_mask, faults_w, standoff_m, stand_xy, stand_mask, mount_pitch_rad, min_alt_m):
+    faults_w = jnp.asarray(faults_w, jnp.float32)
+    fxy = faults_w[:, :2]
+    proj, wall, _ = closest_on_polygon(fxy, fp_xy_w, fp_mask)
+    _, _, _, _, nrm, _ = wall_frames(fp_xy_w, fp_mask)
+    vp = proj + standoff_m * nrm[wall]
+    on_b, _, dist_b = closest_on_polygon(vp, stand_xy, stand_mask)
+    inside = point_in_polygon(vp, stand_xy, stand_mask) & (dist_b > 1e-3)
+    vp = jnp.where(inside[:, None], on_b, vp)
+    vec = fxy - vp
+    yaw = jnp.arctan2(vec[:, 1], vec[:, 0])
+    z = jnp.maximum(faults_w[:, 2] + jnp.linalg.norm(vec, axis=-1) * jnp.tan(mount_pitch_rad), min_alt_m)
+    return jnp.concatenate([vp, z[:, None]], axis=-1), yaw
+
+
+def fault_viewpoints(
+    scene: Scene, faults_w, standoff_m, corner_style="manhattan", corner_points=5, mount_pitch_rad=0.0, min_alt_m=0.0
+):
+    """Stand-off viewpoints facing faults.
+
+    The viewpoint is the fault's nearest wall point moved ``standoff_m`` along that
+    wall's outward normal; if another wall is closer than the stand-off (near a
+    concave corner) it moves to the nearest point of the stand-off polygon. Its
+    altitude puts the fault on the optical axis, at least ``min_alt_m``.
+
+    Returns:
+      pos_w (F, 3) m; yaw_rad (F,) facing the fault.
+    """
+    bs, bsm = buffer_footprint(scene.fp_xy_w, scene.fp_mask, standoff_m, corner_style, corner_points)
+    return _viewpoints(scene.fp_xy_w, scene.fp_mask, faults_w, standoff_m, bs, bsm, mount_pitch_rad, min_alt_m)
+
+
+def _clearances(cfg: RouteConfig):
+    """Stand-off of the fault viewpoints and clearance of the visibility obstacle, m."""
+    standoff = jnp.where(cfg.fault_standoff_m > 0, cfg.fault_standoff_m, cfg.buffer_m)
+    clear = jnp.maximum(jnp.minimum(cfg.buffer_m, standoff) - _VIS_EPS_M, 1e-3)
+    return standoff, clear
+
+
+def _visibility(nodes_xy, nodes_mask, obst_xy, obst_mask):
+    a = jnp.broadcast_to(nodes_xy[:, None], (nodes_xy.shape[0],) * 2 + (2,))
+    b = jnp.swapaxes(a, 0, 1)
+    blocked = segment_blocked(a, b, obst_xy, obst_mask)
+    ok = nodes_mask[:, None] & nodes_mask[None, :] & ~blocked
+    w = jnp.where(ok, jnp.linalg.norm(a - b, axis=-1), jnp.inf)
+    return jnp.where(jnp.eye(w.shape[0], dtype=bool), 0.0, w)
+
+
+def visibility_graph(scene: Scene, cfg: RouteConfig, nodes_xy, nodes_mask):
+    """Edge weights (M, M) m between nodes whose segment stays out of the clearance polygon.
+
+    The clearance polygon is the footprint buffered by ``min(buffer, standoff) - 1 cm``.
+    Invalid pairs are ``inf``; the diagonal is 0.
+    """
+    _, clear = _clearances(cfg)
+    obst, om = buffer_footprint(scene.fp_xy_w, scene.fp_mask, clear, cfg.corner_style, cfg.corner_points)
+    return _visibility(nodes_xy, nodes_mask, obst, om)
+
+
+def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, start_w, mount_pitch_rad=0.0) -> Route:
+    """Second flight: from ``start_w`` to a viewpoint facing each fault, then home and land.
+
+    Args:
+      scene: one world's scene.
+      cfg: route parameters (``max_faults`` must equal ``F``).
+      faults_w: (F, 3) m, fault positions (e.g. estimated crack centres).
+      fault_mask: (F,) bool.
+      start_w: (3,) m, start (home on the ground); the route returns above it.
+      mount_pitch_rad: camera pitch (positive down), to put the fault on the optical axis.
+
+    Returns:
+      :class:`Route`; ``phase`` VISIT on the legs to the viewpoints, ``hover_s`` and
+      ``fault_index`` at the viewpoints (which are also ``capture``), RETURN, LAND.
+    """
+    cfg.check()
+    nf = faults_w.shape[0]
+    if nf != cfg.max_faults:
+        raise ConfigError(f"max_faults: faults_w has {nf} slots but max_faults is {cfg.max_faults}")
+    standoff, clear = _clearances(cfg)
+    start_w = jnp.asarray(start_w, jnp.float32)
+    fault_mask = jnp.asarray(fault_mask, bool)
+    # Route polygon (graph nodes), stand-off polygon (viewpoints), obstacle: one vmapped buffer.
+    dists = jnp.stack([jnp.asarray(cfg.buffer_m, jnp.float32), standoff, clear])
+    polys, pmasks = jax.vmap(buffer_footprint, in_axes=(None, None, 0, None, None))(
+        scene.fp_xy_w, scene.fp_mask, dists, cfg.corner_style, cfg.corner_points
+    )
+    vp, vp_yaw = _viewpoints(
+        scene.fp_xy_w, scene.fp_mask, faults_w, standoff, polys[1], pmasks[1], mount_pitch_rad, cfg.min_alt_m
+    )
+    xy = jnp.concatenate([start_w[None, :2], vp[:, :2], polys[0]])
+    ok = jnp.concatenate([jnp.ones(1, bool), fault_mask, pmasks[0]])
+    m = xy.shape[0]
+    dist, hop = shortest_paths(_visibility(xy, ok, polys[2], pmasks[2]))
+
+    z0 = jnp.maximum(start_w[2], cfg.takeoff_alt_m)
+    z_home = jnp.asarray(cfg.takeoff_alt_m, jnp.float32)
+    z_stop = jnp.concatenate([z0[None], vp[:, 2]])
+    dxy = dist[: nf + 1, : nf + 1]
+    cost = jnp.sqrt(dxy**2 + (z_stop[:, None] - z_stop[None, :]) ** 2)
+    reachable = fault_mask & jnp.isfinite(dist[0, 1 : nf + 1])
+    seq, k = _tour(cost, reachable, n_iter=nf * nf + 1)
+
+    legs = jnp.arange(nf + 1)
+    u_node, v_node = seq[legs], seq[legs + 1]
+    leg_ok = legs <= k
+    paths, pvalid = jax.vmap(lambda u, v: _path_nodes(hop, u, v, m))(u_node, v_node)  # (L, M)
+    pxy = xy[paths]
+    step = jnp.linalg.norm(jnp.diff(pxy, axis=1), axis=-1) * pvalid[:, 1:]
+    along = jnp.concatenate([jnp.zeros((nf + 1, 1)), jnp.cumsum(step, axis=1)], axis=1)
+    # Altitude linear in the path length (a vertical leg, e.g. two faults seen from one point, at its end).
+    frac = jnp.where(along[:, -1:] > 1e-6, along / jnp.maximum(along[:, -1:], 1e-9), jnp.arange(m)[None] >= 1)
+    za = z_stop[u_node]
+    zb = jnp.where(legs == k, z_home, z_stop[v_node])
+    pz = za[:, None] + (zb - za)[:, None] * frac
+    last = jnp.arange(m)[None, :] == jnp.sum(pvalid, axis=1, keepdims=True) - 1
+    is_vp = last & (legs < k)[:, None]
+    kp_leg = jnp.concatenate([pxy, pz[..., None]], axis=-1)[:, 1:]
+    kp_ok = (pvalid & leg_ok[:, None])[:, 1:]
+    kp_phase = jnp.where((legs < k)[:, None], VISIT, RETURN) * jnp.ones((1, m - 1), jnp.int32)
+    kp_fault = jnp.where(is_vp, v_node[:, None] - 1, -1)[:, 1:]
+    kp_hover = jnp.where(is_vp, cfg.hover_s, 0.0)[:, 1:]
+
+    take = jnp.array([start_w[0], start_w[1], z0])
+    land = jnp.array([start_w[0], start_w[1], cfg.land_alt_m])
+    kp = jnp.concatenate([take[None], kp_leg.reshape(-1, 3), land[None]])
+    valid = jnp.concatenate([jnp.ones(1, bool), kp_ok.reshape(-1), jnp.ones(1, bool)])
+    phase = jnp.concatenate([jnp.full(1, TAKEOFF), kp_phase.reshape(-1), jnp.full(1, LAND)]).astype(jnp.int32)
+    fault = jnp.concatenate([jnp.full(1, -1), kp_fault.reshape(-1), jnp.full(1, -1)]).astype(jnp.int32)
+    hover = jnp.concatenate([jnp.zeros(1), kp_hover.reshape(-1), jnp.zeros(1)])
+    f = _assemble(kp, valid, phase, fault >= 0, hover, fault, cfg.spacing_m, cfg.max_waypoints)
+    f["capture"] = f["fault_index"] >= 0
+    yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
+    yaw = jnp.where(f["fault_index"] >= 0, vp_yaw[jnp.maximum(f["fault_index"], 0)], yaw)
+    return Route(
+        yaw_rad=yaw,
+        n_laps=jnp.zeros((), jnp.int32),
+        fault_skipped=fault_mask & ~reachable,
+        **f,
+    )
+
+
+def assert_fits(route: Route, path: str = "max_waypoints") -> None:
+    """Host-side check: raise ConfigError if any (batched) route overflowed its waypoint slots."""
+    over = np.asarray(route.overflow)
+    if np.any(over):
+        raise ConfigError(
+            f"{path}: {int(over.sum())} route(s) need more than {route.mask.shape[-1]} waypoints; "
+            f"raise {path} or spacing_m"
+        )
+
+
+# ----------------------------------------------------------------------------- captures and coverage
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def nominal_captures(route: Route, cfg: RouteConfig, speed_mps, max_captures: int):
+    """Ideal capture poses: flying the capture legs at constant ``speed_mps``.
+
+    Captures every ``speed * capture_interval_s`` (mode "time") or
+    ``capture_spacing_m`` (mode "distance") of path length along consecutive
+    capture waypoints (laps and climbs), starting at the first one.
+
+    Returns:
+      pos_w (T, 3), yaw_rad (T,), mask (T,) bool, overflow () bool.
+    """
+    if cfg.capture_mode == "time":
+        gap = speed_mps * cfg.capture_interval_s
+    else:
+        gap = jnp.asarray(cfg.capture_spacing_m, jnp.float32)
+    p = route.pos_w
+    seg = p[1:] - p[:-1]
+    leg = route.capture[:-1] & route.capture[1:] & route.mask[1:]
+    ln = jnp.where(leg, jnp.linalg.norm(seg, axis=-1), 0.0)
+    cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(ln)])
+    total = cum[-1]
+    s = jnp.arange(max_captures) * gap
+    mask = s < total
+    j = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all") - 1, 0, p.shape[0] - 2)
+    t = jnp.clip((s - cum[j]) / jnp.maximum(ln[j], 1e-9), 0.0, 1.0)
+    pos = p[j] + t[:, None] * seg[j]
+    yaw = _wrap(route.yaw_rad[j] + t * _wrap(route.yaw_rad[j + 1] - route.yaw_rad[j]))
+    return pos, yaw, mask, total >= max_captures * gap
+
+
+def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1024):
+    """Cells of the footprint walls (every wall split into ``ceil(len / grid)`` columns x ``ceil(H / grid)`` rows).
+
+    Returns a dict: ``point_w (G,3)`` cell centres, ``normal_w (G,3)``, ``area_m2 (G,)``,
+    ``column (G,)`` int32, ``mask (G,)``; ``col_xy (C,2)``, ``col_normal (C,2)``,
+    ``col_width_m (C,)``, ``col_mask (C,)``; ``overflow`` () bool (grid larger than the static sizes).
+    """
+    p0, _, length, tang, nrm, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    nu = jnp.where(wm, jnp.maximum(jnp.ceil(length / grid_m - 1e-5), 1), 0).astype(jnp.int32)
+    nv = jnp.maximum(jnp.ceil(scene.height_m / grid_m - 1e-5), 1).astype(jnp.int32)
+    cum = jnp.cumsum(nu)
+    ncol = cum[-1]
+    col = jnp.arange(max_columns)
+    e = jnp.clip(jnp.searchsorted(cum, col, side="right", method="compare_all"), 0, p0.shape[0] - 1)
+    width = length[e] / jnp.maximum(nu[e], 1)
+    u = (col - (cum[e] - nu[e]) + 0.5) * width
+    col_xy = p0[e] + u[:, None] * tang[e]
+    col_mask = col < ncol
+    g = jnp.arange(max_points)
+    gc = jnp.minimum(g // nv, max_columns - 1)
+    dh = scene.height_m / nv
+    z = (g % nv + 0.5) * dh
+    point = jnp.concatenate([col_xy[gc], z[:, None]], axis=-1)
+    normal = jnp.concatenate([nrm[e][gc], jnp.zeros((max_points, 1))], axis=-1)
+    mask = (g < ncol * nv) & col_mask[gc]
+    return dict(
+        point_w=point,
+        normal_w=normal,
+        area_m2=jnp.where(mask, width[gc] * dh, 0.0),
+        column=gc.astype(jnp.int32),
+        mask=mask,
+        col_xy=col_xy,
+        col_normal=nrm[e],
+        col_width_m=jnp.where(col_mask, width, 0.0),
+        col_mask=col_mask,
+        overflow=(ncol > max_columns) | (ncol * nv > max_points),
+    )
+
+
+def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
+    """Grid points (G,) seen by one capture at ``cam (3,)`` with body yaw ``yaw``."""
+    cy, sy, cp, sp = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch)
+    fwd = jnp.stack([cy * cp, sy * cp, -sp])
+    left = jnp.stack([-sy, cy, 0.0 * cy])
+    up = jnp.stack([cy * sp, sy * sp, cp])
+    r = grid["point_w"] - cam
+    x, y, z = r @ fwd, r @ left, r @ up
+    frustum = (x > 1e-3) & (jnp.abs(y) <= x * jnp.tan(0.5 * hfov)) & (jnp.abs(z) <= x * jnp.tan(0.5 * vfov))
+    rng = jnp.linalg.norm(r, axis=-1)
+    cos_inc = -_dot(r, grid["normal_w"]) / jnp.maximum(rng, 1e-9)
+    sharp = (cos_inc > 1e-6) & (rng * pix <= max_gsd * cos_inc)
+    center, half, bmask = boxes
+    rs = jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)[:, None, :]
+    t1 = (center - half - cam)[None] / rs
+    t2 = (center + half - cam)[None] / rs
+    tin = jnp.max(jnp.minimum(t1, t2), axis=-1)
+    tout = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    t_end = (1.0 - 0.01 / jnp.maximum(rng, 1e-3))[:, None]
+    occluded = jnp.any(bmask & (tout > jnp.maximum(tin, 0.0)) & (tin < t_end), axis=-1)
+    return grid["mask"] & frustum & sharp & ~occluded
+
+
+def _reachable_columns(scene, grid, route_cfg, hfov, vfov, pitch, pix, max_gsd, n_samples: int, chunk: int):
+    """Wall columns (C,) visible from some point of the buffered lap polygon (horizontal view, planned yaw)."""
+    poly, pm = buffer_footprint(
+        scene.fp_xy_w, scene.fp_mask, route_cfg.buffer_m, route_cfg.corner_style, route_cfg.corner_points
+    )
+    a, _, length, tang, _, em = wall_frames(poly, pm)
+    ln = jnp.where(em, length, 0.0)
+    cum = jnp.cumsum(ln)
+    s = (jnp.arange(n_samples) + 0.5) / n_samples * cum[-1]
+    e = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all"), 0, poly.shape[0] - 1)
+    samples = jnp.concatenate([a[e] + (s - (cum[e] - ln[e]))[:, None] * tang[e], poly])
+    yaw = facing_yaw(samples, scene.fp_xy_w, scene.fp_mask)
+    look = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
+    elev = jnp.maximum(jnp.abs(pitch) - 0.5 * vfov, 0.0)
+    col, cn = grid["col_xy"], grid["col_normal"]
+    q0, q1, _, _, _, qm = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    total = samples.shape[0]
+    pad = (-total) % chunk
+    samples = jnp.concatenate([samples, jnp.repeat(samples[-1:], pad, axis=0)]).reshape(-1, chunk, 2)
+    look = jnp.concatenate([look, jnp.repeat(look[-1:], pad, axis=0)]).reshape(-1, chunk, 2)
+
+    def body(seen, xs):
+        sp, lk = xs
+        rel = col[None] - sp[:, None]  # (c, C, 2)
+        rng = jnp.linalg.norm(rel, axis=-1)
+        cos_inc = -_dot(rel, cn[None]) / jnp.maximum(rng, 1e-9) * jnp.cos(elev)
+        in_fov = _dot(rel, lk[:, None]) >= rng * jnp.cos(0.5 * hfov)
+        sharp = (cos_inc > 1e-6) & (rng / jnp.cos(elev) * pix <= max_gsd * cos_inc)
+        a_, b_ = sp[:, None, None, :], col[None, :, None, :]
+        ab = b_ - a_
+        o1, o2 = _cross(ab, q0 - a_), _cross(ab, q1 - a_)
+        o3, o4 = _cross(q1 - q0, a_ - q0), _cross(q1 - q0, b_ - q0)
+        blocked = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
+        return seen | jnp.any(in_fov & sharp & ~blocked, axis=0), None
+
+    seen, _ = jax.lax.scan(body, jnp.zeros(col.shape[0], bool), (samples, look))
+    return seen & grid["col_mask"]
+
+
+def coverage(
+    scene: Scene,
+    cap_pos_w,
+    cap_yaw_rad,
+    cap_mask,
+    hfov_rad,
+    vfov_rad,
+    mount_pitch_rad,
+    max_gsd_m,
+    grid_m,
+    width_px,
+    *,
+    route_cfg: RouteConfig | None = None,
+    max_points: int = 8192,
+    max_columns: int = 1024,
+    chunk: int = 4,
+    n_route_samples: int = 512,
+    unreachable: bool = True,
+    return_grid: bool = False,
+) -> dict:
+    """Fraction of the building's wall area seen sharply by at least one capture.
+
+    Args:
+      scene: one world's scene.
+      cap_pos_w (T, 3) m, cap_yaw_rad (T,) rad, cap_mask (T,) bool: capture poses (TRUE poses).
+      hfov_rad, vfov_rad: camera fields of view; mount_pitch_rad: camera pitch (positive down).
+      max_gsd_m: max ground sampling distance, m/px (``range * pixel_angle / cos(incidence)``).
+      grid_m: wall grid cell size, m. width_px: image width, px (pixel angle ``2 tan(hfov/2) / width_px``).
+      route_cfg: the route's config, for ``unreachable_frac`` (default ``RouteConfig()``).
+      max_points, max_columns: static grid sizes (``overflow`` says if they were too small).
+      chunk: captures (and route samples) per scan step (memory ~ chunk x max_points per world).
+      n_route_samples: points sampled along the buffered lap polygon for ``unreachable_frac``.
+      unreachable: compute ``unreachable_frac`` (else it is NaN).
+      return_grid: also return the grid and the per-cell ``seen`` mask.
+
+    Returns:
+      dict: ``coverage`` (), ``seen_area_m2`` (), ``wall_area_m2`` (), ``unreachable_frac`` ()
+      (fraction of the wall area that no point of the buffered lap polygon sees sharply,
+      horizontally, within the planned yaw's hfov: a bound the captures cannot beat),
+      ``overflow`` (); with ``return_grid`` also ``seen`` (G,) and ``grid`` (see :func:`wall_grid`).
+    """
+    route_cfg = RouteConfig() if route_cfg is None else route_cfg
+    grid = wall_grid(scene, grid_m, max_points, max_columns)
+    pix = 2.0 * jnp.tan(0.5 * hfov_rad) / width_px
+    boxes = (scene.box_center_w, scene.box_half_m, scene.box_mask)
+    cap_pos_w = jnp.asarray(cap_pos_w, jnp.float32)
+    ncap = cap_pos_w.shape[0]
+    pad = (-ncap) % chunk
+    cpos = jnp.concatenate([cap_pos_w, jnp.zeros((pad, 3))]).reshape(-1, chunk, 3)
+    cyaw = jnp.concatenate([jnp.asarray(cap_yaw_rad, jnp.float32), jnp.zeros(pad)]).reshape(-1, chunk)
+    cmask = jnp.concatenate([jnp.asarray(cap_mask, bool), jnp.zeros(pad, bool)]).reshape(-1, chunk)
+
+    def body(seen, xs):
+        pos, yaw, ok = xs
+        vis = jax.vmap(lambda c, y: _seen_by(c, y, grid, boxes, hfov_rad, vfov_rad, mount_pitch_rad, pix, max_gsd_m))(
+            pos, yaw
+        )
+        return seen | jnp.any(vis & ok[:, None], axis=0), None
+
+    seen, _ = jax.lax.scan(body, jnp.zeros(max_points, bool), (cpos, cyaw, cmask))
+    area = grid["area_m2"]
+    wall_area = jnp.sum(area)
+    seen_area = jnp.sum(jnp.where(seen, area, 0.0))
+    if unreachable:
+        reach = _reachable_columns(
+            scene, grid, route_cfg, hfov_rad, vfov_rad, mount_pitch_rad, pix, max_gsd_m, n_route_samples, chunk
+        )
+        unreach = jnp.sum(jnp.where(grid["mask"] & ~reach[grid["column"]], area, 0.0))
+    else:
+        unreach = jnp.full((), jnp.nan)
+    out = dict(
+        coverage=seen_area / jnp.maximum(wall_area, 1e-9),
+        seen_area_m2=seen_area,
+        wall_area_m2=wall_area,
+        unreachable_frac=unreach / jnp.maximum(wall_area, 1e-9),
+        overflow=grid["overflow"],
+    )
+    if return_grid:
+        out["seen"] = seen
+        out["grid"] = grid
+    return out
