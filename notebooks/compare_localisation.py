@@ -30,6 +30,7 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
+from IPython.display import display
 
 from uavjax import results, sweep
 
@@ -39,7 +40,7 @@ df = results.read_table(RESULTS)
 manifest = sweep.read_manifest(RESULTS)
 axes = [a["path"] for a in manifest["axes"]]
 print(f"{len(df)} worlds, {df['setting'].nunique()} settings, swept: {axes or 'nothing'}")
-df.head()
+display(df.head())
 
 # %% [markdown]
 # ## Which axes are PID gains and which are noise / filter settings
@@ -56,7 +57,7 @@ print("PID gains:", pid_axes, "| filter / sensor noise:", noise_axes, "| other:"
 # %%
 summary = results.summarize(df, axes, metrics=[METRIC, "loc_err_p95_m", "recall", "est_pos_rmse_m"], seed=0)
 table = summary[summary["metric"] == METRIC].drop(columns=["metric"]).sort_values("mean")
-table
+display(table)
 
 # %% [markdown]
 # ## Per-axis comparison: the error pooled over everything else
@@ -72,7 +73,7 @@ def by_axis(axis: str) -> pd.DataFrame:
 
 
 for axis in pid_axes + noise_axes + other_axes:
-    display(by_axis(axis))  # noqa: F821 - IPython builtin
+    display(by_axis(axis))
 
 # %% [markdown]
 # ## CDFs of the localisation error

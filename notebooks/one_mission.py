@@ -18,7 +18,8 @@
 # `UAVJAX_WORLD`, default 0), flies it with `mission.run_batch_with_traces` and looks at the
 # flight: the route around the building, the true and the estimated paths, the position
 # error over time, and the true cracks against the reported faults. `UAVJAX_RRD` (optional)
-# names a rerun recording to write.
+# names a rerun recording to write; `UAVJAX_PAD_TO` (optional) pads the batch to that many
+# worlds, so a program compiled for a sweep's chunk size is reused.
 
 # %%
 import os
@@ -26,25 +27,27 @@ import os
 import jax
 import matplotlib.pyplot as plt
 import numpy as np
+from IPython.display import display
 
-from uavjax import mission, sweep, viz
+from uavjax import sweep, viz
 
 SWEEP = os.environ.get("UAVJAX_SWEEP") or None
 WORLD = int(os.environ.get("UAVJAX_WORLD", "0"))
 RRD = os.environ.get("UAVJAX_RRD")
+PAD_TO = int(os.environ["UAVJAX_PAD_TO"]) if os.environ.get("UAVJAX_PAD_TO") else None
 plan = sweep.load_sweep(SWEEP)
 print(f"{plan.source}: world {WORLD} of {plan.n_worlds}")
 print(plan.world_index(np.array([WORLD])), plan.settings[int(plan.world_index(np.array([WORLD]))["setting"][0])])
 
 # %% [markdown]
 # ## Fly it
-# The world's inputs (its config, its building and crack draw and its noise key) are the
-# same as in the sweep, so the metrics equal the world's row of the sweep's results table.
+# `sweep.fly_worlds` builds the world's inputs (its config, its building and crack draw and
+# its noise key) exactly as the sweep does and calls `mission.run_batch_with_traces`, so the
+# metrics equal the world's row of the sweep's results table.
 
 # %%
-params, scenes, keys = sweep.world_inputs(plan, np.array([WORLD]))
-metrics, traces = mission.run_batch_with_traces(plan.cfg, params, scenes, keys)
-{k: float(np.asarray(v)[0]) for k, v in metrics.items() if np.ndim(v) == 1}
+metrics, traces, scenes = sweep.fly_worlds(plan, [WORLD], size=PAD_TO, traces=True)
+display({k: float(np.asarray(v)[0]) for k, v in metrics.items() if np.ndim(v) == 1})
 
 # %%
 arr = viz.trace_arrays(traces, 0)

@@ -100,6 +100,7 @@ def test_one_mission_runs(tmp_path, monkeypatch):
     monkeypatch.setenv("UAVJAX_SWEEP", str(sweep_file))
     monkeypatch.setenv("UAVJAX_WORLD", "1")
     monkeypatch.setenv("UAVJAX_RRD", str(rrd))
+    monkeypatch.setenv("UAVJAX_PAD_TO", "2")  # the chunk size of test_sweep's runs: same compiled program
     nb = _execute("one_mission", tmp_path)
     text = _outputs(nb)
     assert "world 1 of" in text and "recorded ticks" in text

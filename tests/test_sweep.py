@@ -84,7 +84,12 @@ def test_setting_values_are_range_checked_per_world():
 
 def test_grid_expansion_order_and_world_configs():
     plan = _plan(
-        {"buildings": 2, "crack_placements": 3, "noise_seeds": 2, "axes": {"control.pid.kp": [0.5, 2.0], "control.pid.kd": [0.1, 0.3, 0.9]}},
+        {
+            "buildings": 2,
+            "crack_placements": 3,
+            "noise_seeds": 2,
+            "axes": {"control.pid.kp": [0.5, 2.0], "control.pid.kd": [0.1, 0.3, 0.9]},
+        },
         control={"max_speed_m_s": 3.0},
     )
     assert len(plan.settings) == 6 and plan.n_worlds == 6 * 12
@@ -253,3 +258,129 @@ def test_auto_chunk_size_divides_the_work_evenly():
     size = sweep.auto_chunk_size(cfg, 1000, [cpu])
     assert size <= sweep.CPU_CHUNK_CAP and math.ceil(1000 / size) * size - 1000 < math.ceil(1000 / size)
     assert sweep.auto_chunk_size(cfg, 10, [cpu] * 4) == 12
+
+
+# --------------------------------------------------------------------------------------------------
+# The runner with the real mission (tiny worlds: small buildings, a short horizon)
+
+TINY_SWEEP = """
+[sim]
+max_time_s = 6.0
+
+[scene]
+length_m = [8.0, 9.0]
+width_m = [8.0, 9.0]
+height_m = [4.0, 5.0]
+n_cracks = 1
+
+[mission]
+classifier = "truth_mask"
+visit_faults = false
+
+[sweep]
+seed = 7
+buildings = 2
+noise_seeds = 1
+
+[sweep.axes]
+"control.pid.kp" = [0.5, 1.0]
+"""
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """The tiny sweep run once, uninterrupted, in chunks of 2 worlds on 1 device."""
+    d = tmp_path_factory.mktemp("tiny")
+    f = d / "tiny.toml"
+    f.write_text(TINY_SWEEP)
+    table = sweep.run_sweep(f, d / "ref", chunk=2, progress=False)
+    return f, d / "ref", table
+
+
+def test_tiny_sweep_outputs(tiny):
+    f, out, table = tiny
+    assert len(table) == 4 and list(table["world"]) == [0, 1, 2, 3]
+    cols = list(table.columns)
+    assert cols[:7] == ["world", "seed", "setting", "building", "crack_placement", "noise_seed", "control.pid.kp"]
+    assert cols[7 : 7 + len(sweep.BUILDING_COLUMNS)] == list(sweep.BUILDING_COLUMNS)
+    assert set(sweep.METRICS) <= set(cols)
+    np.testing.assert_array_equal(table["control.pid.kp"], [0.5, 0.5, 1.0, 1.0])
+    # same building draws for both settings, different buildings within a setting
+    np.testing.assert_array_equal(table["building_height_m"][:2], table["building_height_m"][2:])
+    assert table["building_height_m"][0] != table["building_height_m"][1]
+    on_disk = results.read_table(out)
+    pd.testing.assert_frame_equal(on_disk, table)
+    pd.testing.assert_frame_equal(pd.read_csv(out / "results.csv"), table, check_dtype=False, atol=1e-6)
+    m = json.loads((out / "manifest.json").read_text())
+    assert m["status"] == "done" and m["n_worlds"] == 4 and m["chunk_size"] == 2 and m["n_chunks"] == 2
+    assert m["versions"]["jax"] == jax.__version__ and m["versions"]["mujoco"] and m["versions"]["flax"]
+    assert m["devices"] == [str(d) for d in jax.local_devices()]
+    assert m["axes"] == [{"path": "control.pid.kp", "kind": "grid", "values": [0.5, 1.0]}]
+    assert m["timings"]["worlds_per_s"] > 0 and len(m["timings"]["chunks"]) == 2
+    s = pd.read_csv(out / "summary.csv")
+    assert set(s["setting"]) == {0, 1} and {"mean", "mean_lo", "mean_hi", "median", "p95"} <= set(s.columns)
+    assert len(s) == 2 * len(results.metric_columns(table, ["control.pid.kp"]))
+    for p in ("loc_err_cdf.png", "rates.png", "loc_err_median_m_vs_control.pid.kp.png"):
+        assert (out / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    counts = viz.read_recording(out / "recording.rrd")
+    picks = m["recorded"]
+    for label in ("best", "median", "worst"):
+        w = picks[label]
+        roots = [k for k in counts if k.split("/")[1].endswith(f"_w{w}") and label in k.split("/")[1]]
+        assert roots, (label, w, sorted(counts))
+    assert any(k.endswith("/building") for k in counts) and any(k.endswith("/drone/true") for k in counts)
+
+
+def test_resume_after_kill_gives_the_same_table(tiny):
+    f, ref, table = tiny
+    out = ref.parent / "killed"
+
+    class Killed(Exception):
+        pass
+
+    def kill(k):
+        raise Killed(k)
+
+    with pytest.raises(Killed):
+        sweep.run_sweep(f, out, chunk=2, progress=False, on_chunk=kill, recording=False)
+    assert sweep.chunk_path(out, 0).exists() and not sweep.chunk_path(out, 1).exists()
+    assert not (out / "results.parquet").exists()
+
+    from uavjax import mission
+
+    ran = []
+
+    def counting(cfg, params, scenes, keys):
+        ran.append(1)
+        return mission.run_batch(cfg, params, scenes, keys)
+
+    resumed = sweep.run_sweep(f, out, resume=True, progress=False, fn=counting, recording=False)
+    assert len(ran) == 1  # only the unfinished chunk ran again
+    pd.testing.assert_frame_equal(resumed, table)
+    with pytest.raises(ConfigError, match="--chunk 4"):
+        sweep.run_sweep(f, out, resume=True, chunk=4, progress=False, recording=False)
+
+
+def test_four_host_devices_give_the_same_table(tiny):
+    f, ref, table = tiny
+    out = ref.parent / "dev4"
+    code = (
+        "import jax, sys; from uavjax import sweep; assert len(jax.devices()) == 4, jax.devices();"
+        f"sweep.run_sweep({str(f)!r}, {str(out)!r}, chunk=4, progress=False, recording=False)"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = json.loads((out / "manifest.json").read_text())
+    assert len(m["devices"]) == 4 and m["chunk_size"] == 4
+    pd.testing.assert_frame_equal(results.read_table(out), table)
+
+
+def test_report_remakes_summary_and_plots(tiny):
+    _, out, _ = tiny
+    before = pd.read_csv(out / "summary.csv")
+    (out / "summary.csv").unlink()
+    (out / "plots" / "rates.png").unlink()
+    written = results.report(out)
+    assert out / "summary.csv" in written and (out / "plots" / "rates.png").exists()
+    pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)

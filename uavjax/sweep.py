@@ -382,9 +382,7 @@ def parse_sweep(raw: Mapping[str, Any], source: str = "<mapping>", text: str | N
     ]
     plan = Plan(
         source=source,
-        text_sha256=hashlib.sha256(
-            (text or json.dumps(raw, sort_keys=True, default=str)).encode()
-        ).hexdigest(),
+        text_sha256=hashlib.sha256((text or json.dumps(raw, sort_keys=True, default=str)).encode()).hexdigest(),
         raw=raw,
         cfg=cfg,
         seed=seed,
@@ -617,37 +615,77 @@ def _shard(tree, sharding):
     return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
 
 
-def run_chunk(plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_params=None, fn=None):
-    """Run world indices ``worlds`` (n,) padded to ``size`` worlds, sharded over ``devices``.
+def _padded_size(n: int, n_dev: int, size: int | None) -> int:
+    size = math.ceil(n / n_dev) * n_dev if size is None else size
+    if size % n_dev or size < n:
+        raise ValueError(f"batch size {size} must be >= {n} worlds and a multiple of {n_dev} devices")
+    return size
 
-    Returns the chunk's columns: ``world``, the building columns and every
-    metric column of ``mission.run_batch``, each ``(n,)``.
+
+def _trim(tree, size: int, n: int):
+    """Drop the padding worlds of every ``(size, ...)`` leaf."""
+    return jax.tree_util.tree_map(lambda x: x[:n] if np.ndim(x) and np.shape(x)[0] == size else x, tree)
+
+
+def fly_worlds(
+    plan: Plan,
+    worlds: Sequence[int],
+    size: int | None = None,
+    devices=None,
+    traces: bool = False,
+    fn: Callable | None = None,
+    setting_params=None,
+):
+    """Fly sweep worlds (indices ``worlds`` (n,)) exactly as the sweep does.
+
+    The batch is padded to ``size`` worlds (default: ``n`` rounded up to the
+    device count; a size used before reuses its compiled program) by
+    repeating the last world, sharded over ``devices`` (default: the local
+    devices) along the world axis, and the padding dropped after.
+
+    Returns:
+      ``(metrics, scenes)`` or, with ``traces``, ``(metrics, traces, scenes)``:
+      ``mission.run_batch`` (or ``run_batch_with_traces``) output of the
+      ``n`` worlds and their batched scenes (host arrays).
     """
     if fn is None:
         from uavjax import mission
 
-        fn = mission.run_batch
+        fn = mission.run_batch_with_traces if traces else mission.run_batch
     devices = _local_devices() if devices is None else list(devices)
+    worlds = np.asarray(worlds, np.int64)
     n = len(worlds)
-    if size % len(devices) or size < n:
-        raise ValueError(f"chunk size {size} must be >= {n} and a multiple of {len(devices)} devices")
+    size = _padded_size(n, len(devices), size)
     padded = np.concatenate([worlds, np.full(size - n, worlds[-1], np.int64)])
     params, scenes, keys = world_inputs(plan, padded, setting_params)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("world",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("world"))
-    params, scenes_s, keys = _shard((params, scenes, keys), sharding)
-    out = fn(plan.cfg, params, scenes_s, keys)
+    out = fn(plan.cfg, *_shard((params, scenes, keys), sharding))
+    scenes = _trim(jax.device_get(scenes), size, n)
+    if traces:
+        metrics, tr = out
+        return _trim(dict(metrics), size, n), _trim(tr, size, n), scenes
+    return _trim(dict(out), size, n), scenes
+
+
+def run_chunk(plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_params=None, fn=None):
+    """Run world indices ``worlds`` (n,) padded to ``size`` worlds, sharded over ``devices``.
+
+    Returns the chunk's columns: ``world``, the building columns and every
+    metric column of ``mission.run_batch``, each ``(n,)`` (a column of shape
+    ``(n, k)`` becomes ``name[0]`` ... ``name[k-1]``).
+    """
+    n = len(worlds)
+    out, scenes = fly_worlds(plan, worlds, size, devices, fn=fn, setting_params=setting_params)
     missing = [m for m in METRICS if m not in out]
     if missing:
         raise RuntimeError(f"mission.run_batch returned no column {missing}")
     cols = {"world": np.asarray(worlds, np.int64)}
-    bcols = building_columns(scenes)
-    cols.update({k: v[:n] for k, v in bcols.items()})
+    cols.update(building_columns(scenes))
     for k, v in out.items():
         v = np.asarray(v)
-        if v.shape[:1] != (size,):
+        if v.shape[:1] != (n,):
             raise RuntimeError(f"mission.run_batch column {k!r} has shape {v.shape}, expected ({size}, ...)")
-        v = v[:n]
         if v.ndim == 1:
             cols[k] = v
         else:
@@ -724,6 +762,7 @@ def run_sweep(
     fn: Callable | None = None,
     traces_fn: Callable | None = None,
     make_plots: bool = True,
+    recording: bool = True,
 ):
     """Run a sweep file (``None``: the built-in default) into ``out_dir``.
 
@@ -740,6 +779,7 @@ def run_sweep(
       fn: ``run_batch`` replacement (default ``uavjax.mission.run_batch``).
       traces_fn: ``run_batch_with_traces`` replacement (default from ``uavjax.mission``).
       make_plots: write the plots.
+      recording: write ``recording.rrd`` (re-flies the picked worlds with traces).
 
     Returns:
       The results table (``pandas.DataFrame``, one row per world).
@@ -765,9 +805,7 @@ def run_sweep(
                 f"({old.get('sweep_file')}); start a fresh output directory"
             )
         if chunk is not None and math.ceil(chunk / n_dev) * n_dev != old["chunk_size"]:
-            raise ConfigError(
-                f"--chunk {chunk}: the interrupted run used chunks of {old['chunk_size']} worlds"
-            )
+            raise ConfigError(f"--chunk {chunk}: the interrupted run used chunks of {old['chunk_size']} worlds")
         chunk = old["chunk_size"]
     elif not resume and pid == 0:
         _clear_outputs(out)
@@ -797,9 +835,7 @@ def run_sweep(
         else:
             todo.append((k, worlds))
     total = sum(len(w) for _, w in todo) + done_worlds
-    bar = tqdm(
-        total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3
-    )
+    bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
     timings = manifest["timings"]
     try:
         for k, worlds in todo:
@@ -807,7 +843,9 @@ def run_sweep(
             cols = run_chunk(plan, worlds, chunk, devices, sp, fn)
             _atomic_write(chunk_path(out, k), lambda fh, cols=cols: np.savez(fh, **cols))
             dt = time.perf_counter() - t0
-            timings["chunks"].append({"chunk": k, "worlds": int(len(worlds)), "wall_s": dt, "process": pid})
+            timings["chunks"].append(
+                {"chunk": k, "worlds": int(len(worlds)), "wall_s": dt, "process": pid, "compiles": k == todo[0][0]}
+            )
             bar.update(len(worlds))
             bar.set_postfix(chunk=f"{k + 1}/{n_chunks}")
             if pid == 0:
@@ -835,22 +873,24 @@ def run_sweep(
     summary = results.summarize(table, [a.path for a in plan.axes], seed=plan.seed)
     results.write_summary(summary, out)
     if make_plots:
-        results.make_plots(table, summary, [a.to_json() for a in plan.axes], out / "plots", mode=plan.mode)
+        axes = [a.to_json() for a in plan.axes]
+        results.make_plots(table, summary, axes, out / "plots", mode=plan.mode, seed=plan.seed)
 
     rec_worlds = list(dict.fromkeys(list(plan.record) + list(record)))
     picks = results.pick_worlds(table, plan.rank_by)
     t_rec = time.perf_counter()
-    _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn)
+    if recording:
+        _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn, chunk)
     t_end = time.perf_counter()
 
-    steady = [c for c in timings["chunks"][1:]]
+    steady = [c for c in timings["chunks"] if not c.get("compiles")]
     run_s = sum(c["wall_s"] for c in timings["chunks"])
     timings.update(
         total_s=t_end - t_start,
         chunks_s=run_s,
         record_s=t_end - t_rec,
         worlds_per_s=plan.n_worlds / run_s if run_s > 0 else None,
-        worlds_per_s_after_first_chunk=(
+        worlds_per_s_without_compile=(
             sum(c["worlds"] for c in steady) / sum(c["wall_s"] for c in steady) if steady else None
         ),
     )
@@ -861,14 +901,13 @@ def run_sweep(
     return table
 
 
-def _record(plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn) -> None:
+RECORD_REUSE_MAX = 64  # pad the recording batch to the chunk size up to this size (reuses its compile)
+
+
+def _record(plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn, chunk: int) -> None:
     """Re-fly the picked worlds with traces and write the rerun recording."""
     from uavjax import viz
 
-    if traces_fn is None:
-        from uavjax import mission
-
-        traces_fn = mission.run_batch_with_traces
     labels: dict[int, list[str]] = {}
     for name, w in picks.items():
         labels.setdefault(int(w), []).append(name)
@@ -877,11 +916,11 @@ def _record(plan: Plan, table, picks: dict[str, int], extra: list[int], path: Pa
     worlds = np.asarray(list(labels), np.int64)
     if len(worlds) == 0:
         return
-    params, scenes, keys = world_inputs(plan, worlds)
-    metrics, traces = traces_fn(plan.cfg, params, scenes, keys)
-    rows = table.set_index("world").loc[worlds]
+    size = chunk if len(worlds) <= chunk <= RECORD_REUSE_MAX else None
+    metrics, traces, _ = fly_worlds(plan, worlds, size, traces=True, fn=traces_fn)
+    rows = table.set_index("world").loc[worlds].reset_index()
     names = [f"{'_'.join(labels[int(w)])}_w{int(w)}" for w in worlds]
-    viz.record_sweep(path, traces, names, rows.reset_index(), rank_by=plan.rank_by, metrics=metrics)
+    viz.record_sweep(path, traces, names, rows, rank_by=plan.rank_by, metrics=metrics)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -923,14 +962,10 @@ def cmd_report(args) -> int:
 def register_cli(subparsers) -> None:
     """Add the ``sweep`` and ``report`` commands to an ``argparse`` subparsers object."""
     p = subparsers.add_parser("sweep", help="run a parameter sweep (default: the built-in small sweep)")
-    p.add_argument(
-        "file", nargs="?", default=None, help="sweep TOML file (default: built-in default_sweep.toml)"
-    )
+    p.add_argument("file", nargs="?", default=None, help="sweep TOML file (default: built-in default_sweep.toml)")
     p.add_argument("--out", default=None, help="output directory (default: runs/<file stem>)")
     p.add_argument("--resume", action="store_true", help="keep chunks an interrupted run finished")
-    p.add_argument(
-        "--chunk", type=int, default=None, help="worlds per chunk (default: from a memory estimate)"
-    )
+    p.add_argument("--chunk", type=int, default=None, help="worlds per chunk (default: from a memory estimate)")
     p.add_argument("--record", default=None, metavar="W,...", help="extra world indices to record with rerun")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_sweep)

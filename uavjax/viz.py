@@ -4,14 +4,17 @@ Entity layout of one world under ``/<name>`` (``name`` e.g. ``worst_w17``)::
 
     /<name>/building          Boxes3D     footprint boxes (static)
     /<name>/obstacles         Boxes3D     obstacle boxes (static, if any)
-    /<name>/route             LineStrips3D planned route (static)
+    /<name>/route             LineStrips3D planned inspection route (static)
+    /<name>/route_visits      LineStrips3D planned fault-visit route (static)
     /<name>/path/true         LineStrips3D flown path, true pose (static)
     /<name>/path/est          LineStrips3D flown path, estimated pose (static)
     /<name>/drone/true        Points3D    true position over time (``t_s`` timeline)
     /<name>/drone/est         Points3D    estimated position over time
-    /<name>/captures          Points3D    capture points (static)
+    /<name>/captures          Points3D    inspection capture points, true pose (static)
+    /<name>/captures_revisit  Points3D    fault re-imaging capture points (static)
     /<name>/cracks/true       Points3D    true crack centres (static)
     /<name>/cracks/found      Points3D    reported fault positions (static)
+    /<name>/cracks/refined    Points3D    faults refined by the revisit (static)
     /<name>/series/<metric>   Scalars     position error, speed, height, phase over time
     /<name>/info              TextDocument the world's metrics and swept values (static)
 
@@ -55,41 +58,52 @@ def _first(obj: Any, *names: str) -> np.ndarray | None:
     return None
 
 
+_TRAJ_FIELDS = ("t_s", "pos_w", "est_pos_w", "quat_wxyz", "vel_w", "phase", "valid")
+_NAMES = {
+    "route_pos_w": ("routes.pos_w", "route.pos_w", "route_pos_w"),
+    "route_mask": ("routes.mask", "route.mask", "route_mask"),
+    "visit_pos_w": ("visits.pos_w",),
+    "visit_mask": ("visits.mask",),
+    "box_center_w": ("scenes.box_center_w", "scene.box_center_w"),
+    "box_half_m": ("scenes.box_half_m", "scene.box_half_m"),
+    "box_mask": ("scenes.box_mask", "scene.box_mask"),
+    "obs_box_center_w": ("scenes.obs_box_center_w", "scene.obs_box_center_w"),
+    "obs_box_half_m": ("scenes.obs_box_half_m", "scene.obs_box_half_m"),
+    "obs_box_mask": ("scenes.obs_box_mask", "scene.obs_box_mask"),
+    "crack_center_w": ("scenes.crack_center_w", "scene.crack_center_w"),
+    "crack_mask": ("scenes.crack_mask", "scene.crack_mask"),
+    "capture_pos_w": ("caps1.true_pos_w", "capture_pos_w"),
+    "capture_mask": ("caps1.mask", "capture_mask"),
+    "revisit_capture_pos_w": ("caps2.true_pos_w",),
+    "revisit_capture_mask": ("caps2.mask",),
+    "fault_pos_w": ("faults", "fault_pos_w"),
+    "fault_mask": ("fault_mask",),
+    "refined_pos_w": ("faults_refined",),
+}
+
+
 def trace_arrays(traces: Any, w: int) -> dict[str, np.ndarray]:
     """World ``w``'s arrays from ``traces``, by name (missing ones are left out).
 
-    Read: ``t_s`` (T,), ``pos_w`` (T,3), ``est_pos_w`` (T,3), ``quat_wxyz`` (T,4),
-    ``phase`` (T,), ``valid`` (T,); the route ``route.pos_w`` (N,3) /
-    ``route.mask``; the scene ``scene.box_center_w``, ``box_half_m``,
-    ``box_mask``, ``crack_center_w``, ``crack_mask``, obstacle boxes;
-    capture points ``capture_pos_w`` (K,3) / ``capture_mask``; reported
-    faults ``fault_pos_w`` (F,3) / ``fault_mask``.
+    ``traces`` is the mission's output (``mission.run_batch_with_traces``):
+    trajectories ``traj1`` (inspection) and ``traj2`` (fault visits), each
+    with ``t_s`` (T,), ``pos_w`` (T,3), ``est_pos_w``, ``quat_wxyz``,
+    ``vel_w``, ``phase``, ``valid`` (concatenated here, phase 1 first); the
+    routes ``routes`` / ``visits`` (``pos_w`` (N,3), ``mask``); the scene
+    ``scenes``; captures ``caps1`` / ``caps2`` (``true_pos_w`` (M,3),
+    ``mask``); reported faults ``faults`` (F,3) / ``fault_mask`` and
+    ``faults_refined``. A flat mapping with the trajectory fields at the top
+    level, ``route``, ``scene``, ``capture_pos_w``/``capture_mask`` and
+    ``fault_pos_w``/``fault_mask`` works too.
     """
-    names = {
-        "t_s": ("t_s", "traj.t_s"),
-        "pos_w": ("pos_w", "traj.pos_w"),
-        "est_pos_w": ("est_pos_w", "traj.est_pos_w"),
-        "quat_wxyz": ("quat_wxyz", "traj.quat_wxyz"),
-        "vel_w": ("vel_w", "traj.vel_w"),
-        "phase": ("phase", "traj.phase"),
-        "valid": ("valid", "traj.valid"),
-        "route_pos_w": ("route.pos_w", "route_pos_w", "waypoints.pos_w"),
-        "route_mask": ("route.mask", "route_mask", "waypoints.mask"),
-        "box_center_w": ("scene.box_center_w",),
-        "box_half_m": ("scene.box_half_m",),
-        "box_mask": ("scene.box_mask",),
-        "obs_box_center_w": ("scene.obs_box_center_w",),
-        "obs_box_half_m": ("scene.obs_box_half_m",),
-        "obs_box_mask": ("scene.obs_box_mask",),
-        "crack_center_w": ("scene.crack_center_w",),
-        "crack_mask": ("scene.crack_mask",),
-        "capture_pos_w": ("capture_pos_w", "captures.pos_w", "capture.pos_w"),
-        "capture_mask": ("capture_mask", "captures.mask", "capture.mask"),
-        "fault_pos_w": ("fault_pos_w", "faults.pos_w", "detections.pos_w", "det_pos_w"),
-        "fault_mask": ("fault_mask", "faults.mask", "detections.mask", "det_mask"),
-    }
-    out = {}
-    for key, cands in names.items():
+    out: dict[str, np.ndarray] = {}
+    phases = [p for p in (_get(traces, "traj1"), _get(traces, "traj2")) if p is not None]
+    for f in _TRAJ_FIELDS:
+        parts = [_get(p, f) for p in phases] if phases else [_get(traces, f)]
+        parts = [np.asarray(x)[w] for x in parts if x is not None]
+        if parts:
+            out[f] = np.concatenate(parts, axis=0)
+    for key, cands in _NAMES.items():
         v = _first(traces, *cands)
         if v is not None and v.ndim >= 1:
             out[key] = v[w]
@@ -171,6 +185,10 @@ def log_world(
     if route is not None and len(route) > 1:
         static("route", rr.LineStrips3D([route], colors=[80, 160, 255], radii=0.03))
 
+    visit = _masked(arrays.get("visit_pos_w"), arrays.get("visit_mask"))
+    if visit is not None and len(visit) > 1:
+        static("route_visits", rr.LineStrips3D([visit], colors=[160, 80, 255], radii=0.03))
+
     valid = arrays.get("valid")
     t = arrays.get("t_s")
     if t is not None:
@@ -197,9 +215,7 @@ def log_world(
             series("pos_err_m", np.linalg.norm(est_p - true_p, axis=-1))
         series("height_m", true_p[:, 2])
         if len(t) > 1:
-            speed = (
-                np.linalg.norm(np.gradient(true_p, t, axis=0), axis=-1) if np.all(np.diff(t) > 0) else None
-            )
+            speed = np.linalg.norm(np.gradient(true_p, t, axis=0), axis=-1) if np.all(np.diff(t) > 0) else None
             if speed is not None:
                 series("speed_m_s", speed)
     if "phase" in arrays and t is not None and len(t):
@@ -208,12 +224,18 @@ def log_world(
     caps = _masked(arrays.get("capture_pos_w"), arrays.get("capture_mask"))
     if caps is not None and len(caps):
         static("captures", rr.Points3D(caps, colors=[255, 210, 0], radii=0.08))
+    recaps = _masked(arrays.get("revisit_capture_pos_w"), arrays.get("revisit_capture_mask"))
+    if recaps is not None and len(recaps):
+        static("captures_revisit", rr.Points3D(recaps, colors=[255, 140, 0], radii=0.08))
     cracks = _masked(arrays.get("crack_center_w"), arrays.get("crack_mask"))
     if cracks is not None and len(cracks):
         static("cracks/true", rr.Points3D(cracks, colors=[0, 0, 0], radii=0.15))
     faults = _masked(arrays.get("fault_pos_w"), arrays.get("fault_mask"))
     if faults is not None:
         static("cracks/found", rr.Points3D(faults, colors=[255, 0, 255], radii=0.12))
+    refined = _masked(arrays.get("refined_pos_w"), arrays.get("fault_mask"))
+    if refined is not None:
+        static("cracks/refined", rr.Points3D(refined, colors=[0, 200, 255], radii=0.12))
     static("info", rr.TextDocument(_info_text(name, info), media_type="text/markdown"))
     return rows
 
