@@ -1,0 +1,506 @@
+"""Estimation: Kalman filter vs filterpy, NEES consistency, complementary filter bounds, metrics, config."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from filterpy.kalman import KalmanFilter
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
+
+from uavjax import config as C
+from uavjax import estimation as E
+from uavjax import sensors as S
+from uavjax.config import ConfigError
+from uavjax.scene import wall_frames
+
+G = S.GRAVITY_MPS2
+
+
+def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> S.BuildingGeom:
+    poly = jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]] + [[x0, y1]] * 4)
+    p0, _, length, tangent, normal, wmask = wall_frames(poly, jnp.arange(8) < 4)
+    return S.BuildingGeom(
+        wall_p0_xy=p0,
+        wall_tangent_xy=tangent,
+        wall_normal_xy=normal,
+        wall_len_m=length,
+        wall_mask=wmask,
+        height_m=jnp.asarray(h),
+        box_center_w=jnp.array([[(x0 + x1) / 2, (y0 + y1) / 2, h / 2], [0, 0, -1000], [0, 0, -1000]]),
+        box_half_m=jnp.array([[(x1 - x0) / 2, (y1 - y0) / 2, h / 2], [0.01] * 3, [0.01] * 3]),
+        box_mask=jnp.array([True, False, False]),
+    )
+
+
+def ddt(fn, t):
+    """``(fn(t), d fn / dt)`` by forward-mode autodiff."""
+    t = jnp.asarray(t, jnp.result_type(float))
+    return jax.jvp(fn, (t,), (jnp.ones_like(t),))
+
+
+def body_rates(quat_fn, t):
+    """Angular velocity and acceleration (body frame) of an attitude trajectory ``quat_fn(t)``."""
+
+    def angvel(tt):
+        q, qd = ddt(quat_fn, tt)
+        return 2.0 * S.quat_mul(S.quat_conj(q), qd)[1:]
+
+    return ddt(angvel, t)
+
+
+# --------------------------------------------------------------------------- generic KF vs filterpy
+
+
+def test_kf_predict_update_match_filterpy_float64():
+    rng = np.random.default_rng(0)
+    n, m, k = 4, 2, 2
+    F = np.eye(n) + 0.1 * rng.normal(size=(n, n))
+    B = rng.normal(size=(n, m))
+    A = rng.normal(size=(n, n))
+    Q = 0.05 * A @ A.T
+    H = rng.normal(size=(k, n))
+    Ar = rng.normal(size=(k, k))
+    R = 0.5 * Ar @ Ar.T + 0.1 * np.eye(k)
+    x0 = rng.normal(size=n)
+    P0 = np.diag(rng.uniform(0.5, 2.0, size=n))
+
+    ref = KalmanFilter(dim_x=n, dim_z=k, dim_u=m)
+    ref.x, ref.P, ref.F, ref.B, ref.Q, ref.H, ref.R = x0.reshape(n, 1), P0.copy(), F, B, Q, H, R
+    with jax.enable_x64(True):
+        predict = jax.jit(E.kf_predict)
+        update = jax.jit(E.kf_update)
+        x, P = jnp.asarray(x0), jnp.asarray(P0)
+        assert x.dtype == jnp.float64
+        for step in range(40):
+            u = rng.normal(size=m)
+            z = rng.normal(size=k) * 3
+            active = step % 3 != 2
+            ref.predict(u=u.reshape(m, 1))
+            x, P = predict(x, P, jnp.asarray(F), jnp.asarray(B), jnp.asarray(u), jnp.asarray(Q))
+            np.testing.assert_allclose(x, ref.x.ravel(), rtol=1e-5, atol=1e-8)
+            np.testing.assert_allclose(P, ref.P, rtol=1e-5, atol=1e-8)
+            if active:
+                ref.update(z.reshape(k, 1))
+            x, P = update(x, P, jnp.asarray(z), jnp.asarray(H), jnp.asarray(R), active)
+            np.testing.assert_allclose(x, ref.x.ravel(), rtol=1e-5, atol=1e-8)
+            np.testing.assert_allclose(P, ref.P, rtol=1e-5, atol=1e-8)
+            np.testing.assert_array_equal(P, P.T)
+        assert np.linalg.eigvalsh(np.asarray(P)).min() > 0
+
+
+# --------------------------------------------------------------------------- NEES consistency
+
+DT = 0.02
+N_STEPS = 250
+N_SEEDS = 1000
+CHECK_STEPS = [N_STEPS // 2, N_STEPS - 1]
+
+
+def consistency_setup():
+    sens = S.SensorsConfig(gps=S.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0))
+    est = E.matched_estimation_config(sens, E.EstimationConfig(p0_pos_m=0.5, p0_vel_mps=0.2, att_sigma_rad=0.0))
+    return sens, est
+
+
+def simulate_ins(key, sens, est, geom):
+    """One world: a smooth random trajectory in front of the wall x = 0, the sensor models and
+    the Kalman filter fed with the true attitude. Returns per-step full and position NEES."""
+    kt, ks, ki, kl = jax.random.split(key, 4)
+    kt = jax.random.split(kt, 6)
+    amp = jnp.array([[0.2], [0.2], [0.1]]) * jax.random.normal(kt[0], (3, 3))
+    freq = 2 * jnp.pi * jax.random.uniform(kt[1], (3, 3), minval=0.1, maxval=1.0)
+    phase = jax.random.uniform(kt[2], (3, 3), maxval=2 * jnp.pi)
+    att_ph = jax.random.uniform(kt[3], (3,), maxval=2 * jnp.pi)
+    p = jnp.array([-8.0, 15.0, 8.0]) + jax.random.uniform(kt[4], (3,), minval=-2.0, maxval=2.0)
+    v = 0.2 * jax.random.normal(kt[5], (3,))
+
+    def quat_fn(t):
+        return S.quat_from_euler(
+            0.05 * jnp.sin(1.3 * t + att_ph[0]), 0.05 * jnp.sin(0.9 * t + att_ph[1]), 0.1 * jnp.sin(0.5 * t + att_ph[2])
+        )
+
+    sstate = S.init_sensor_state(ks, sens)
+    ins0 = E.ins_init(est, p, v)
+    e0 = jnp.sqrt(jnp.diag(ins0.P)[:6]) * jax.random.normal(ki, (6,))
+    ins = E.ins_init(est, p + e0[:3], v + e0[3:])
+
+    def body(carry, inp):
+        p, v, sstate, ins = carry
+        k, key = inp
+        t = k * DT
+        acc = jnp.sum(amp * jnp.sin(freq * t + phase), axis=-1)
+        q = quat_fn(t)
+        w, wd = body_rates(quat_fn, t)
+        truth = S.TrueState(pos_w=p, vel_w=v, quat_wxyz=q, angvel_b=w, acc_w=acc, angacc_b=wd)
+        s_next, rd = S.sensors_step(key, sens, sstate, truth, geom, k, DT)
+        ins = E.ins_update(est, ins, rd, q, geom)
+        x_true = E.true_ins_vector(sens, sstate, p, v)
+        out = (E.ins_nees(ins, x_true, "full"), E.ins_nees(ins, x_true, "pos"), ins.n_rejected, p)
+        _, f = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+        ins = E.ins_predict(est, ins, f, q, DT)
+        p, v = p + v * DT + 0.5 * acc * DT**2, v + acc * DT
+        return (p, v, s_next, ins), out
+
+    steps = jnp.arange(N_STEPS)
+    _, out = jax.lax.scan(body, (p, v, sstate, ins), (steps, jax.random.split(kl, N_STEPS)))
+    return out
+
+
+def run_consistency(est_list, n_seeds, seed=0):
+    sens, _ = consistency_setup()
+    geom = box_geom()
+    batched = C.stack(est_list)
+    n_cfg = len(est_list)
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_seeds)
+    run = jax.vmap(jax.vmap(simulate_ins, in_axes=(0, None, None, None)), in_axes=(None, None, 0, None))
+    batched = jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(float)), batched)
+    full, pos, rej, p_true = jax.jit(run)(keys, sens, batched, geom)  # (n_cfg, n_seeds, T)
+    assert full.shape == (n_cfg, n_seeds, N_STEPS)
+    # the trajectories stay in front of the wall x = 0 (0 < y < 30), well above the ground
+    p_true = np.asarray(p_true)
+    assert p_true[..., 0].max() < -1 and 2 < p_true[..., 1].min() and p_true[..., 1].max() < 28
+    assert p_true[..., 2].min() > 1
+    return np.asarray(full), np.asarray(pos), np.asarray(rej)
+
+
+def chi2_bounds(dof, n):
+    lo, hi = chi2.ppf([0.025, 0.975], dof * n) / n
+    return lo, hi
+
+
+def test_kalman_filter_is_nees_consistent_and_detects_overconfidence():
+    sens, est = consistency_setup()
+    suites = ["all", "baro_range"]
+    good = [E.with_suite(est, s) for s in suites]
+    scale = lambda c: c.replace(
+        q_accel_mps2_rthz=c.q_accel_mps2_rthz / 10,
+        q_bias_mps3_rthz=c.q_bias_mps3_rthz / 10,
+        q_baro_bias_m_rthz=c.q_baro_bias_m_rthz / 10,
+        r_baro_m=c.r_baro_m / 10,
+        r_range_m=c.r_range_m / 10,
+        gps_cov_m2=tuple(v / 100 for v in c.gps_cov_m2),
+    )
+    bad = [scale(good[0])]
+    with jax.enable_x64(True):
+        full, pos, rej = run_consistency(good + bad, N_SEEDS)
+    lo10, hi10 = chi2_bounds(10, N_SEEDS)
+    lo3, hi3 = chi2_bounds(3, N_SEEDS)
+    for i, name in enumerate(suites):
+        m_full, m_pos = full[i].mean(0), pos[i].mean(0)  # average over seeds, per step
+        frac_full = np.mean((m_full >= lo10) & (m_full <= hi10))
+        frac_pos = np.mean((m_pos >= lo3) & (m_pos <= hi3))
+        print(
+            f"{name}: avg NEES full {m_full[CHECK_STEPS]} in [{lo10:.2f}, {hi10:.2f}] (time mean {m_full.mean():.3f},"
+            f" {frac_full:.0%} of steps in bounds); pos {m_pos[CHECK_STEPS]} in [{lo3:.2f}, {hi3:.2f}]"
+            f" (time mean {m_pos.mean():.3f}, {frac_pos:.0%} of steps)"
+        )
+        # The per-step average over seeds is chi2(N n) / N when consistent. Errors are strongly
+        # correlated in time, so the test is made at two steps, not as a fraction of all steps.
+        assert np.all((m_full[CHECK_STEPS] >= lo10) & (m_full[CHECK_STEPS] <= hi10)), name
+        assert np.all((m_pos[CHECK_STEPS] >= lo3) & (m_pos[CHECK_STEPS] <= hi3)), name
+        assert abs(m_full.mean() / 10 - 1) < 0.05 and abs(m_pos.mean() / 3 - 1) < 0.05
+        assert rej[i, :, -1].mean() < 0.01  # the NIS gate practically never fires when consistent
+    m_bad = full[-1].mean(0)
+    frac_bad = np.mean((m_bad >= lo10) & (m_bad <= hi10))
+    print(f"10x too small noise: avg NEES full {m_bad[CHECK_STEPS]}, {frac_bad:.0%} of steps in bounds")
+    assert frac_bad < 0.05
+    assert np.median(m_bad) > 3 * hi10
+
+
+# --------------------------------------------------------------------------- complementary filter
+
+CF_DT = 0.01
+CF_STEPS = 3000
+
+
+def inspection_attitude(t, ph):
+    """Slow yaw turns of +90 deg (4 s each, at 5, 15, 25 s) and small roll/pitch oscillations."""
+    s = lambda x: jnp.where(x <= 0, 0.0, jnp.where(x >= 1, 1.0, x * x * (3 - 2 * x)))
+    yaw = ph[2] + 0.5 * jnp.pi * sum(s((t - t0) / 4.0) for t0 in (5.0, 15.0, 25.0))
+    roll = 0.1 * jnp.sin(2 * jnp.pi * t / 7.0 + ph[0])
+    pitch = 0.1 * jnp.sin(2 * jnp.pi * t / 9.0 + ph[1])
+    return S.quat_from_euler(roll, pitch, yaw)
+
+
+def inspection_accel(t, ph):
+    return jnp.stack(
+        [
+            0.1 * jnp.sin(2 * jnp.pi * t / 6.0 + ph[0]),
+            0.1 * jnp.cos(2 * jnp.pi * t / 8.0 + ph[1]),
+            0.05 * jnp.sin(2 * jnp.pi * t / 5.0 + ph[2]),
+        ]
+    )
+
+
+def run_cf(key, sens, cfcfg):
+    kp, ks, kl = jax.random.split(key, 3)
+    ph = jax.random.uniform(kp, (3,), maxval=2 * jnp.pi)
+    sstate = S.init_sensor_state(ks, sens)
+    geom = box_geom()
+
+    def truth_at(k):
+        t = k * CF_DT
+        qf = lambda tt: inspection_attitude(tt, ph)
+        w, wd = body_rates(qf, t)
+        return S.TrueState(
+            pos_w=jnp.array([-8.0, 15.0, 5.0]),
+            vel_w=jnp.zeros(3),
+            quat_wxyz=qf(t),
+            angvel_b=w,
+            acc_w=inspection_accel(t, ph),
+            angacc_b=wd,
+        )
+
+    keys = jax.random.split(kl, CF_STEPS)
+    s1, rd = S.sensors_step(keys[0], sens, sstate, truth_at(0.0), geom, 0, CF_DT)
+    g0, a0 = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+    cf = E.cf_init(cfcfg, a0, rd.mag_b, g0)
+
+    def body(carry, inp):
+        cf, ss = carry
+        k, key = inp
+        truth = truth_at(k * 1.0)
+        ss, rd = S.sensors_step(key, sens, ss, truth, geom, k, CF_DT)
+        g, a = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+        cf = E.cf_update(cfcfg, cf, g, a, rd.mag_b, CF_DT, rd.mag_due)
+        true_e = S.euler_from_quat(truth.quat_wxyz)
+        err = S.wrap_angle(cf.euler_rad - true_e)
+        raw_roll, raw_pitch = E.tilt_from_accel(a)
+        raw_err = S.wrap_angle(jnp.stack([raw_roll, raw_pitch]) - true_e[:2])
+        return (cf, ss), (err, E.attitude_error_rad(cf.quat_wxyz, truth.quat_wxyz), raw_err)
+
+    _, (err, att, raw) = jax.lax.scan(body, (cf, s1), (jnp.arange(1, CF_STEPS), keys[1:]))
+    return err, att, raw, sstate
+
+
+run_cf_batch = jax.jit(jax.vmap(run_cf, in_axes=(0, None, None)))
+
+
+def cf_bounds(sens, cfcfg, sstate, t):
+    """Per-world error bounds (rad) of roll/pitch and yaw from the noise settings and drawn biases."""
+    fz = S.fused_imu_noise(sens)
+    wa, wg = S.imu_weights(sens)
+    b_g = np.linalg.norm(np.asarray(wg @ sstate.gyro_bias_b), axis=-1)  # (W,)
+    b_a = np.linalg.norm(np.asarray(wa @ sstate.accel_bias_b), axis=-1)
+    dt = CF_DT
+
+    def filt_noise(sig_meas, tau):
+        k = dt / (tau + dt)
+        gyro = float(fz["gyro_noise_rps_rthz"]) * np.sqrt(dt) / np.sqrt(2 * k)  # gyro angle random walk
+        return np.sqrt(sig_meas**2 * k / (2 - k) + gyro**2)
+
+    sig_tilt = float(fz["accel_noise_mps2_rthz"]) / np.sqrt(dt) / G  # tilt noise of one accel sample
+    a_h, a_z = 0.1 * np.sqrt(2), 0.05  # max horizontal / vertical acceleration of the manoeuvre
+    tau_t, tau_y = cfcfg.tau_tilt_s, cfcfg.tau_yaw_s
+    init_t = np.arctan(a_h / (G - a_z)) + b_a[:, None] / G + 5 * sig_tilt
+    tilt = (
+        np.arctan(a_h / (G - a_z))
+        + tau_t * b_g[:, None]
+        + b_a[:, None] / G
+        + 5 * filt_noise(sig_tilt, tau_t)
+        + init_t * np.exp(-t / tau_t)
+        + 1e-3
+    )
+    mag = sens.mag
+    b_h = mag.field_uT * np.cos(mag.inclination_rad)
+    hard = np.linalg.norm(np.asarray(sstate.mag_hard_iron_b_uT), axis=-1)[:, None] / b_h
+    sig_yaw = mag.noise_uT / b_h
+    coupling = np.tan(mag.inclination_rad) * tilt
+    init_y = hard + 5 * sig_yaw + np.tan(mag.inclination_rad) * init_t
+    yaw = tau_y * b_g[:, None] + hard + coupling + 5 * filt_noise(sig_yaw, tau_y) + init_y * np.exp(-t / tau_y) + 1e-3
+    return tilt, yaw
+
+
+def test_complementary_filter_error_bounded_on_inspection_manoeuvre():
+    sens = S.SensorsConfig()
+    cfcfg = E.CFConfig()
+    n_w = 32
+    err, att, raw, sstate = run_cf_batch(jax.random.split(jax.random.PRNGKey(7), n_w), sens, cfcfg)
+    err, att = np.asarray(err), np.asarray(att)  # (W, T, 3), (W, T)
+    t = CF_DT * np.arange(1, CF_STEPS)[None, :]
+    tilt_b, yaw_b = cf_bounds(sens, cfcfg, sstate, t)
+    print(
+        f"CF: max |roll| {np.abs(err[..., 0]).max():.4f}, |pitch| {np.abs(err[..., 1]).max():.4f} rad "
+        f"(bound median {np.median(tilt_b[:, -1]):.4f}); max |yaw| {np.abs(err[..., 2]).max():.4f} "
+        f"(bound median {np.median(yaw_b[:, -1]):.4f})"
+    )
+    assert np.all(np.abs(err[..., 0]) <= tilt_b)
+    assert np.all(np.abs(err[..., 1]) <= tilt_b)
+    assert np.all(np.abs(err[..., 2]) <= yaw_b)
+    # the bound is not vacuous: well below the manoeuvre's own tilt (0.1 rad) and turns (pi/2)
+    assert np.median(tilt_b[:, -1]) < 0.05 and np.median(yaw_b[:, -1]) < 0.2
+    # the quaternion output is the same attitude: its error angle is at most the sum of the Euler errors
+    np.testing.assert_array_less(att, np.abs(err).sum(-1) + 1e-4)
+
+
+def test_complementary_filter_beats_accelerometer_tilt_under_vibration():
+    imu = S.ImuConfig(accel_noise_mps2_rthz=0.05)
+    sens = S.SensorsConfig(imu1=imu, imu2=imu.replace(lever_arm_b_m=(-0.06, -0.03, -0.01)))
+    err, _, raw, _ = run_cf_batch(jax.random.split(jax.random.PRNGKey(8), 32), sens, E.CFConfig())
+    rms_cf = np.sqrt(np.mean(np.asarray(err[:, 500:, :2]) ** 2))
+    rms_raw = np.sqrt(np.mean(np.asarray(raw[:, 500:]) ** 2))
+    print(f"tilt RMS: CF {rms_cf:.4f} rad, raw accelerometer {rms_raw:.4f} rad")
+    assert rms_cf < 0.25 * rms_raw
+
+
+@pytest.mark.parametrize("dt", [0.01, 0.004])
+def test_complementary_filter_time_constants_are_rate_independent(dt):
+    cfcfg = E.CFConfig(tau_tilt_s=1.0, tau_yaw_s=3.0, mag_declination_rad=0.3)
+    mag = S.MagConfig(noise_uT=0.0, declination_rad=0.3)
+    q_true = S.quat_from_euler(0.05, -0.03, 0.8)
+    accel = S.specific_force_b(
+        S.TrueState(jnp.zeros(3), jnp.zeros(3), q_true, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3)), jnp.zeros(3)
+    )
+    mag_b = S.mag_measure(jax.random.PRNGKey(0), mag, jnp.zeros(3), q_true)
+    # static alignment from one noise-free sample is exact
+    np.testing.assert_allclose(E.cf_init(cfcfg, accel, mag_b).euler_rad, [0.05, -0.03, 0.8], atol=1e-5)
+    truth = np.array([0.05, -0.03, 0.8])
+    step = jax.jit(lambda c: E.cf_update(cfcfg, c, jnp.zeros(3), accel, mag_b, dt))
+
+    def run(e0, tau):
+        e = truth + e0
+        cf = E.CFState(euler_rad=jnp.asarray(e), quat_wxyz=S.quat_from_euler(*e), gyro_prev_b=jnp.zeros(3))
+        for _ in range(int(round(tau / dt))):
+            cf = step(cf)
+        return np.asarray(cf.euler_rad) - truth
+
+    # after one time constant an initial error has decayed to exp(-1) of itself (any rate)
+    tilt_err = run(np.array([0.04, -0.03, 0.0]), cfcfg.tau_tilt_s)
+    np.testing.assert_allclose(tilt_err[:2], np.array([0.04, -0.03]) * np.exp(-1), rtol=0.03)
+    yaw_err = run(np.array([0.0, 0.0, 0.1]), cfcfg.tau_yaw_s)
+    np.testing.assert_allclose(yaw_err, [0.0, 0.0, 0.1 * np.exp(-1)], rtol=0.03, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- full estimator, suites
+
+
+def test_estimator_step_sweeps_suites_in_one_vmap():
+    dt, n_steps, per = 0.01, 1500, 2
+    sens = S.SensorsConfig()
+    est = E.matched_estimation_config(sens)
+    names = list(E.SUITES)
+    cfgs = C.stack([E.with_suite(est, s) for s in names for _ in range(per)])
+    n = len(names) * per
+    geom = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), box_geom())
+
+    def world(key, cfg, geom):
+        kp, ks, kl = jax.random.split(key, 3)
+        ph = jax.random.uniform(kp, (3,), maxval=2 * jnp.pi)
+        quat_fn = lambda t: S.quat_from_euler(
+            0.03 * jnp.sin(t + ph[0]), 0.03 * jnp.sin(0.7 * t + ph[1]), 0.1 * jnp.sin(0.3 * t)
+        )
+        pos_fn = lambda t: (
+            jnp.array([-8.0, 15.0, 5.0])
+            + jnp.stack([0.5 * jnp.sin(0.4 * t + ph[2]), 2.0 * jnp.sin(0.2 * t), 0.5 * jnp.sin(0.3 * t)])
+        )
+
+        def truth_at(t):
+            p, v = ddt(pos_fn, t)
+            acc = ddt(lambda tt: ddt(pos_fn, tt)[1], t)[1]
+            w, wd = body_rates(quat_fn, t)
+            return S.TrueState(pos_w=p, vel_w=v, quat_wxyz=quat_fn(t), angvel_b=w, acc_w=acc, angacc_b=wd)
+
+        ss = S.init_sensor_state(ks, sens)
+        keys = jax.random.split(kl, n_steps)
+        ss, rd = S.sensors_step(keys[0], sens, ss, truth_at(0.0), geom, 0, dt)
+        st = E.estimator_init(sens, cfg, rd, *ddt(pos_fn, 0.0))
+
+        def body(carry, inp):
+            st, ss = carry
+            k, key = inp
+            truth = truth_at(k * dt)
+            ss, rd = S.sensors_step(key, sens, ss, truth, geom, k, dt)
+            st = E.estimator_step(sens, cfg, st, rd, geom, dt)
+            P = st.ins.P
+            return (st, ss), (E.position_error_m(st.pos_w, truth.pos_w), P)
+
+        (st, _), (perr, Ps) = jax.lax.scan(body, (st, ss), (jnp.arange(n_steps), keys))
+        return st, perr, Ps
+
+    st, perr, Ps = jax.jit(jax.vmap(world))(jax.random.split(jax.random.PRNGKey(0), n), cfgs, geom)
+    assert st.ins.x.dtype == jnp.float32 and Ps.dtype == jnp.float32
+    # the float32 covariance stays exactly symmetric and positive definite at every step, in every suite
+    Ps = np.asarray(Ps, np.float64)
+    np.testing.assert_array_equal(Ps, np.swapaxes(Ps, -1, -2))
+    eig = np.linalg.eigvalsh(Ps)
+    print("min eig / max eig by suite", (eig[..., 0] / eig[..., -1]).reshape(len(names), -1).min(1))
+    assert eig[..., 0].min() > 0
+    final = np.asarray(perr[:, -1]).reshape(len(names), per)
+    acc = np.asarray(st.ins.n_accepted).reshape(len(names), per, 3)
+    P = np.asarray(st.ins.P)
+    assert np.all(np.isfinite(P)) and np.linalg.eigvalsh(P).min() > 0
+    table = {s: float(final[i].mean()) for i, s in enumerate(names)}
+    print("final position error by suite (m):", {k: round(v, 3) for k, v in table.items()})
+    for i, s in enumerate(names):
+        for j, sensor in enumerate(E.AIDING_SENSORS):
+            if sensor in E.SUITES[s]:
+                assert acc[i, :, j].min() > 0.9 * n_steps * dt * getattr(sens, sensor).rate_hz * (
+                    0.9 if sensor == "range" else 1
+                )
+            else:
+                assert acc[i, :, j].max() == 0
+    assert table["all"] < 1.5 and table["baro_range"] < table["imu_only"]
+    assert table["imu_only"] > 3 * table["all"]
+
+
+# --------------------------------------------------------------------------- metrics, config
+
+
+def test_metrics_against_scipy_and_hand_values():
+    rots = Rotation.random(10, random_state=3)
+    for a, b in zip(rots[:5], rots[5:], strict=True):
+        qa, qb = jnp.asarray(np.roll(a.as_quat(), 1)), jnp.asarray(np.roll(b.as_quat(), 1))
+        np.testing.assert_allclose(E.attitude_error_rad(qa, qb), (a.inv() * b).magnitude(), atol=1e-5)
+        np.testing.assert_allclose(E.attitude_error_rad(qa, -qa), 0.0, atol=1e-3)
+    P = jnp.diag(jnp.array([4.0, 1.0, 0.25]))
+    np.testing.assert_allclose(E.nees(jnp.array([2.0, 1.0, 0.5]), P), 3.0, rtol=1e-6)
+    np.testing.assert_allclose(E.position_error_m(jnp.array([3.0, 4.0, 0.0]), jnp.zeros(3)), 5.0)
+    ins = E.ins_init(E.EstimationConfig(p0_pos_m=2.0), jnp.zeros(3))
+    np.testing.assert_allclose(E.ins_nees(ins, jnp.zeros(10).at[0].set(2.0), "pos"), 1.0, rtol=1e-6)
+    with pytest.raises(ConfigError, match="block"):
+        E.ins_nees(ins, jnp.zeros(10), "attitude")
+
+
+def test_matched_defaults_and_suites():
+    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0}
+    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0}
+    assert set(E.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
+    d = E.EstimationConfig()
+    assert d.use_baro == d.use_range == d.use_gps == 0.0  # the paper's IMU-only baseline
+    m = E.matched_estimation_config(S.SensorsConfig(), d)
+    for f in (
+        "q_accel_mps2_rthz",
+        "q_bias_mps3_rthz",
+        "q_baro_bias_m_rthz",
+        "r_baro_m",
+        "r_range_m",
+        "p0_accel_bias_mps2",
+        "p0_baro_bias_m",
+    ):
+        np.testing.assert_allclose(float(getattr(m, f)), getattr(d, f), rtol=1e-5, err_msg=f)
+
+
+def test_bad_estimation_config_raises_naming_the_field():
+    with pytest.raises(ConfigError, match="r_baro_m"):
+        C.from_dict(E.EstimationConfig, {"r_baro_m": -0.1})
+    with pytest.raises(ConfigError, match="q_accel_mps2_rthz"):
+        C.from_dict(E.EstimationConfig, {"q_accel_mps2_rthz": -1.0})
+    with pytest.raises(ConfigError, match="gps_cov_m2"):
+        C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 2.0, 0.0, 1.0, 0.0, 1.0]})  # |corr| > 1
+    with pytest.raises(ConfigError, match="gps_cov_m2"):
+        C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.0, 0.0, -1.0, 0.0, 1.0]})
+    with pytest.raises(ConfigError, match="cf.tau_tilt_s"):
+        C.from_dict(E.EstimationConfig, {"cf": {"tau_tilt_s": -1.0}})
+    with pytest.raises(ConfigError, match="use_gps"):
+        C.from_dict(E.EstimationConfig, {"use_gps": 2.0})
+    with pytest.raises(ConfigError, match="p0_pos_m"):
+        E.EstimationConfig(p0_pos_m=-1.0).check()
+    with pytest.raises(ConfigError, match="suite"):
+        E.suite_flags("lidar_only")
+    with pytest.raises(ConfigError, match="sonar"):
+        E.sensor_flags(["baro", "sonar"])
+    with pytest.raises(ConfigError, match="gps_cov_m2"):
+        E.check_covariance("gps_cov_m2", np.array([[1.0, 0.5], [0.4, 1.0]]))
+    ok = C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.5, 0.0, 1.0, 0.0, 4.0], "use_baro": 1.0})
+    assert ok.use_baro == 1.0

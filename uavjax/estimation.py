@@ -1,0 +1,602 @@
+"""State estimation: complementary filter (attitude) and Kalman filter (position).
+
+Pure single-world JAX functions (``vmap`` over worlds; a sweep over filter
+settings or sensor suites is a ``vmap`` over a batched :class:`EstimationConfig`).
+They follow the dtype of their state: float32 in the simulation, float64 in tests.
+
+Kalman filter state ``x (10,)`` (see ``IDX_*``):
+``[pos_w (3) m, vel_w (3) m/s, accel_bias_b (3) m/s^2, baro_bias_m (1) m]``;
+``accel_bias_b`` is the bias of the fused accelerometer (:func:`uavjax.sensors.fuse_imus`)
+in the body frame. The attitude is not a Kalman state: the prediction rotates the
+specific force by the complementary filter's quaternion.
+
+Per tick the simulation calls :func:`estimator_step` with the tick's
+:class:`uavjax.sensors.Readings`; it runs, in this order, the Kalman prediction
+from the previous tick (with the previous tick's fused specific force and
+attitude), the complementary filter, and the aiding updates switched on by
+``use_baro``/``use_range``/``use_gps`` (0/1 floats) and due this tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from uavjax.config import ConfigError, param
+from uavjax.sensors import (
+    GRAVITY_MPS2,
+    BuildingGeom,
+    Readings,
+    SensorsConfig,
+    SensorState,
+    beam_dir_w,
+    beam_range,
+    euler_from_quat,
+    fuse_imus,
+    fused_accel_bias_b,
+    fused_imu_noise,
+    quat_conj,
+    quat_from_euler,
+    quat_from_rotvec,
+    quat_mul,
+    quat_normalize,
+    quat_to_rotmat,
+    wrap_angle,
+)
+
+N_STATES = 10
+IDX_POS = slice(0, 3)
+IDX_VEL = slice(3, 6)
+IDX_ACCEL_BIAS = slice(6, 9)
+IDX_BARO_BIAS = 9
+
+AIDING_SENSORS = ("baro", "range", "gps")
+SUITES: dict[str, tuple[str, ...]] = {
+    "imu_only": (),
+    "baro": ("baro",),
+    "range": ("range",),
+    "gps": ("gps",),
+    "baro_range": ("baro", "range"),
+    "all": ("baro", "range", "gps"),
+}
+"""Named aiding-sensor suites; ``imu_only`` (dead reckoning, the paper's setting) is the baseline."""
+
+
+# --------------------------------------------------------------------------- config
+
+
+@struct.dataclass
+class CFConfig:
+    """Complementary filter gains as time constants (rate-independent blend constants).
+
+    At a step of ``dt`` the gyro-propagated angle keeps weight
+    ``alpha = tau / (tau + dt)`` and the accelerometer (roll, pitch) or
+    magnetometer (yaw) angle gets ``1 - alpha``.
+    """
+
+    tau_tilt_s: float = param(2.0, lo=0.0, doc="roll/pitch time constant (0: accelerometer only), s")
+    tau_yaw_s: float = param(5.0, lo=0.0, doc="yaw time constant (0: magnetometer only), s")
+    mag_declination_rad: float = param(
+        0.0, lo=-math.pi, hi=math.pi, doc="assumed heading of the horizontal field from world +x, rad"
+    )
+
+
+@struct.dataclass
+class EstimationConfig:
+    """Kalman filter noise model, aiding switches and complementary filter gains (per world)."""
+
+    use_baro: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse barometric altitude, 0: ignore")
+    use_range: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse laser range to the known building, 0: ignore")
+    use_gps: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse GPS fixes, 0: ignore")
+    q_accel_mps2_rthz: float = param(
+        0.004 / math.sqrt(2), lo=0.0, doc="specific-force noise density of the fused IMU, m/s^2/sqrt(Hz)"
+    )
+    q_bias_mps3_rthz: float = param(
+        1e-4 / math.sqrt(2), lo=0.0, doc="accelerometer bias random walk density, m/s^3/sqrt(Hz)"
+    )
+    q_baro_bias_m_rthz: float = param(0.005, lo=0.0, doc="barometer bias random walk density, m/sqrt(Hz)")
+    att_sigma_rad: float = param(
+        0.005, lo=0.0, doc="tilt error of the attitude estimate, rad (horizontal acceleration noise, see ins_model)"
+    )
+    r_baro_m: float = param(0.1, lo=0.0, lo_open=True, doc="barometer noise sigma, m")
+    r_range_m: float = param(0.02, lo=0.0, lo_open=True, doc="laser range noise sigma, m")
+    gps_cov_m2: tuple = param(
+        (1.0, 0.0, 0.0, 1.0, 0.0, 4.0), doc="GPS covariance, upper triangle xx, xy, xz, yy, yz, zz, m^2"
+    )
+    p0_pos_m: float = param(0.1, lo=0.0, doc="initial position sigma per axis, m")
+    p0_vel_mps: float = param(0.1, lo=0.0, doc="initial velocity sigma per axis, m/s")
+    p0_accel_bias_mps2: float = param(0.02 / math.sqrt(2), lo=0.0, doc="initial accelerometer bias sigma, m/s^2")
+    p0_baro_bias_m: float = param(1.0, lo=0.0, doc="initial barometer bias sigma, m")
+    gate_nis: float = param(
+        25.0, lo=0.0, lo_open=True, doc="reject an aiding update whose NIS (chi-square) exceeds this"
+    )
+    cf: CFConfig = param(CFConfig())
+
+    def check(self, path: str = "") -> None:
+        p = f"{path}." if path else ""
+        for f in self.__dataclass_fields__.values():
+            v = getattr(self, f.name)
+            if f.name.startswith(("q_", "r_", "p0_")) and isinstance(v, (int, float)) and not v >= 0:
+                raise ConfigError(f"{p}{f.name}: must be >= 0 (a standard deviation), got {v!r}")
+        check_covariance(f"{p}gps_cov_m2", gps_cov_matrix(self.gps_cov_m2))
+
+
+def check_covariance(name: str, cov) -> None:
+    """Raise :class:`ConfigError` naming ``name`` unless ``cov`` is a finite symmetric PSD matrix.
+
+    Host-side check of concrete values; traced values (inside ``jit``) are skipped.
+    """
+    try:
+        m = np.asarray(cov, dtype=np.float64)
+    except jax.errors.TracerArrayConversionError:
+        return
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise ConfigError(f"{name}: expected a square matrix, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ConfigError(f"{name}: must be finite")
+    if not np.allclose(m, m.T, atol=1e-12 * max(1.0, float(np.abs(m).max()))):
+        raise ConfigError(f"{name}: not symmetric")
+    eig = np.linalg.eigvalsh(m)
+    if eig.min() < -1e-9 * max(1.0, float(eig.max())):
+        raise ConfigError(f"{name}: not positive semi-definite (smallest eigenvalue {eig.min():.3g})")
+
+
+def gps_cov_matrix(upper) -> jax.Array:
+    """``(3, 3)`` GPS covariance from its 6 upper-triangle entries (xx, xy, xz, yy, yz, zz)."""
+    if len(upper) != 6:
+        raise ConfigError(f"gps_cov_m2: expected 6 numbers (xx, xy, xz, yy, yz, zz), got {len(upper)}")
+    xx, xy, xz, yy, yz, zz = (jnp.asarray(v) for v in upper)
+    return jnp.stack([jnp.stack([xx, xy, xz]), jnp.stack([xy, yy, yz]), jnp.stack([xz, yz, zz])])
+
+
+def suite_flags(name: str) -> dict[str, float]:
+    """``{'use_baro', 'use_range', 'use_gps'}`` 0/1 floats of a named suite in :data:`SUITES`."""
+    if name not in SUITES:
+        raise ConfigError(f"estimation.suite: unknown suite {name!r} (known: {', '.join(SUITES)})")
+    return sensor_flags(SUITES[name])
+
+
+def sensor_flags(sensors) -> dict[str, float]:
+    """0/1 switches turning on exactly the aiding sensors named in ``sensors``."""
+    for s in sensors:
+        if s not in AIDING_SENSORS:
+            raise ConfigError(f"estimation.sensors: unknown aiding sensor {s!r} (known: {', '.join(AIDING_SENSORS)})")
+    return {f"use_{s}": float(s in sensors) for s in AIDING_SENSORS}
+
+
+def with_suite(cfg: EstimationConfig, name: str) -> EstimationConfig:
+    """``cfg`` with the aiding switches of suite ``name``."""
+    return cfg.replace(**suite_flags(name))
+
+
+def matched_estimation_config(sens: SensorsConfig, base: EstimationConfig | None = None) -> EstimationConfig:
+    """``base`` with process/measurement noise and initial bias sigmas matched to ``sens``.
+
+    GPS covariance uses the open-sky sigmas (the multipath terms are not modelled),
+    position/velocity initial sigmas and CF gains are kept from ``base``.
+    """
+    base = EstimationConfig() if base is None else base
+    fz = fused_imu_noise(sens)
+    sh2, sv2 = sens.gps.noise_h_m**2, sens.gps.noise_v_m**2
+    return base.replace(
+        q_accel_mps2_rthz=fz["accel_noise_mps2_rthz"],
+        q_bias_mps3_rthz=fz["accel_bias_rw_mps3_rthz"],
+        q_baro_bias_m_rthz=sens.baro.bias_rw_m_rthz,
+        r_baro_m=sens.baro.noise_m,
+        r_range_m=sens.range.noise_m,
+        gps_cov_m2=(sh2, 0.0 * sh2, 0.0 * sh2, sh2, 0.0 * sh2, sv2),
+        p0_accel_bias_mps2=fz["accel_bias_sigma_mps2"],
+        p0_baro_bias_m=sens.baro.bias_sigma_m,
+    )
+
+
+# --------------------------------------------------------------------------- complementary filter
+
+
+@struct.dataclass
+class CFState:
+    """Complementary filter state."""
+
+    euler_rad: jax.Array  # (3,) rad, roll, pitch, yaw (z-y'-x'', body-to-world)
+    quat_wxyz: jax.Array  # (4,) unit, body-to-world, same attitude as euler_rad
+    gyro_prev_b: jax.Array  # (3,) rad/s, previous gyro sample (trapezoidal integration)
+
+
+def tilt_from_accel(accel_b: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Roll and pitch (rad) that make specific force ``accel_b (3,)`` point along body +z."""
+    roll = jnp.arctan2(accel_b[1], accel_b[2])
+    pitch = jnp.arctan2(-accel_b[0], jnp.sqrt(accel_b[1] ** 2 + accel_b[2] ** 2))
+    return roll, pitch
+
+
+def yaw_from_mag(mag_b: jax.Array, roll, pitch, declination_rad) -> jax.Array:
+    """Tilt-compensated heading (rad) from a magnetometer sample ``(3,)`` and roll, pitch."""
+    cr, sr, cp, sp = jnp.cos(roll), jnp.sin(roll), jnp.cos(pitch), jnp.sin(pitch)
+    mx, my, mz = mag_b[0], mag_b[1], mag_b[2]
+    lx = cp * mx + sp * (sr * my + cr * mz)
+    ly = cr * my - sr * mz
+    return wrap_angle(declination_rad - jnp.arctan2(ly, lx))
+
+
+def _cf_cfg(cfg) -> CFConfig:
+    return cfg.cf if isinstance(cfg, EstimationConfig) else cfg
+
+
+def cf_init(cfg, accel_b: jax.Array, mag_b: jax.Array, gyro_b: jax.Array | None = None) -> CFState:
+    """Attitude from one accelerometer and magnetometer sample (static alignment).
+
+    Args:
+      cfg: :class:`CFConfig` (or an :class:`EstimationConfig`, whose ``cf`` is used).
+      accel_b (3,) m/s^2, mag_b (3,) uT, gyro_b (3,) rad/s (default zeros): body frame.
+    """
+    cfg = _cf_cfg(cfg)
+    roll, pitch = tilt_from_accel(accel_b)
+    yaw = yaw_from_mag(mag_b, roll, pitch, cfg.mag_declination_rad)
+    gyro_b = jnp.zeros_like(accel_b) if gyro_b is None else gyro_b
+    return CFState(
+        euler_rad=jnp.stack([roll, pitch, yaw]),
+        quat_wxyz=quat_normalize(quat_from_euler(roll, pitch, yaw)),
+        gyro_prev_b=gyro_b,
+    )
+
+
+def cf_update(cfg, state: CFState, gyro_b, accel_b, mag_b, dt, mag_due=True) -> CFState:
+    """One complementary filter step.
+
+    The attitude is propagated by the gyro (trapezoidal rate, quaternion
+    exponential), then roll/pitch are pulled toward the accelerometer's with
+    gain ``dt / (tau_tilt + dt)`` and yaw toward the tilt-compensated
+    magnetometer heading with gain ``dt / (tau_yaw + dt)`` (zero where
+    ``mag_due`` is false).
+
+    Args:
+      cfg: :class:`CFConfig` (or an :class:`EstimationConfig`).
+      gyro_b (3,) rad/s, accel_b (3,) m/s^2 specific force, mag_b (3,) uT: body frame.
+      dt: s since the previous update.
+    """
+    cfg = _cf_cfg(cfg)
+    w = 0.5 * (state.gyro_prev_b + gyro_b)
+    q_pred = quat_mul(state.quat_wxyz, quat_from_rotvec(w * dt))
+    roll_p, pitch_p, yaw_p = euler_from_quat(q_pred)
+    roll_a, pitch_a = tilt_from_accel(accel_b)
+    k_tilt = dt / (cfg.tau_tilt_s + dt)
+    roll = wrap_angle(roll_p + k_tilt * wrap_angle(roll_a - roll_p))
+    pitch = pitch_p + k_tilt * (pitch_a - pitch_p)
+    yaw_m = yaw_from_mag(mag_b, roll, pitch, cfg.mag_declination_rad)
+    k_yaw = dt / (cfg.tau_yaw_s + dt) * jnp.asarray(mag_due, jnp.result_type(dt, float))
+    yaw = wrap_angle(yaw_p + k_yaw * wrap_angle(yaw_m - yaw_p))
+    return CFState(
+        euler_rad=jnp.stack([roll, pitch, yaw]),
+        quat_wxyz=quat_normalize(quat_from_euler(roll, pitch, yaw)),
+        gyro_prev_b=gyro_b,
+    )
+
+
+# --------------------------------------------------------------------------- generic Kalman filter
+
+
+def symmetrize(P: jax.Array) -> jax.Array:
+    """``(P + P^T) / 2``."""
+    return 0.5 * (P + P.T)
+
+
+def kf_predict(x, P, F, B, u, Q):
+    """Linear Kalman prediction ``x = F x + B u``, ``P = F P F^T + Q`` (symmetrised).
+
+    Shapes: x (n,), P (n, n), F (n, n), B (n, m), u (m,), Q (n, n).
+    """
+    x = F @ x + B @ u
+    P = symmetrize(F @ P @ F.T + Q)
+    return x, P
+
+
+def _solve(S, b):
+    """``S^-1 b`` for a small SPD ``S (k, k)``; a division when ``k == 1`` (the scalar aiding sensors)."""
+    if S.shape == (1, 1):
+        return b / S[0, 0]
+    return jnp.linalg.solve(S, b)
+
+
+def _update(x, P, z, H, R, active):
+    y = z - H @ x
+    S = symmetrize(H @ P @ H.T + R)
+    PHt = P @ H.T
+    K = _solve(S, PHt.T).T
+    nis = y @ _solve(S, y)
+    ikh = jnp.eye(x.shape[0], dtype=P.dtype) - K @ H
+    P_new = symmetrize(ikh @ P @ ikh.T + K @ R @ K.T)  # Joseph form
+    on = jnp.asarray(active).astype(bool)
+    return jnp.where(on, x + K @ y, x), jnp.where(on, P_new, P), nis
+
+
+def kf_update(x, P, z, H, R, active=True):
+    """Kalman measurement update in Joseph form; skipped (no branch) where ``active`` is false.
+
+    Shapes: x (n,), P (n, n), z (k,), H (k, n), R (k, k); active: () bool.
+    Returns the updated ``(x, P)`` (``P`` symmetrised), or the inputs where inactive.
+    """
+    x_new, P_new, _ = _update(x, P, z, H, R, active)
+    return x_new, P_new
+
+
+def nis(x, P, z, H, R) -> jax.Array:
+    """Normalised innovation squared ``y^T S^-1 y`` of a prospective update."""
+    return _update(x, P, z, H, R, False)[2]
+
+
+# --------------------------------------------------------------------------- INS Kalman filter
+
+
+@struct.dataclass
+class INSState:
+    """Kalman filter state (see the module docstring for the layout of ``x``)."""
+
+    x: jax.Array  # (10,) pos_w m, vel_w m/s, accel_bias_b m/s^2, baro_bias m
+    P: jax.Array  # (10, 10) covariance
+    nis: jax.Array  # (3,) NIS of the last attempted baro, range, GPS update
+    n_accepted: jax.Array  # (3,) int32, updates applied per aiding sensor
+    n_rejected: jax.Array  # (3,) int32, updates rejected by the NIS gate
+
+    @property
+    def pos_w(self):
+        return self.x[..., IDX_POS]
+
+    @property
+    def vel_w(self):
+        return self.x[..., IDX_VEL]
+
+
+def ins_init(cfg: EstimationConfig, pos_w, vel_w=None, dtype=None) -> INSState:
+    """Filter at a known start: ``x = [pos_w, vel_w, 0, 0]``, ``P = diag(p0_*^2)``."""
+    pos_w = jnp.asarray(pos_w, dtype)
+    dtype = pos_w.dtype
+    vel_w = jnp.zeros(3, dtype) if vel_w is None else jnp.asarray(vel_w, dtype)
+    sig = jnp.concatenate(
+        [
+            jnp.full(3, cfg.p0_pos_m, dtype),
+            jnp.full(3, cfg.p0_vel_mps, dtype),
+            jnp.full(3, cfg.p0_accel_bias_mps2, dtype),
+            jnp.full(1, cfg.p0_baro_bias_m, dtype),
+        ]
+    )
+    return INSState(
+        x=jnp.concatenate([pos_w, vel_w, jnp.zeros(4, dtype)]),
+        P=jnp.diag(sig**2),
+        nis=jnp.zeros(3, dtype),
+        n_accepted=jnp.zeros(3, jnp.int32),
+        n_rejected=jnp.zeros(3, jnp.int32),
+    )
+
+
+def ins_model(cfg: EstimationConfig, accel_b, quat_wxyz, dt, dtype=jnp.float32):
+    """Discrete INS model over ``dt``: ``(F (10,10), B (10,3), u (3,), Q (10,10))``.
+
+    ``u = R f + g_w`` is the world acceleration from the fused specific force
+    ``accel_b``; the bias column of ``F`` removes ``R b``. ``Q`` is the exact
+    discretisation of specific-force noise held constant over the step
+    (variance ``q^2 / dt``), bias random walks ``q_b^2 dt``.
+
+    The attitude comes from the complementary filter, whose tilt error
+    ``att_sigma_rad`` tilts gravity into a horizontal acceleration error of std
+    ``g * att_sigma_rad`` correlated over ``cf.tau_tilt_s``; it is added to the
+    horizontal specific-force noise as white noise of the same low-frequency
+    power, density ``g * att_sigma_rad * sqrt(2 * tau_tilt)``. Set it to 0 when
+    the filter is fed the true attitude.
+    """
+    rot = quat_to_rotmat(quat_wxyz).astype(dtype)
+    dt = jnp.asarray(dt, dtype)
+    eye = jnp.eye(3, dtype=dtype)
+    F = jnp.eye(N_STATES, dtype=dtype)
+    F = F.at[IDX_POS, IDX_VEL].set(dt * eye)
+    F = F.at[IDX_POS, IDX_ACCEL_BIAS].set(-0.5 * dt**2 * rot)
+    F = F.at[IDX_VEL, IDX_ACCEL_BIAS].set(-dt * rot)
+    B = jnp.zeros((N_STATES, 3), dtype).at[IDX_POS].set(0.5 * dt**2 * eye).at[IDX_VEL].set(dt * eye)
+    u = rot @ jnp.asarray(accel_b, dtype) + jnp.array([0.0, 0.0, -GRAVITY_MPS2], dtype)
+    tau = jnp.maximum(jnp.asarray(cfg.cf.tau_tilt_s, dtype), dt)
+    q_att = 2.0 * tau * (GRAVITY_MPS2 * jnp.asarray(cfg.att_sigma_rad, dtype)) ** 2
+    qa = jnp.asarray(cfg.q_accel_mps2_rthz, dtype) ** 2 + q_att * jnp.array([1.0, 1.0, 0.0], dtype)
+    qd = jnp.diag(qa)
+    Q = jnp.zeros((N_STATES, N_STATES), dtype)
+    Q = Q.at[IDX_POS, IDX_POS].set(0.25 * dt**3 * qd)
+    Q = Q.at[IDX_POS, IDX_VEL].set(0.5 * dt**2 * qd)
+    Q = Q.at[IDX_VEL, IDX_POS].set(0.5 * dt**2 * qd)
+    Q = Q.at[IDX_VEL, IDX_VEL].set(dt * qd)
+    Q = Q.at[IDX_ACCEL_BIAS, IDX_ACCEL_BIAS].set(dt * jnp.asarray(cfg.q_bias_mps3_rthz, dtype) ** 2 * eye)
+    Q = Q.at[IDX_BARO_BIAS, IDX_BARO_BIAS].set(dt * jnp.asarray(cfg.q_baro_bias_m_rthz, dtype) ** 2)
+    return F, B, u, Q
+
+
+def ins_predict(cfg: EstimationConfig, state: INSState, accel_b, quat_wxyz, dt) -> INSState:
+    """Propagate over ``dt`` s with the fused specific force ``accel_b (3,)`` (body, at the CoM)
+    sampled at the start of the step and the attitude estimate ``quat_wxyz`` at that time."""
+    F, B, u, Q = ins_model(cfg, accel_b, quat_wxyz, dt, state.x.dtype)
+    x, P = kf_predict(state.x, state.P, F, B, u, Q)
+    return state.replace(x=x, P=P)
+
+
+def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
+    """Update for aiding sensor ``i`` (0 baro, 1 range, 2 GPS) behind the NIS gate."""
+    x_new, P_new, value = _update(state.x, state.P, z, H, R, True)
+    active = jnp.asarray(active).astype(bool)
+    ok = active & (value <= cfg.gate_nis)
+    x = jnp.where(ok, x_new, state.x)
+    P = jnp.where(ok, P_new, state.P)
+    return state.replace(
+        x=x,
+        P=P,
+        nis=state.nis.at[i].set(jnp.where(active, value, state.nis[i])),
+        n_accepted=state.n_accepted.at[i].add(ok.astype(jnp.int32)),
+        n_rejected=state.n_rejected.at[i].add((active & ~ok).astype(jnp.int32)),
+    )
+
+
+def _on(flag) -> jax.Array:
+    return jnp.asarray(flag) > 0.5
+
+
+def ins_update_baro(cfg: EstimationConfig, state: INSState, alt_m, active=True) -> INSState:
+    """Barometric altitude update ``z = pos_z + baro_bias`` (where ``active`` and ``use_baro``)."""
+    dtype = state.x.dtype
+    H = jnp.zeros((1, N_STATES), dtype).at[0, 2].set(1.0).at[0, IDX_BARO_BIAS].set(1.0)
+    R = jnp.reshape(jnp.asarray(cfg.r_baro_m, dtype) ** 2, (1, 1))
+    z = jnp.reshape(jnp.asarray(alt_m, dtype), (1,))
+    return _gated(cfg, state, 0, z, H, R, jnp.asarray(active).astype(bool) & _on(cfg.use_baro))
+
+
+def ins_update_range(
+    cfg: EstimationConfig, state: INSState, range_m, hit, quat_wxyz, geom: BuildingGeom, active=True
+) -> INSState:
+    """Laser range update (EKF) against the known building along body +x of ``quat_wxyz``.
+
+    Linearised at the estimated position: ``H = d range / d pos``; applied where
+    ``active``, ``use_range``, the sensor reported a hit and the predicted beam
+    hits a surface too.
+    """
+    dtype = state.x.dtype
+    pred, grad, hit_pred = beam_range(state.x[IDX_POS], beam_dir_w(quat_wxyz).astype(dtype), geom)
+    H = jnp.zeros((1, N_STATES), dtype).at[0, IDX_POS].set(grad)
+    R = jnp.reshape(jnp.asarray(cfg.r_range_m, dtype) ** 2, (1, 1))
+    z = jnp.reshape(jnp.asarray(range_m, dtype) - pred + grad @ state.x[IDX_POS], (1,))
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_range) & jnp.asarray(hit) & hit_pred
+    return _gated(cfg, state, 1, z, H, R, on)
+
+
+def ins_update_gps(cfg: EstimationConfig, state: INSState, pos_w, active=True) -> INSState:
+    """GPS position update ``z = pos_w`` with covariance ``gps_cov_m2`` (where ``active`` and ``use_gps``)."""
+    dtype = state.x.dtype
+    H = jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
+    R = gps_cov_matrix(cfg.gps_cov_m2).astype(dtype)
+    return _gated(cfg, state, 2, jnp.asarray(pos_w, dtype), H, R, jnp.asarray(active).astype(bool) & _on(cfg.use_gps))
+
+
+def ins_update(cfg: EstimationConfig, state: INSState, readings: Readings, quat_wxyz, geom: BuildingGeom) -> INSState:
+    """All aiding updates of one tick: baro, range, GPS, each where due and switched on."""
+    state = ins_update_baro(cfg, state, readings.baro_alt_m, readings.baro_due)
+    state = ins_update_range(cfg, state, readings.range_m, readings.range_hit, quat_wxyz, geom, readings.range_due)
+    return ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due)
+
+
+# --------------------------------------------------------------------------- full estimator (sim-facing)
+
+
+@struct.dataclass
+class EstimatorState:
+    """Complementary filter + Kalman filter of one world."""
+
+    cf: CFState
+    ins: INSState
+    accel_prev_b: jax.Array  # (3,) m/s^2, fused specific force of the previous tick (next prediction's input)
+    quat_prev_wxyz: jax.Array  # (4,) attitude estimate of the previous tick
+    dt_scale: jax.Array  # () 0 before the first step (no prediction), then 1
+
+    @property
+    def pos_w(self):
+        """(3,) m, estimated position, world frame."""
+        return self.ins.x[..., IDX_POS]
+
+    @property
+    def vel_w(self):
+        """(3,) m/s, estimated velocity, world frame."""
+        return self.ins.x[..., IDX_VEL]
+
+    @property
+    def quat_wxyz(self):
+        """(4,) estimated attitude, body-to-world."""
+        return self.cf.quat_wxyz
+
+    @property
+    def euler_rad(self):
+        """(3,) rad, estimated roll, pitch, yaw."""
+        return self.cf.euler_rad
+
+
+def estimator_init(
+    sens: SensorsConfig, cfg: EstimationConfig, readings: Readings, pos_w, vel_w=None, dtype=None
+) -> EstimatorState:
+    """Estimator at a known start position (e.g. home) aligned from one tick's readings."""
+    gyro, accel = fuse_imus(sens, readings.gyro_b, readings.accel_b)
+    ins = ins_init(cfg, pos_w, vel_w, dtype)
+    dtype = ins.x.dtype
+    cf = cf_init(cfg.cf, accel.astype(dtype), readings.mag_b.astype(dtype), gyro.astype(dtype))
+    return EstimatorState(
+        cf=cf,
+        ins=ins,
+        accel_prev_b=accel.astype(dtype),
+        quat_prev_wxyz=cf.quat_wxyz,
+        dt_scale=jnp.zeros((), dtype),
+    )
+
+
+def estimator_step(
+    sens: SensorsConfig,
+    cfg: EstimationConfig,
+    state: EstimatorState,
+    readings: Readings,
+    geom: BuildingGeom,
+    dt,
+    angacc_b=None,
+) -> EstimatorState:
+    """One control tick: predict from the previous tick, CF update, aiding updates.
+
+    The returned estimate refers to the time of ``readings``.
+
+    Args:
+      sens: sensor config (lever arms and noise weights for the IMU fusion).
+      readings: this tick's :class:`~uavjax.sensors.Readings`.
+      geom: known building geometry (range updates).
+      dt: tick period, s.
+      angacc_b: optional (3,) rad/s^2 angular acceleration estimate for the lever-arm
+        compensation (not needed with mounts symmetric about the CoM).
+    """
+    dtype = state.ins.x.dtype
+    gyro, accel = fuse_imus(sens, readings.gyro_b.astype(dtype), readings.accel_b.astype(dtype), angacc_b)
+    ins = ins_predict(cfg, state.ins, state.accel_prev_b, state.quat_prev_wxyz, dt * state.dt_scale)
+    cf = cf_update(cfg.cf, state.cf, gyro, accel, readings.mag_b.astype(dtype), dt, readings.mag_due)
+    ins = ins_update(cfg, ins, readings, cf.quat_wxyz, geom)
+    return EstimatorState(cf=cf, ins=ins, accel_prev_b=accel, quat_prev_wxyz=cf.quat_wxyz, dt_scale=jnp.ones((), dtype))
+
+
+# --------------------------------------------------------------------------- metrics
+
+
+def true_ins_vector(sens: SensorsConfig, sstate: SensorState, pos_w, vel_w) -> jax.Array:
+    """True value ``(10,)`` of the Kalman state from the truth and the sensor error state."""
+    return jnp.concatenate(
+        [jnp.asarray(pos_w), jnp.asarray(vel_w), fused_accel_bias_b(sens, sstate), sstate.baro_bias_m[None]]
+    )
+
+
+def position_error_m(est_pos_w, true_pos_w) -> jax.Array:
+    """Euclidean position error (m), over the last axis."""
+    return jnp.linalg.norm(jnp.asarray(est_pos_w) - jnp.asarray(true_pos_w), axis=-1)
+
+
+def nees(err: jax.Array, P: jax.Array) -> jax.Array:
+    """Normalised estimation error squared ``e^T P^-1 e`` of ``err (n,)`` with covariance ``P (n, n)``."""
+    return err @ jnp.linalg.solve(P, err)
+
+
+def ins_nees(state: INSState, x_true: jax.Array, block: str = "pos") -> jax.Array:
+    """NEES of the Kalman filter against the true state vector (:func:`true_ins_vector`).
+
+    ``block='pos'``: position only (chi-square with 3 dof when consistent);
+    ``block='full'``: all 10 states (10 dof).
+    """
+    e = state.x - x_true
+    if block == "pos":
+        return nees(e[IDX_POS], state.P[IDX_POS, IDX_POS])
+    if block == "full":
+        return nees(e, state.P)
+    raise ConfigError(f"nees.block: unknown block {block!r} (known: pos, full)")
+
+
+def attitude_error_rad(q_a: jax.Array, q_b: jax.Array) -> jax.Array:
+    """Angle (rad, in [0, pi]) of the rotation between two quaternions ``(..., 4)``."""
+    q_a = q_a / jnp.linalg.norm(q_a, axis=-1, keepdims=True)
+    q_b = q_b / jnp.linalg.norm(q_b, axis=-1, keepdims=True)
+    d = quat_mul(quat_conj(q_a), q_b)
+    return 2.0 * jnp.arctan2(jnp.linalg.norm(d[..., 1:], axis=-1), jnp.abs(d[..., 0]))
