@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 
 import jax
@@ -211,7 +212,7 @@ def test_inspection_route(style):
         alts, counts = np.unique(np.round(pos[cap, 2], 4), return_counts=True)
         alts = alts[counts >= 4]  # laps (climb waypoints between laps are single)
         n_ref, above, step = _lap_reference(float(scn.height_m[w]), cfg, vfov, pitch)
-        assert len(alts) == n_ref == route.n_laps[w]
+        assert len(alts) == n_ref == route.n_laps[w] and not route.laps_capped[w]
         assert abs(alts[0] - cfg.min_alt_m) < 1e-4
         assert alts[-1] + above >= float(scn.height_m[w]) - 1e-3
         assert (np.diff(alts) <= step + 1e-3).all()
@@ -227,6 +228,9 @@ def test_inspection_route(style):
         err, straight = _yaw_errors_on_straight(pos[cap], yaw[cap], fp)
         n_straight += straight.sum()
         assert err.max() < 5.0, (w, err.max())
+        # Away from corners every style keeps the full Euclidean stand-off.
+        on_straight = shapely.distance(shapely.points(pos[cap][straight][:, :2]), fp)
+        assert on_straight.min() >= cfg.buffer_m - 1e-3
     assert n_straight > 1000
 
 
@@ -278,6 +282,10 @@ def test_default_waypoints_fit_largest_scenes():
     for cam in (CAM_A, CAM_B):
         route = _plan_batch(scn, cfg, vfov_of(cam), 0.0)
         assert not bool(route.overflow.any()), int(route.n.max())
+        assert not bool(route.laps_capped.any())
+    # A narrow camera needs more laps than max_laps: flagged, still ending at the roof line.
+    route = np_tree(_plan_batch(scn, cfg, math.radians(10.0), 0.0))
+    assert route.laps_capped.all() and (route.n_laps == cfg.max_laps).all()
     dense = pl.RouteConfig(spacing_m=0.05)
     route = _plan_batch(scn, dense, vfov_of(CAM_A), 0.0)
     assert bool(route.overflow.all()) and (np.asarray(route.n) == dense.max_waypoints).all()
@@ -393,6 +401,32 @@ def test_fault_visits_match_networkx():
         nn_cost += cost(cur, 0)
         assert ours <= nn_cost + 1e-3
     assert n_checked_vp >= 8
+
+
+def test_tour_order_vs_brute_force():
+    """Nearest neighbour + 2-opt vs the optimal closed tour (all permutations) on random points."""
+    rng = np.random.default_rng(0)
+    nf, trials = 6, 100
+    order = jax.jit(jax.vmap(lambda c, a: pl.tour_order(c, a, nf * nf + 1)))
+    pts = rng.uniform(0.0, 50.0, (trials, nf + 1, 2))
+    cost = np.linalg.norm(pts[:, :, None] - pts[:, None], axis=-1)
+    active = rng.uniform(size=(trials, nf)) < 0.8
+    seq, k = np_tree(order(jnp.asarray(cost, jnp.float32), jnp.asarray(active)))
+    optimal = 0
+    for t in range(trials):
+        tour = list(seq[t][: k[t] + 2])
+        nodes = [int(i) + 1 for i in np.nonzero(active[t])[0]]
+        assert tour[0] == 0 and tour[-1] == 0 and sorted(tour[1:-1]) == nodes
+        length = lambda p: sum(cost[t][a, b] for a, b in zip(p[:-1], p[1:], strict=True))
+        best = min(length([0, *p, 0]) for p in itertools.permutations(nodes))
+        left, cur, nn = set(nodes), 0, [0]
+        while left:
+            cur = min(left, key=lambda j: cost[t][cur, j])
+            left.remove(cur)
+            nn.append(cur)
+        assert best - 1e-3 <= length(tour) <= length([*nn, 0]) + 1e-3
+        optimal += length(tour) <= best + 1e-3
+    assert optimal >= 0.9 * trials, optimal
 
 
 # ----------------------------------------------------------------------------- coverage

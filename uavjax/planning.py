@@ -42,14 +42,14 @@ Coverage (:func:`coverage`)
   ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
   a head-on GSD equals ``uavjax.camera.gsd_m``).
 
-Capture interval default (2 s, the paper flies 10 s): at 2 m/s that is a
-capture every 4 m along a lap. With a GSD limit of ~1.5x the head-on GSD at
-the stand-off (e.g. 15 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px;
-27 mm/px for 256 px / 60 deg, head-on 18 mm/px) each capture sees a disc of
-radius ~2.5-3.3 m on the wall, so 4 m along-lap and the overlap-0.3 lap
-spacing (2.4-4.2 m) leave no gaps; tests/test_planning.py measures coverage
->= 0.9 for both cameras (and far less at 10 s). A max GSD of 5 mm/px cannot
-be met at a 4 m stand-off with such cameras (it needs <= 1.6 m).
+Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
+4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
+(18.75 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px; 27 mm/px for
+256 px / 60 deg, head-on 18 mm/px) each capture images a wall disc of radius
+~2.8 m sharply; captures 4 m apart and laps 2.4-4.2 m apart (overlap 0.3)
+then cover the walls of a 20 x 12 x 10 m block to 0.96 / 0.95, against 0.40 /
+0.35 at 10 s (tests/test_planning.py). A max GSD of 5 mm/px is out of reach
+at a 4 m stand-off with these cameras (640 px / 90 deg needs <= 1.6 m).
 """
 
 from __future__ import annotations
@@ -143,6 +143,7 @@ class Route:
     n: jax.Array  # () int32, number of valid waypoints
     overflow: jax.Array  # () bool, the route needed more than N waypoints (it is truncated)
     n_laps: jax.Array  # () int32, inspection laps (0 for a fault-visit route)
+    laps_capped: jax.Array  # () bool, more than max_laps laps were needed (the roof line is not reached)
     fault_skipped: jax.Array  # (max_faults,) bool, faults with no collision-free path (visits only)
 
 
@@ -422,7 +423,8 @@ def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
     roof line, at most ``(1 - overlap)`` times that span apart.
 
     Returns:
-      alt_m (max_laps,) m (padding repeats the last lap); n_laps () int32.
+      alt_m (max_laps,) m (padding repeats the last lap); n_laps () int32; capped () bool
+      (more than ``max_laps`` laps needed: they are spread over the same span, further apart).
     """
     d = cfg.buffer_m
     half = 0.5 * vfov_rad
@@ -436,7 +438,7 @@ def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
     n_laps = jnp.clip(need, 1, cfg.max_laps)
     lap = jnp.minimum(jnp.arange(cfg.max_laps), n_laps - 1)
     alt = z0 + (z_top - z0) * lap / jnp.maximum(n_laps - 1, 1)
-    return alt, n_laps
+    return alt, n_laps, need > cfg.max_laps
 
 
 def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> Route:
@@ -462,7 +464,7 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
     ring = poly[(e + k) % n]
     lap_xy = jnp.where(((k == 0) | (k == n + 1))[:, None], q, ring)
     lap_ok = k <= n + 1
-    alt, n_laps = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
+    alt, n_laps, capped = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
     nl = cfg.max_laps
     laps = jnp.concatenate(
         [jnp.broadcast_to(lap_xy, (nl, npoly + 2, 2)), jnp.broadcast_to(alt[:, None, None], (nl, npoly + 2, 1))],
@@ -483,6 +485,7 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
     return Route(
         yaw_rad=yaw,
         n_laps=n_laps.astype(jnp.int32),
+        laps_capped=capped,
         fault_skipped=jnp.zeros(cfg.max_faults, bool),
         **f,
     )
@@ -544,8 +547,13 @@ def _path_nodes(hop, u, v, m: int):
     return path, valid
 
 
-def _tour(cost, active, n_iter: int):
+def tour_order(cost, active, n_iter: int):
     """Closed tour from node 0 over the active nodes ``1..F``: nearest neighbour, then 2-opt.
+
+    Args:
+      cost: (F+1, F+1) symmetric leg costs (node 0 = start and end).
+      active: (F,) bool, nodes ``1..F`` to visit.
+      n_iter: max 2-opt moves (best improvement first).
 
     Returns:
       seq (F+2,) int32 node indices ``[0, v1, .., vk, 0, 0, ..]``; k () int32.
@@ -686,7 +694,7 @@ def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, star
     dxy = dist[: nf + 1, : nf + 1]
     cost = jnp.sqrt(dxy**2 + (z_stop[:, None] - z_stop[None, :]) ** 2)
     reachable = fault_mask & jnp.isfinite(dist[0, 1 : nf + 1])
-    seq, k = _tour(cost, reachable, n_iter=nf * nf + 1)
+    seq, k = tour_order(cost, reachable, n_iter=nf * nf + 1)
 
     legs = jnp.arange(nf + 1)
     u_node, v_node = seq[legs], seq[legs + 1]
@@ -722,6 +730,7 @@ def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, star
     return Route(
         yaw_rad=yaw,
         n_laps=jnp.zeros((), jnp.int32),
+        laps_capped=jnp.zeros((), bool),
         fault_skipped=fault_mask & ~reachable,
         **f,
     )
