@@ -502,5 +502,8 @@ def test_bad_estimation_config_raises_naming_the_field():
         E.sensor_flags(["baro", "sonar"])
     with pytest.raises(ConfigError, match="gps_cov_m2"):
         E.check_covariance("gps_cov_m2", np.array([[1.0, 0.5], [0.4, 1.0]]))
+    batched = C.stack([E.EstimationConfig(), E.EstimationConfig(gps_cov_m2=(1.0, 1.5, 0.0, 1.0, 0.0, 4.0))])
+    with pytest.raises(ConfigError, match="gps_cov_m2"):  # one bad world in a per-world batch
+        batched.check()
     ok = C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.5, 0.0, 1.0, 0.0, 4.0], "use_baro": 1.0})
     assert ok.use_baro == 1.0

@@ -122,23 +122,31 @@ class EstimationConfig:
             v = getattr(self, f.name)
             if f.name.startswith(("q_", "r_", "p0_")) and isinstance(v, (int, float)) and not v >= 0:
                 raise ConfigError(f"{p}{f.name}: must be >= 0 (a standard deviation), got {v!r}")
-        check_covariance(f"{p}gps_cov_m2", gps_cov_matrix(self.gps_cov_m2))
+        try:
+            upper = np.asarray(self.gps_cov_m2, dtype=np.float64)  # (6,) or (6, W) per-world
+        except jax.errors.TracerArrayConversionError:
+            return
+        xx, xy, xz, yy, yz, zz = upper
+        cov = np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], -2)
+        check_covariance(f"{p}gps_cov_m2", cov)
 
 
 def check_covariance(name: str, cov) -> None:
-    """Raise :class:`ConfigError` naming ``name`` unless ``cov`` is a finite symmetric PSD matrix.
+    """Raise :class:`ConfigError` naming ``name`` unless ``cov (..., n, n)`` is finite, symmetric and PSD.
 
-    Host-side check of concrete values; traced values (inside ``jit``) are skipped.
+    Host-side check of concrete values (a batch of per-world matrices is checked
+    matrix by matrix); traced values (inside ``jit``) are skipped.
     """
     try:
         m = np.asarray(cov, dtype=np.float64)
     except jax.errors.TracerArrayConversionError:
         return
-    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+    if m.ndim < 2 or m.shape[-1] != m.shape[-2]:
         raise ConfigError(f"{name}: expected a square matrix, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
         raise ConfigError(f"{name}: must be finite")
-    if not np.allclose(m, m.T, atol=1e-12 * max(1.0, float(np.abs(m).max()))):
+    scale = max(1.0, float(np.abs(m).max()))
+    if not np.allclose(m, np.swapaxes(m, -1, -2), atol=1e-12 * scale):
         raise ConfigError(f"{name}: not symmetric")
     eig = np.linalg.eigvalsh(m)
     if eig.min() < -1e-9 * max(1.0, float(eig.max())):
