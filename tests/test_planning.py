@@ -31,9 +31,15 @@ def gsd_head_on(cam, dist_m):
     return dist_m * 2 * math.tan(cam["hfov"] / 2) / cam["width"]
 
 
+# Test-only: compile at LLVM -O0 (compiling, not running, dominates this file's time on CPU).
+O0 = {"xla_backend_optimization_level": 0}
+_sample = jax.jit(jax.vmap(sc.sample_scene, in_axes=(0, None)), static_argnums=1, compiler_options=O0)
+
+
 @functools.cache
 def _scenes(key: int, n: int, **kw):
-    return sc.sample_scenes(jax.random.PRNGKey(key), sc.SceneConfig(**kw), n)
+    """Same as ``sc.sample_scenes``, compiled at -O0."""
+    return _sample(jax.random.split(jax.random.PRNGKey(key), n), sc.SceneConfig(**kw))
 
 
 def scenes(key=0, n=N_WORLDS, **kw):
@@ -57,10 +63,12 @@ def np_tree(t):
 
 
 # One compiled function per static configuration, shared by the tests (compiles dominate the run time).
-_buffer_batch = jax.jit(jax.vmap(pl.buffer_footprint, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4))
-_plan_batch = jax.jit(jax.vmap(pl.plan_inspection, in_axes=(0, None, None, None)))
-_visits_batch = jax.jit(jax.vmap(pl.plan_fault_visits, in_axes=(0, None, 0, 0, 0)))
-_captures = jax.jit(jax.vmap(pl.nominal_captures, in_axes=(0, 0, None, None)), static_argnums=3)
+_buffer_batch = jax.jit(
+    jax.vmap(pl.buffer_footprint, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4), compiler_options=O0
+)
+_plan_batch = jax.jit(jax.vmap(pl.plan_inspection, in_axes=(0, None, None, None)), compiler_options=O0)
+_visits_batch = jax.jit(jax.vmap(pl.plan_fault_visits, in_axes=(0, None, 0, 0, 0)), compiler_options=O0)
+_captures = jax.jit(jax.vmap(pl.nominal_captures, in_axes=(0, 0, None, None)), static_argnums=3, compiler_options=O0)
 FINE = dict(max_points=96 * 1024, max_columns=1024, unreachable=False)  # single captures, 5-10 cm grid
 COARSE = dict(max_points=4096, max_columns=256, n_route_samples=256)  # whole routes, 0.5-1 m grid
 _cov = jax.jit(functools.partial(pl.coverage, **FINE))
@@ -70,12 +78,24 @@ _cov_batch = jax.jit(  # batched over worlds and cameras (hfov, vfov, max_gsd, w
 N_CAPTURES = 256
 
 
-@functools.cache
 def _mixed_scenes():
-    """64 random worlds (all shapes) with 16 narrow-court U worlds (court < 2 buffers) mixed in."""
-    a = scenes(0, 48)
-    b = scenes(1, 16, shape_probs=(0.0, 0.0, 0.0, 1.0), arm_frac=(0.42, 0.5))
-    return jax.tree_util.tree_map(lambda x, y: jnp.concatenate([x, y]), a, b)
+    """64 random worlds of the default ranges: all shapes, U courts narrower than 2 buffers among them."""
+    return scenes(0, N_WORLDS)
+
+
+def _court_width(scn, w):
+    """Width of a U world's court (inf for other shapes)."""
+    if int(scn.shape[w]) != sc.SHAPES.index("U"):
+        return math.inf
+    xy = np.asarray(scn.fp_xy_w[w])
+    return abs(xy[4, 0] - xy[5, 0])
+
+
+def test_scene_mix_has_narrow_courts():
+    scn = _mixed_scenes()
+    widths = np.array([_court_width(scn, w) for w in range(N_WORLDS)])
+    assert (widths < 2 * pl.RouteConfig().buffer_m).sum() >= 3
+    assert set(np.asarray(scn.shape).tolist()) == {0, 1, 2, 3}
 
 
 def _plan64(scn_list, cfg, vfov, pitch=0.0):
@@ -283,9 +303,15 @@ def test_default_waypoints_fit_largest_scenes():
         route = _plan_batch(scn, cfg, vfov_of(cam), 0.0)
         assert not bool(route.overflow.any()), int(route.n.max())
         assert not bool(route.laps_capped.any())
-    # A narrow camera needs more laps than max_laps: flagged, still ending at the roof line.
+    # A narrow camera needs more laps than max_laps on tall buildings: flagged.
+    scn = take(_mixed_scenes(), np.arange(40, 56))
+    cfg = pl.RouteConfig(corner_style="round")
     route = np_tree(_plan_batch(scn, cfg, math.radians(10.0), 0.0))
-    assert route.laps_capped.all() and (route.n_laps == cfg.max_laps).all()
+    for w in range(16):
+        d, lap = cfg.buffer_m, (1 - cfg.overlap) * 2 * cfg.buffer_m * math.tan(math.radians(5.0))
+        need = 1 + math.ceil((float(scn.height_m[w]) - d * math.tan(math.radians(5.0)) - cfg.min_alt_m) / lap - 1e-4)
+        assert route.laps_capped[w] == (need > cfg.max_laps) and route.n_laps[w] == min(need, cfg.max_laps)
+    assert route.laps_capped.any() and not route.laps_capped.all()
     dense = pl.RouteConfig(spacing_m=0.05)
     route = _plan_batch(scn, dense, vfov_of(CAM_A), 0.0)
     assert bool(route.overflow.all()) and (np.asarray(route.n) == dense.max_waypoints).all()
@@ -407,7 +433,7 @@ def test_tour_order_vs_brute_force():
     """Nearest neighbour + 2-opt vs the optimal closed tour (all permutations) on random points."""
     rng = np.random.default_rng(0)
     nf, trials = 6, 100
-    order = jax.jit(jax.vmap(lambda c, a: pl.tour_order(c, a, nf * nf + 1)))
+    order = jax.jit(jax.vmap(lambda c, a: pl.tour_order(c, a, nf * nf + 1)), compiler_options=O0)
     pts = rng.uniform(0.0, 50.0, (trials, nf + 1, 2))
     cost = np.linalg.norm(pts[:, :, None] - pts[:, None], axis=-1)
     active = rng.uniform(size=(trials, nf)) < 0.8
@@ -496,7 +522,8 @@ def test_route_coverage_on_rectangle():
     scn = _box_scene("rect", 20.0, 12.0, 10.0)
     cfg = pl.RouteConfig()
     cases = [(CAM_A, cfg.capture_interval_s), (CAM_A, 10.0), (CAM_B, cfg.capture_interval_s), (CAM_B, 10.0)]
-    routes = [take(_plan64([scn], cfg, vfov_of(cam)), 0) for cam, _ in cases]
+    route_a, route_b = (take(_plan64([scn], cfg, vfov_of(cam)), 0) for cam in (CAM_A, CAM_B))
+    routes = [route_a, route_a, route_b, route_b]
     cfgs = [cfg.replace(capture_interval_s=iv) for _, iv in cases]
     pos, yaw, mask, over = _route_captures(stack(routes), cfgs)
     assert not np.asarray(over).any()
@@ -576,8 +603,10 @@ def test_coverage_vmaps_over_worlds():
     vfov = vfov_of(CAM_B)
     all_routes = _plan_batch(scn, cfg, vfov, 0.0)
     n = np.asarray(all_routes.n)
-    # The three shortest routes (they fit N_CAPTURES) and the shortest narrow-court U.
-    idx = np.concatenate([np.argsort(n[:48])[:3], 48 + np.argsort(n[48:])[:1]])
+    # The four shortest routes (they fit N_CAPTURES); one of them a U, L or T.
+    shortest = np.argsort(n)
+    concave = [int(w) for w in shortest if int(scn.shape[w]) != 0][0]
+    idx = np.array([*[int(w) for w in shortest if int(w) != concave][:3], concave])
     routes = take(all_routes, idx)
     pos, yaw, mask, over = _route_captures(routes, [cfg] * 4)
     args = (jnp.full(4, CAM_B["hfov"]), jnp.full(4, vfov), 0.0, jnp.full(4, 1.5 * gsd_head_on(CAM_B, 4.0)))
@@ -586,7 +615,7 @@ def test_coverage_vmaps_over_worlds():
     assert not out["overflow"].any() and not np.asarray(over).any()
     assert (out["coverage"] > 0.7).all(), out["coverage"]
     assert (out["coverage"] <= 1.0 - out["unreachable_frac"] + 1e-6).all()
-    assert out["unreachable_frac"][3] > 0.0
+    assert out["unreachable_frac"][3] > 0.0  # the strips next to concave corners (see the U test)
 
 
 # ----------------------------------------------------------------------------- bad inputs

@@ -92,7 +92,7 @@ class RouteConfig:
     max_waypoints: int = param(2048, lo=4, hi=1 << 20, static=True, doc="padded waypoint count")
     max_laps: int = param(16, lo=1, hi=256, static=True, doc="max inspection laps")
     takeoff_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="take-off / return altitude above home, m")
-    land_alt_m: float = param(0.2, lo=0.0, doc="height of the final landing waypoint above home, m")
+    land_alt_m: float = param(0.45, lo=0.0, doc="height of the final landing waypoint above home, m (hull rests at 0.35)")
     fault_standoff_m: float = param(0.0, lo=0.0, doc="fault viewpoint distance from the wall, m (0: buffer_m)")
     hover_s: float = param(2.0, lo=0.0, doc="hover time at each fault viewpoint, s")
     max_faults: int = param(16, lo=1, hi=256, static=True, doc="fault slots of a fault-visit route")
