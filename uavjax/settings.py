@@ -12,10 +12,18 @@ from typing import Any
 
 from flax import struct
 
+from uavjax.camera import CameraConfig
 from uavjax.config import ConfigError, from_dict, param
 from uavjax.control import ControlConfig
+from uavjax.estimation import EstimationConfig
+from uavjax.localise import LocaliseConfig
+from uavjax.mission import MissionConfig
+from uavjax.planning import RouteConfig
 from uavjax.scene import SceneConfig
+from uavjax.sensors import SensorsConfig
 from uavjax.sim import FollowConfig, SimConfig
+
+DEFAULT_MISSION = Path(__file__).with_name("default_sweep.toml")
 
 
 @struct.dataclass
@@ -24,6 +32,12 @@ class Config:
     scene: SceneConfig = param(SceneConfig())
     control: ControlConfig = param(ControlConfig())
     follow: FollowConfig = param(FollowConfig())
+    route: RouteConfig = param(RouteConfig())
+    sensors: SensorsConfig = param(SensorsConfig())
+    estimation: EstimationConfig = param(EstimationConfig())
+    camera: CameraConfig = param(CameraConfig())
+    localise: LocaliseConfig = param(LocaliseConfig())
+    mission: MissionConfig = param(MissionConfig())
 
 
 def from_mapping(data: dict[str, Any] | None) -> Config:

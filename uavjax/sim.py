@@ -74,7 +74,9 @@ class SimConfig:
 class FollowConfig:
     """Waypoint follower (per world)."""
 
-    accept_m: float = param(1.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius, m")
+    accept_m: float = param(
+        3.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius (carrot distance), m"
+    )
     precise_m: float = param(0.15, lo=0.0, lo_open=True, doc="acceptance radius at hover/final waypoints, m")
     precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
     max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
@@ -144,6 +146,7 @@ class SimState:
     diverged: jax.Array  # () bool
     metrics: Metrics
     tick: jax.Array  # () int32, control ticks since the start
+    acc_mean: jax.Array  # (6,) mean qacc (linear world, angular body) over the last control tick
     est: Any = None  # estimator state (Hooks.nav), if any
     avoid: Any = None  # avoidance / lidar state (Hooks.avoid, Hooks.mid), if any
     aux: Any = None  # slow-stage state (Hooks.slow: capture buffer), if any
@@ -191,6 +194,7 @@ def init_state(mx: mjx.Model, home_w: jax.Array) -> SimState:
             done_time_s=inf,
         ),
         tick=jnp.array(0, jnp.int32),
+        acc_mean=jnp.zeros(6),
     )
 
 
@@ -246,7 +250,9 @@ def _finite_tree(tree) -> jax.Array:
 class Hooks:
     """Optional stages plugged into the loop (all static Python callables; None = absent).
 
-    nav(params, state, d, tick) -> (Nav, state)               at every control tick (estimator)
+    nav(params, state, d, tick, acc_mean) -> (Nav, state)     at every control tick (estimator); acc_mean (6,)
+                                                             is qacc averaged over the last tick (what an IMU's
+                                                             delta-velocity output reports, free of aliasing)
     avoid(params, state, nav, vel_sp_w, target_w, dt) -> (vel_sp_w, state)   at every control tick
     mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
     slow(params, mx, s: SimState, wps) -> aux                at every slow tick (e.g. camera capture)
@@ -287,7 +293,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         if hooks.nav is None:
             nav, est = truth, s.est
         else:
-            nav, est = hooks.nav(params, s.est, d0, s.tick)
+            nav, est = hooks.nav(params, s.est, d0, s.tick, s.acc_mean)
         n = jnp.sum(wps.mask)
         i = jnp.minimum(s.wp_idx, n - 1)
         target = wps.pos_w[i]
@@ -309,7 +315,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, wps.yaw_rad[i], dt_c)
 
         def phys(carry, _):
-            d, energy, contact_steps = carry
+            d, energy, contact_steps, acc_sum = carry
             dn = truth_nav(d)
             rot = _attitude_for_inner(truth.quat_wxyz, nav.quat_wxyz, dn.quat_wxyz)
             f = control.attitude_rate_control(cc, att_cmd, rot, dn.angvel_b)
@@ -317,9 +323,10 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
             d = physics_step(mx, d, f, cc.drag_n_s_m, quad_body)
             energy = energy + quad.rotor_power_w(d.act) * dt
             contact_steps = contact_steps | hull_contact(d, hull_geom)
-            return (d, energy, contact_steps), None
+            return (d, energy, contact_steps, acc_sum + d.qacc[0:6]), None
 
-        (d1, energy, touching), _ = jax.lax.scan(phys, (d0, s.metrics.energy_j, jnp.array(False)), None, sim.n_sub)
+        carry0 = (d0, s.metrics.energy_j, jnp.array(False), jnp.zeros(6))
+        (d1, energy, touching, acc_sum), _ = jax.lax.scan(phys, carry0, None, sim.n_sub)
 
         p1 = d1.qpos[0:3]
         bad = ~_finite_tree((d1.qpos, d1.qvel, d1.act))
@@ -355,6 +362,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
             est=keep(est, s.est),
             avoid=keep(avoid, s.avoid),
             tick=s.tick + 1,
+            acc_mean=jnp.where(diverged, s.acc_mean, acc_sum / sim.n_sub),
         )
 
     n_rec = sim.n_rec_per_slow
@@ -384,7 +392,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
                 s = s.replace(avoid=hooks.mid(params, mx, s.data, s.avoid, s.tick))
             d = s.data
             i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
-            est_pos = d.qpos[0:3] if hooks.nav is None else s.est.nav_pos_w
+            est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
             row = Trajectory(
                 t_s=s.t_s,
                 pos_w=d.qpos[0:3],
