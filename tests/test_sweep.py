@@ -384,3 +384,34 @@ def test_report_remakes_summary_and_plots(tiny):
     written = results.report(out)
     assert out / "summary.csv" in written and (out / "plots" / "rates.png").exists()
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
+
+
+@pytest.mark.slow
+def test_default_sweep_end_to_end_via_the_cli(tmp_path):
+    """``uavjax sweep`` (no file: the built-in default) then ``uavjax report``: every output is valid."""
+    from uavjax import cli, cnn
+
+    try:
+        cnn.load_model(None)
+    except FileNotFoundError as e:
+        pytest.skip(f"the default sweep uses the CNN: {e}")
+    out = tmp_path / "default"
+    assert cli.main(["sweep", "--out", str(out), "--no-progress"]) == 0
+    plan = sweep.load_sweep(None)
+    table = results.read_table(out)
+    assert len(table) == plan.n_worlds and set(sweep.METRICS) <= set(table.columns)
+    assert table["mission_time_s"].notna().all() and table["coverage"].between(0, 1).all()
+    m = sweep.read_manifest(out)
+    assert m["status"] == "done" and m["sweep_file"].endswith("default_sweep.toml")
+    s = pd.read_csv(out / "summary.csv")
+    assert set(s["control.pid.kp"]) == {0.5, 1.0}
+    pngs = sorted((out / "plots").glob("*.png"))
+    assert len(pngs) >= 3 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+    counts = viz.read_recording(out / "recording.rrd")
+    assert viz.has_blueprint(out / "recording.rrd")
+    for label, w in m["recorded"].items():
+        if label != "record":
+            assert any(f"{label}" in k and k.endswith(f"_w{w}/drone/true") for k in counts), (label, w)
+    (out / "summary.csv").unlink()
+    assert cli.main(["report", str(out)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), s)

@@ -134,9 +134,7 @@ def bootstrap_ci(
     return float(lo), float(hi)
 
 
-def describe(
-    x: np.ndarray, rng: np.random.Generator, n_boot: int = 2000, ci: float = 0.95
-) -> dict[str, float]:
+def describe(x: np.ndarray, rng: np.random.Generator, n_boot: int = 2000, ci: float = 0.95) -> dict[str, float]:
     """Mean, median, p95, std and bootstrap CIs of the finite values of ``x``."""
     x = np.asarray(x, np.float64)
     f = x[np.isfinite(x)]
@@ -339,9 +337,28 @@ def _plot_vs_axis(plt, df, axis: dict, out: Path, metric: str, seed: int) -> Pat
     ax.plot(xs, med, "s--", alpha=0.6, label="median")
     if len(np.unique(df[axis["path"]])) > len(xs):
         ax.scatter(df[axis["path"]], df[metric], s=6, alpha=0.25, color="gray", label="worlds")
+    for x, st, y in zip(xs, stats, mean, strict=True):
+        ax.annotate(
+            f"{st['n_valid']}/{st['n']}",
+            (x, y if np.isfinite(y) else 0.0),
+            fontsize=6,
+            alpha=0.7,
+            textcoords="offset points",
+            xytext=(4, 4),
+        )
+    if not np.isfinite(mean).any():
+        ax.text(
+            0.5,
+            0.5,
+            f"no finite {metric} (no world localised a crack)",
+            transform=ax.transAxes,
+            ha="center",
+            va="center",
+        )
+        ax.set_xticks(xs, [f"{v:.3g}" for v in xs])
     if _is_log(axis, xs):
         ax.set_xscale("log")
-    ax.set_xlabel(axis["path"])
+    ax.set_xlabel(f"{axis['path']}  (labels: worlds with a value / worlds)")
     ax.set_ylabel(metric)
     ax.set_title(f"{metric} vs {axis['path']}\n(other axes, buildings, cracks and seeds pooled)", fontsize=9)
     ax.grid(alpha=0.3)
@@ -394,9 +411,7 @@ def _plot_rates(plt, df, axes, out: Path, seed: int) -> Path:
         ax.set_ylabel(name)
         ax.grid(alpha=0.3, axis="y")
         if len(sets) <= 16:
-            ax.set_xticks(
-                x, [_label(r, paths) for _, r in sets.iterrows()], rotation=45, ha="right", fontsize=7
-            )
+            ax.set_xticks(x, [_label(r, paths) for _, r in sets.iterrows()], rotation=45, ha="right", fontsize=7)
         else:
             ax.set_xlabel("setting")
     fig.suptitle("Coverage and collision rate per setting (95% bootstrap CIs)", fontsize=10)

@@ -668,15 +668,21 @@ def fly_worlds(
     return _trim(dict(out), size, n), scenes
 
 
-def run_chunk(plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_params=None, fn=None):
+def run_chunk(
+    plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_params=None, fn=None, traces: bool = False
+):
     """Run world indices ``worlds`` (n,) padded to ``size`` worlds, sharded over ``devices``.
 
     Returns the chunk's columns: ``world``, the building columns and every
     metric column of ``mission.run_batch``, each ``(n,)`` (a column of shape
-    ``(n, k)`` becomes ``name[0]`` ... ``name[k-1]``).
+    ``(n, k)`` becomes ``name[0]`` ... ``name[k-1]``); with ``traces``
+    (``fn`` is then a ``run_batch_with_traces``), ``(columns, traces)``.
     """
     n = len(worlds)
-    out, scenes = fly_worlds(plan, worlds, size, devices, fn=fn, setting_params=setting_params)
+    if traces:
+        out, tr, scenes = fly_worlds(plan, worlds, size, devices, True, fn, setting_params)
+    else:
+        out, scenes = fly_worlds(plan, worlds, size, devices, fn=fn, setting_params=setting_params)
     missing = [m for m in METRICS if m not in out]
     if missing:
         raise RuntimeError(f"mission.run_batch returned no column {missing}")
@@ -692,7 +698,7 @@ def run_chunk(plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_p
             flat = v.reshape(n, -1)
             for j in range(flat.shape[1]):
                 cols[f"{k}[{j}]"] = flat[:, j]
-    return cols
+    return (cols, tr) if traces else cols
 
 
 # --------------------------------------------------------------------------------------------------
@@ -835,12 +841,19 @@ def run_sweep(
         else:
             todo.append((k, worlds))
     total = sum(len(w) for _, w in todo) + done_worlds
+    # Small sweeps keep every world's traces, so the recording needs no second flight.
+    keep_traces = recording and plan.n_worlds <= RECORD_REUSE_MAX and (fn is None) == (traces_fn is None)
+    cached: list[tuple[np.ndarray, Any]] = []
     bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
     timings = manifest["timings"]
     try:
         for k, worlds in todo:
             t0 = time.perf_counter()
-            cols = run_chunk(plan, worlds, chunk, devices, sp, fn)
+            if keep_traces:
+                cols, tr = run_chunk(plan, worlds, chunk, devices, sp, traces_fn, traces=True)
+                cached.append((worlds, tr))
+            else:
+                cols = run_chunk(plan, worlds, chunk, devices, sp, fn)
             _atomic_write(chunk_path(out, k), lambda fh, cols=cols: np.savez(fh, **cols))
             dt = time.perf_counter() - t0
             timings["chunks"].append(
@@ -880,7 +893,7 @@ def run_sweep(
     picks = results.pick_worlds(table, plan.rank_by)
     t_rec = time.perf_counter()
     if recording:
-        _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn, chunk)
+        _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn, chunk, cached)
     t_end = time.perf_counter()
 
     steady = [c for c in timings["chunks"] if not c.get("compiles")]
@@ -901,11 +914,20 @@ def run_sweep(
     return table
 
 
+def _concat(trees: list):
+    """Concatenate batched pytrees along the world axis (0-d leaves are taken from the first)."""
+    if len(trees) == 1:
+        return trees[0]
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs) if np.ndim(xs[0]) else xs[0], *trees)
+
+
 RECORD_REUSE_MAX = 64  # pad the recording batch to the chunk size up to this size (reuses its compile)
 
 
-def _record(plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn, chunk: int) -> None:
-    """Re-fly the picked worlds with traces and write the rerun recording."""
+def _record(
+    plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn, chunk: int, cached=()
+) -> None:
+    """Write the rerun recording of the picked worlds (their kept traces, else re-flown with traces)."""
     from uavjax import viz
 
     labels: dict[int, list[str]] = {}
@@ -916,8 +938,21 @@ def _record(plan: Plan, table, picks: dict[str, int], extra: list[int], path: Pa
     worlds = np.asarray(list(labels), np.int64)
     if len(worlds) == 0:
         return
-    size = chunk if len(worlds) <= chunk <= RECORD_REUSE_MAX else None
-    metrics, traces, _ = fly_worlds(plan, worlds, size, traces=True, fn=traces_fn)
+    have = np.concatenate([w for w, _ in cached]) if cached else np.zeros(0, np.int64)
+    if np.isin(worlds, have).all():
+        pos = {int(w): i for i, w in enumerate(have)}
+        traces = _concat([tr for _, tr in cached])
+        idx = np.asarray([pos[int(w)] for w in worlds])
+        traces = jax.tree_util.tree_map(lambda x: x[idx] if np.ndim(x) else x, traces)
+        metrics = None
+    elif chunk <= RECORD_REUSE_MAX:  # pieces of the chunk size: the sweep's compiled program serves
+        pieces = [
+            fly_worlds(plan, worlds[i : i + chunk], chunk, traces=True, fn=traces_fn)
+            for i in range(0, len(worlds), chunk)
+        ]
+        metrics, traces = (_concat([p[j] for p in pieces]) for j in (0, 1))
+    else:
+        metrics, traces, _ = fly_worlds(plan, worlds, traces=True, fn=traces_fn)
     rows = table.set_index("world").loc[worlds].reset_index()
     names = [f"{'_'.join(labels[int(w)])}_w{int(w)}" for w in worlds]
     viz.record_sweep(path, traces, names, rows, rank_by=plan.rank_by, metrics=metrics)
