@@ -73,6 +73,7 @@ SHAPELY_JOIN = {"manhattan": "bevel", "square": "mitre", "round": "round"}
 
 _PROBE_M = 1e-3  # a raw offset piece is kept iff the point this far to its right is outside the buffer
 _SPLIT_EPS_M = 1e-4  # self-intersections this close to a segment end are ignored
+_MAX_SPLITS = 8  # split points kept per raw offset segment (<= 4 seen for rect/L/T/U, buffers 0.5-20 m)
 _VIS_EPS_M = 0.01  # visibility obstacle = footprint buffered by clearance minus this
 _TIE_M = 1e-3  # nearest-wall ties (concave corners) within this distance are averaged
 
@@ -92,7 +93,9 @@ class RouteConfig:
     max_waypoints: int = param(2048, lo=4, hi=1 << 20, static=True, doc="padded waypoint count")
     max_laps: int = param(16, lo=1, hi=256, static=True, doc="max inspection laps")
     takeoff_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="take-off / return altitude above home, m")
-    land_alt_m: float = param(0.45, lo=0.0, doc="height of the final landing waypoint above home, m (hull rests at 0.35)")
+    land_alt_m: float = param(
+        0.45, lo=0.0, doc="height of the final landing waypoint above home, m (hull rests at 0.35)"
+    )
     fault_standoff_m: float = param(0.0, lo=0.0, doc="fault viewpoint distance from the wall, m (0: buffer_m)")
     hover_s: float = param(2.0, lo=0.0, doc="hover time at each fault viewpoint, s")
     max_faults: int = param(16, lo=1, hi=256, static=True, doc="fault slots of a fault-visit route")
@@ -325,15 +328,18 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
         ],
         axis=1,
     )
-    ts = jnp.sort(cand, axis=1)
-    bounds = jnp.concatenate([jnp.zeros((ns, 1)), ts, jnp.ones((ns, 1))], axis=1)  # (S, 2S+2)
+    ts = jnp.sort(cand, axis=1)[:, : min(cand.shape[1], _MAX_SPLITS)]
+    bounds = jnp.concatenate([jnp.zeros((ns, 1)), ts, jnp.ones((ns, 1))], axis=1)  # (S, splits + 2)
     t0, t1 = bounds[:, :-1], bounds[:, 1:]
     start = sa[:, None] + t0[..., None] * r[:, None]
     mid = sa[:, None] + (0.5 * (t0 + t1))[..., None] * r[:, None]
     sub_len = (t1 - t0) * rlen[:, None]
-    on_b = _dot(mid[:, :, None, :] - sa[None, None], r[None, None]) / jnp.maximum(rlen**2, 1e-18)[None, None]
+    # A piece of a lies on an earlier same-direction collinear b iff its mid parameter is inside b's span.
+    tm = (0.5 * (t0 + t1))[:, :, None]  # (a, piece, 1)
+    margin = (_SPLIT_EPS_M / la)[:, :, None].swapaxes(1, 2)  # (a, 1, 1)
     earlier = jnp.arange(ns)[None, :] < jnp.arange(ns)[:, None]  # (a, b): b < a
-    dup = jnp.any((same & earlier)[:, None, :] & interior(on_b, rlen[None, None]), axis=-1)
+    over = (same & earlier)[:, None, :] & (tm > tb0[:, None, :] + margin) & (tm < tb1[:, None, :] - margin)
+    dup = jnp.any(over, axis=-1)
     keep = smask[:, None] & (sub_len > _SPLIT_EPS_M) & ~dup
 
     # Keep a piece iff a point just outside it (to its right, the exterior side of a CCW
@@ -369,6 +375,17 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
 # ----------------------------------------------------------------------------- route assembly
 
 
+def _bucket_of(first, n_out: int):
+    """Bucket of each output slot ``k < n_out``: the last bucket ``j`` with ``first[j] <= k``.
+
+    ``first (K,)`` int32 must be non-decreasing (buckets of zero size share their
+    successor's start). A scatter-max and a running max: O(K + n_out) memory,
+    unlike a search that compares every slot with every bucket.
+    """
+    marks = jnp.full(n_out, -1, jnp.int32).at[first].max(jnp.arange(first.shape[0], dtype=jnp.int32), mode="drop")
+    return jnp.maximum(jax.lax.cummax(marks, axis=0), 0)
+
+
 def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int):
     """Densify a padded polyline of key points into ``n_max`` waypoints.
 
@@ -393,7 +410,7 @@ def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacin
     total = cum[-1]
     n_valid = jnp.minimum(total, n_max)
     k = jnp.minimum(jnp.arange(n_max), n_valid - 1)
-    j = jnp.clip(jnp.searchsorted(cum, k, side="right", method="compare_all"), 0, pos.shape[0] - 1)
+    j = _bucket_of(cum - nsub, n_max)[k]
     first = cum[j] - nsub[j]
     frac = (k - first) / jnp.maximum(nsub[j], 1)
     wp = pos[j] + frac[:, None] * seg[j]
@@ -775,7 +792,8 @@ def nominal_captures(route: Route, cfg: RouteConfig, speed_mps, max_captures: in
     total = cum[-1]
     s = jnp.arange(max_captures) * gap
     mask = s < total
-    j = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all") - 1, 0, p.shape[0] - 2)
+    first = jnp.ceil(cum[:-1] / gap).astype(jnp.int32)  # first capture at or after each leg's start
+    j = jnp.minimum(_bucket_of(first, max_captures), p.shape[0] - 2)
     t = jnp.clip((s - cum[j]) / jnp.maximum(ln[j], 1e-9), 0.0, 1.0)
     pos = p[j] + t[:, None] * seg[j]
     yaw = _wrap(route.yaw_rad[j] + t * _wrap(route.yaw_rad[j + 1] - route.yaw_rad[j]))
