@@ -58,6 +58,8 @@ class EstBundle:
     geom: sensors.BuildingGeom
     key: jax.Array
     est_pos_w: jax.Array  # (3,) estimated position at the last tick
+    nav_pos_w: jax.Array  # (3,) position the controller used (the estimate, or the truth when flying on truth)
+    nav_quat: jax.Array  # (4,) attitude the controller used
     err_sq_sum: jax.Array  # () sum of squared position errors, m^2
     err_max_m: jax.Array  # ()
     nees_sum: jax.Array  # () position NEES summed over ticks
@@ -141,6 +143,8 @@ def _init_estimator(params, scene: Scene, d, key) -> EstBundle:
         geom=geom,
         key=k_run,
         est_pos_w=d.qpos[0:3],
+        nav_pos_w=d.qpos[0:3],
+        nav_quat=d.qpos[3:7],
         err_sq_sum=z,
         err_max_m=z,
         nees_sum=z,
@@ -188,6 +192,8 @@ def make_hooks(cfg) -> sim.Hooks:
             est=est,
             key=key,
             est_pos_w=est.pos_w,
+            nav_pos_w=nv.pos_w,
+            nav_quat=nv.quat_wxyz,
             err_sq_sum=b.err_sq_sum + err**2,
             err_max_m=jnp.maximum(b.err_max_m, err),
             nees_sum=b.nees_sum + nees,
@@ -222,8 +228,9 @@ def make_hooks(cfg) -> sim.Hooks:
         due = due & ~s.done & ~s.diverged
         key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
         probs = detect(params, c.scene, pos, d.qpos[3:7], d.qvel[0:3], key)
-        est_pos = s.est.est.pos_w if s.est is not None else pos
-        est_q = s.est.est.quat_wxyz if s.est is not None else d.qpos[3:7]
+        # The pose the drone believes (the estimate; the truth under the truth switch).
+        est_pos = s.est.nav_pos_w if s.est is not None else pos
+        est_q = s.est.nav_quat if s.est is not None else d.qpos[3:7]
         m = c.mask.shape[0]
         slot = jnp.where(c.revisit, jnp.maximum(fault, 0), c.n)
         fits = slot < m

@@ -1,0 +1,100 @@
+"""The two-phase mission end to end on a batch of worlds (route, captures, localisation, visits)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uavjax import camera, localise, mission, quad, settings
+from uavjax.config import broadcast
+from uavjax.scene import sample_scenes
+
+N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "256"))
+N_EMPTY = 8
+SMALL = {
+    "sim": {"max_time_s": 240.0},
+    "scene": {"length_m": [8.0, 11.0], "width_m": [8.0, 11.0], "height_m": [4.0, 5.0], "n_cracks": 2},
+    "camera": {"width_px": 128, "height_px": 96},
+    # 128 px wide at 60 deg: 36 mm/px at the 4 m stand-off (x2 at the image edge, oblique), so
+    # coverage counts cells seen at up to 80 mm/px here.
+    "mission": {"classifier": "truth_mask", "nav_source": "truth", "max_captures": 96, "coverage_max_gsd_m": 0.08},
+    "route": {"max_waypoints": 512, "max_faults": 8},
+}
+
+
+@pytest.fixture(scope="module")
+def truth_run():
+    """Perfect estimation (truth switch) and the CNN replaced by the true crack mask."""
+    cfg = settings.from_mapping(SMALL)
+    scenes = sample_scenes(jax.random.key(3), cfg.scene, N_WORLDS)
+    # The first 8 worlds have no cracks at all.
+    scenes = scenes.replace(crack_mask=scenes.crack_mask.at[:N_EMPTY].set(False))
+    params = broadcast(cfg, N_WORLDS)
+    metrics, out = mission.run_batch_with_traces(cfg, params, scenes, jax.random.key(4))
+    return cfg, scenes, metrics, out
+
+
+def test_both_phases_complete_without_collisions(truth_run):
+    cfg, scenes, m, out = truth_run
+    assert not m["diverged"].any()
+    assert m["finished"].all(), np.nonzero(~m["finished"])
+    assert m["collisions"].sum() == 0
+    assert m["min_clearance_m"].min() > 0.5
+    assert m["home_error_m"].max() < 0.5
+    assert (m["time_visit_s"][N_EMPTY:] > 0).all()  # every world with cracks flew to its faults
+    assert not m["capture_overflow"].any() and not m["route_overflow"].any()
+
+
+def test_coverage_reported(truth_run):
+    _, _, m, _ = truth_run
+    assert np.all((m["coverage"] >= 0) & (m["coverage"] <= 1))
+    print(f"coverage median {np.median(m['coverage']):.3f} min {m['coverage'].min():.3f} "
+          f"unreachable median {np.median(m['unreachable_frac']):.3f}")
+
+
+def test_wall_projection_error_below_pixel_bound(truth_run):
+    """With true poses and the true mask, a wall-projected detection lies on the wall inside
+    its tile's footprint: the error to the crack polyline is at most the tile's half-diagonal
+    on the wall plus the clustering spread. At stand-off r and focal length f (px), a tile of
+    t px spans t r / f m; the bound is sqrt(2)/2 t r_max / f + cluster_radius (r_max: 2 buffer
+    for oblique views). The median must also stay below one tile footprint."""
+    cfg, _, m, _ = truth_run
+    f = float(camera.focal_px(cfg.camera))
+    tile_m = 32 * cfg.route.buffer_m / f
+    bound = 0.5 * np.sqrt(2) * 32 * 2 * cfg.route.buffer_m / f + cfg.localise.cluster_radius_m
+    err = m["loc_err_median_m"][N_EMPTY:]
+    assert np.isfinite(err).mean() > 0.9
+    assert np.nanmax(m["loc_err_max_m"]) < bound
+    assert np.nanmedian(err) < tile_m
+    assert np.nanmean(m["recall"][N_EMPTY:]) > 0.9
+
+
+def test_drone_position_error_is_about_the_standoff(truth_run):
+    """The paper's method reports where the UAV was: about the stand-off from the wall."""
+    cfg, scenes, m, out = truth_run
+    centers = jnp.asarray(np.zeros((1, 2)))
+    lc = cfg.localise.replace(method="drone_position")
+    c = out["caps1"]
+
+    def one(scene, probs, pos, quat, mask):
+        pts, w = localise.detection_points(lc, cfg.camera, scene, probs, pos, quat, mask, centers)
+        return localise.cluster(pts, w, cfg.localise.cluster_radius_m, cfg.route.max_faults, 1.0)
+
+    probs = jnp.max(jnp.asarray(c.probs), axis=1, keepdims=True)
+    faults, _, _, fmask = jax.vmap(one)(scenes, probs, c.est_pos_w, c.est_quat, c.mask)
+    dist = jax.vmap(localise.fault_crack_distances)(scenes, faults)
+    res = localise.match_metrics(np.asarray(dist), np.asarray(fmask), np.asarray(scenes.crack_mask),
+                                 np.full(N_WORLDS, 2.0 * cfg.route.buffer_m))
+    med = np.nanmedian(res["loc_err_median_m"])
+    assert abs(med - cfg.route.buffer_m) < 1.5, med
+
+
+def test_world_without_cracks_reports_false_alarms_only(truth_run):
+    _, _, m, _ = truth_run
+    assert np.all(m["n_matched"][:N_EMPTY] == 0)
+    assert np.all(np.isnan(m["recall"][:N_EMPTY]))
+    np.testing.assert_array_equal(m["false_alarms"][:N_EMPTY], m["n_faults"][:N_EMPTY])
+
+
+def test_hull_radius_used_for_landing():
+    assert settings.from_mapping({}).route.land_alt_m > quad.COLLISION_RADIUS_M
