@@ -10,9 +10,13 @@ Buffered footprint
   (``corner_points`` points on the arc, shapely's ``quad_segs =
   corner_points - 1``). It is computed as GEOS does: the raw offset curve
   (offset edges, joins, and a detour through the vertex at concave corners)
-  is cut at its self-intersections, and the pieces that lie strictly inside
-  the union of the footprint, the edge bands and the corner pieces are
-  dropped. So narrow courts (a U court narrower than two buffers) fill in.
+  is cut at its self-intersections, and a piece is dropped when a point just
+  outside it (on its exterior, right-hand side) lies in the union of the
+  footprint, the edge bands and the corner pieces; collinear overlaps (two
+  mitres over a narrow court) are kept once. So narrow courts (a U court
+  narrower than two buffers) fill in. The L1 chamfer passes a convex corner
+  at d / sqrt(2) (2.83 m for d = 4 m) in Euclidean distance; "square" and
+  "round" keep d (round: less the chord sagitta, d (1 - cos(45 deg / (n - 1)))).
 
 Inspection route (:func:`plan_inspection`)
   Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
@@ -256,7 +260,11 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
 
     Returns:
       poly_xy (P, 2) m, CCW, padded by repeating the last valid vertex; poly_mask (P,) bool.
-      ``P = buffer_size(corner_style, corner_points, V)``.
+      ``P = buffer_size(corner_style, corner_points, V)``. The vertices include the
+      (collinear) ends of mitre and chamfer segments, so yaw can turn along them.
+
+    At most ``_MAX_SPLITS`` self-intersections are kept per raw offset segment
+    (rect / L / T / U footprints need <= 4 for buffers of 0.5-20 m).
     """
     _check_style(corner_style, corner_points)
     fp = jnp.asarray(fp_xy_w, jnp.float32)
