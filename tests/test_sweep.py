@@ -373,7 +373,16 @@ def test_four_host_devices_give_the_same_table(tiny):
     assert r.returncode == 0, r.stderr[-3000:]
     m = json.loads((out / "manifest.json").read_text())
     assert len(m["devices"]) == 4 and m["chunk_size"] == 4
-    pd.testing.assert_frame_equal(results.read_table(out), table)
+    # Same worlds, same keys: equal up to float32 rounding (XLA partitions the program
+    # differently over 4 devices, so the last bits may differ); everything discrete exactly.
+    other = results.read_table(out)
+    assert list(other.columns) == list(table.columns)
+    for c in table.columns:
+        a, b = table[c].to_numpy(), other[c].to_numpy()
+        if a.dtype.kind == "f":
+            np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4, err_msg=c)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=c)
 
 
 def test_report_remakes_summary_and_plots(tiny):

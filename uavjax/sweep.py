@@ -24,7 +24,12 @@ validated :class:`Config`, a building key ``fold_in(k_b, b)``, a crack key
 ``fold_in(fold_in(k_c, b), c)`` and a noise key ``fold_in(fold_in(fold_in(k_n, b), c), n)``
 where ``k_b, k_c, k_n`` derive from ``seed``. So noise draws are shared across
 settings (paired comparisons), and no world's randomness depends on its
-chunk or device: results are the same for any chunk size and device count.
+chunk or device: every world gets the same inputs for any chunk size and
+device count. The results are then bit-identical for the same chunk size and
+device count (so ``--resume`` reproduces an uninterrupted run exactly) and
+equal up to float32 rounding otherwise (XLA compiles a different program per
+batch shape and partitioning; measured on CPU: <= 1e-5 relative over a 6 s
+flight, chaotic flights may amplify it).
 
 Everything is validated before anything runs; errors are
 :class:`uavjax.config.ConfigError` naming the dotted path.
@@ -918,7 +923,13 @@ def _concat(trees: list):
     """Concatenate batched pytrees along the world axis (0-d leaves are taken from the first)."""
     if len(trees) == 1:
         return trees[0]
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs) if np.ndim(xs[0]) else xs[0], *trees)
+
+    def cat(*xs):
+        if not np.ndim(xs[0]):
+            return xs[0]
+        return jnp.concatenate(xs) if isinstance(xs[0], jax.Array) else np.concatenate(xs)  # PRNG keys stay jax
+
+    return jax.tree_util.tree_map(cat, *trees)
 
 
 RECORD_REUSE_MAX = 64  # pad the recording batch to the chunk size up to this size (reuses its compile)
