@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from uavjax import camera, cnn, estimation, localise, planning, sensors, sim
+from uavjax import avoid, camera, cnn, estimation, lidar, localise, obstacles, planning, quad, sensors, sim
 from uavjax.config import ConfigError, param
 from uavjax.scene import Scene, sample_scenes
 
@@ -252,7 +252,11 @@ def make_hooks(cfg) -> sim.Hooks:
         )
         return s.replace(aux=c)
 
-    return sim.Hooks(nav=nav, slow=slow)
+    if cfg.avoid.law == "off":
+        return sim.Hooks(nav=nav, slow=slow)
+    m_single, _ = quad.build_model(0, 0, cfg.sim.dt_s)
+    mid, avoid_fn = avoid.make_hooks(cfg.lidar, quad.quad_body_id(m_single))
+    return sim.Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
 
 
 _HOOKS: dict = {}
@@ -288,14 +292,31 @@ def _camera_angles(params):
     return hfov, vfov, pitch
 
 
-def _prepare(cfg, params, scenes: Scene, keys, state0: sim.SimState):
-    """Inspection routes; the rest state gets its estimator (aligned at home) and capture buffer."""
-    _, nt = _centers(cfg)
+def _plan(cfg, params, scenes: Scene, keys):
+    """Inspection routes, then obstacles placed around them (poles, ledges, movers)."""
     _, vfov, pitch = _camera_angles(params)
     routes = jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch)
+    k_obs = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+    k_mov = jax.vmap(lambda k: jax.random.fold_in(k, 8))(keys)
+    scenes = jax.vmap(lambda k, s, r, p: obstacles.place_obstacles(k, s, r, p.obstacles))(k_obs, scenes, routes, params)
+    movers = jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k_mov, scenes, routes, params)
+    return routes, scenes, movers
+
+
+def _prepare(cfg, params, scenes: Scene, keys, routes, movers, state0: sim.SimState):
+    """The rest state gets its estimator (aligned at home), capture buffer and scanner state."""
+    _, nt = _centers(cfg)
     ests = jax.vmap(_init_estimator)(params, scenes, state0.data, keys)
     caps = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
-    return routes, state0.replace(est=ests, aux=caps)
+    state0 = state0.replace(est=ests, aux=caps)
+    if cfg.avoid.law != "off":
+        n_beams = int(lidar.beam_angles(cfg.lidar).shape[0])
+        k_lidar = jax.vmap(lambda k: jax.random.fold_in(k, 9))(keys)
+        st = jax.vmap(lambda k, p, mv: avoid.ScanAvoidState.init(k, n_beams, p.lidar.max_range_m, mv))(
+            k_lidar, params, movers
+        )
+        state0 = state0.replace(avoid=st)
+    return state0
 
 
 def _localise(cfg, params, scenes: Scene, c: Captures):
@@ -372,6 +393,7 @@ def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
 
 _STAGES: dict = {}
 _STAGE_FNS = {
+    "plan": _plan,
     "prepare": _prepare,
     "localise": _localise,
     "plan_visits": _plan_visits,
@@ -395,8 +417,9 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     fault_votes, fault_mask, visits/traj2/state2/caps2/faults_refined (fault visits), final state,
     coverage, unreachable_frac, dist_fc / dist_fc_refined (W, F, C), scenes.
     """
+    routes, scenes, movers = _stage("plan", cfg)(params, scenes, keys)
     worlds = sim.build_worlds(cfg, scenes)
-    routes, state0 = _stage("prepare", cfg)(params, scenes, keys, sim.initial_states(worlds, scenes.home_w))
+    state0 = _stage("prepare", cfg)(params, scenes, keys, routes, movers, sim.initial_states(worlds, scenes.home_w))
     hooks = _hooks(cfg)
     s1, tr1 = sim.fly(cfg, params, worlds, to_waypoints(routes), state0, hooks)
     c1: Captures = s1.aux
@@ -461,6 +484,18 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     cols["unreachable_frac"] = _np(out["unreachable_frac"])
     cols["collisions"] = _np(m.collisions)
     cols["min_clearance_m"] = _np(m.min_clearance_m)
+    av = final.avoid
+    if av is not None:
+        cols["collisions"] = cols["collisions"] + _np(av.mover_contacts)
+        cols["mover_collisions"] = _np(av.mover_contacts)
+        cols["min_clearance_m"] = np.minimum(cols["min_clearance_m"], _np(av.mover_clearance_m))
+        cols["time_avoiding_s"] = _np(av.avoid.time_avoiding_s)
+        cols["avoid_engagements"] = _np(av.avoid.engagements)
+    tr = out["traj1"]
+    r = out["routes"]
+    dev_max, dev_mean = jax.vmap(avoid.deviation_summary)(tr.pos_w, tr.valid, r.pos_w, r.mask)
+    cols["route_dev_max_m"] = _np(dev_max)
+    cols["route_dev_mean_m"] = _np(dev_mean)
     t1 = _np(s1.metrics.done_time_s)
     t2 = _np(m.done_time_s) if "state2" in out else np.zeros_like(t1)
     cols["inspection_time_s"] = t1

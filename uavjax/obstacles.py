@@ -36,6 +36,7 @@ import numpy as np
 from flax import struct
 
 from uavjax.config import ConfigError, param
+from uavjax.lidar import ray_cylinder_local
 from uavjax.planning import INSPECT, closest_on_polygon, point_in_polygon
 from uavjax.scene import Scene, wall_frames
 
@@ -52,7 +53,7 @@ def _pair(default, doc):
 class ObstacleConfig:
     """Obstacle counts (static) and size / speed ranges ``(min, max)`` (per world)."""
 
-    n_poles: int = param(1, lo=0, hi=32, static=True, doc="poles (cylinders) per world")
+    n_poles: int = param(0, lo=0, hi=32, static=True, doc="poles (cylinders) per world")
     pole_radius_m: tuple = _pair((0.1, 0.4), "pole radius range, m")
     pole_height_m: tuple = _pair((4.0, 12.0), "pole height range, m")
     pole_offset_m: tuple = param((-1.0, 1.0), doc="pole offset from the lap line, m (+ away from the building)")
@@ -130,15 +131,19 @@ class Movers:
         )
 
 
+def _path_length_m(movers: Movers) -> jax.Array:
+    """Length (M,) m of one period of the path: ``4 L`` back and forth, ``2 pi R`` around."""
+    return jnp.where(movers.kind == STRAIGHT, 4.0 * movers.extent_m, 2 * jnp.pi * movers.extent_m)
+
+
 def _period_s(movers: Movers) -> jax.Array:
-    """Path period (M,) s: ``4 L / v`` back and forth, ``2 pi R / v`` around."""
-    length = jnp.where(movers.kind == STRAIGHT, 4.0 * movers.extent_m, 2 * jnp.pi * movers.extent_m)
-    return length / jnp.maximum(movers.speed_m_s, 1e-6)
+    """Path period (M,) s (huge for a mover at rest)."""
+    return _path_length_m(movers) / jnp.maximum(movers.speed_m_s, 1e-9)
 
 
 def mover_pos(movers: Movers, t_s) -> jax.Array:
     """Mover centres ``(M, 3)`` m at time ``t_s`` (); masked movers sit at ``FAR_W``."""
-    tau = jnp.mod(movers.phase + t_s / _period_s(movers), 1.0)
+    tau = jnp.mod(movers.phase + t_s * movers.speed_m_s / jnp.maximum(_path_length_m(movers), 1e-9), 1.0)
     tri = 1.0 - 4.0 * jnp.abs(tau - 0.5)  # -1 at tau 0, +1 at tau 0.5
     straight = movers.center_w + (movers.extent_m * tri)[:, None] * movers.axis_w
     ang = 2 * jnp.pi * tau * movers.sense
@@ -156,6 +161,17 @@ def mover_distance_m(movers: Movers, t_s, pos_w) -> jax.Array:
     q = jnp.stack([radial, axial], -1)
     sdf = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
     return jnp.min(jnp.where(movers.mask, sdf, jnp.inf))
+
+
+def mover_ray_m(movers: Movers, t_s, pnt_w, dirs_w) -> jax.Array:
+    """Distances ``(B,)`` m along rays ``dirs_w (B,3)`` from ``pnt_w`` (3,) to the movers (``inf``: none)."""
+    c = mover_pos(movers, t_s)
+
+    def one(vec):
+        dist = jax.vmap(lambda cc, r, h: ray_cylinder_local(r, h, pnt_w - cc, vec))(c, movers.radius_m, movers.half_h_m)
+        return jnp.min(jnp.where(movers.mask, dist, jnp.inf), initial=jnp.inf)
+
+    return jax.vmap(one)(dirs_w)
 
 
 # ----------------------------------------------------------------------------- route geometry

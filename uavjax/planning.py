@@ -87,8 +87,10 @@ class RouteConfig:
     """Inspection and fault-visit route parameters (per-world floats unless static)."""
 
     buffer_m: float = param(4.0, lo=0.0, lo_open=True, doc="stand-off of the inspection laps from the wall, m")
+    # Default "round": the paper's Manhattan chamfer passes convex corners at buffer/sqrt(2)
+    # (2.83 m for 4 m), inside the 3 m avoidance threshold; arcs keep the full buffer.
     corner_style: str = param(
-        "manhattan", choices=CORNER_STYLES, static=True, doc="convex-corner join: L1 chamfer, L-inf mitre, arc"
+        "round", choices=CORNER_STYLES, static=True, doc="convex-corner join: L1 chamfer (paper), L-inf mitre, arc"
     )
     corner_points: int = param(5, lo=2, hi=64, static=True, doc="points per rounded corner (round style)")
     spacing_m: float = param(2.0, lo=0.0, lo_open=True, doc="max distance between consecutive waypoints, m")

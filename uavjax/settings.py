@@ -12,12 +12,15 @@ from typing import Any
 
 from flax import struct
 
+from uavjax.avoid import AvoidConfig
 from uavjax.camera import CameraConfig
 from uavjax.config import ConfigError, from_dict, param
 from uavjax.control import ControlConfig
 from uavjax.estimation import EstimationConfig
+from uavjax.lidar import LidarConfig
 from uavjax.localise import LocaliseConfig
 from uavjax.mission import MissionConfig
+from uavjax.obstacles import ObstacleConfig
 from uavjax.planning import RouteConfig
 from uavjax.scene import SceneConfig
 from uavjax.sensors import SensorsConfig
@@ -38,6 +41,22 @@ class Config:
     camera: CameraConfig = param(CameraConfig())
     localise: LocaliseConfig = param(LocaliseConfig())
     mission: MissionConfig = param(MissionConfig())
+    lidar: LidarConfig = param(LidarConfig())
+    avoid: AvoidConfig = param(AvoidConfig())
+    obstacles: ObstacleConfig = param(ObstacleConfig())
+
+    def check(self, path: str = "") -> None:
+        """Cross-section checks (each subsection validated itself)."""
+        if self.obstacles.n_poles > self.scene.n_obstacle_cyls:
+            raise ConfigError(
+                f"obstacles.n_poles: {self.obstacles.n_poles} poles need scene.n_obstacle_cyls >= that "
+                f"(is {self.scene.n_obstacle_cyls})"
+            )
+        if self.obstacles.n_ledges > self.scene.n_obstacle_boxes:
+            raise ConfigError(
+                f"obstacles.n_ledges: {self.obstacles.n_ledges} ledges need scene.n_obstacle_boxes >= that "
+                f"(is {self.scene.n_obstacle_boxes})"
+            )
 
 
 def from_mapping(data: dict[str, Any] | None) -> Config:

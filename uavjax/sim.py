@@ -37,7 +37,7 @@ class SimConfig:
     dt_s: float = param(0.002, lo=1e-4, hi=0.01, static=True, doc="physics step, s (500 Hz)")
     ctrl_hz: float = param(50.0, lo=1.0, static=True, doc="outer control rate, Hz")
     slow_hz: float = param(0.5, lo=0.01, static=True, doc="camera tick rate, Hz (captures happen on these ticks)")
-    record_hz: float = param(5.0, lo=0.01, static=True, doc="trajectory record / lidar tick rate, Hz")
+    record_hz: float = param(10.0, lo=0.01, static=True, doc="trajectory record / lidar scan rate, Hz")
     max_time_s: float = param(600.0, lo=0.0, lo_open=True, static=True, doc="mission horizon, s")
     contacts: bool = param(True, static=True, doc="MJX contact dynamics on (collisions are physical)")
 
