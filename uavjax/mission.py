@@ -303,9 +303,10 @@ def _plan(cfg, params, scenes: Scene, keys):
     return routes, scenes, movers
 
 
-def _prepare(cfg, params, scenes: Scene, keys, routes, movers, state0: sim.SimState):
-    """The rest state gets its estimator (aligned at home), capture buffer and scanner state."""
+def _prepare(cfg, params, scenes: Scene, keys, routes, movers, mx_single):
+    """The rest state at home with its estimator (aligned there), capture buffer and scanner state."""
     _, nt = _centers(cfg)
+    state0 = jax.vmap(sim.init_state, in_axes=(None, 0))(mx_single, scenes.home_w)
     ests = jax.vmap(_init_estimator)(params, scenes, state0.data, keys)
     caps = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
     state0 = state0.replace(est=ests, aux=caps)
@@ -419,7 +420,7 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     """
     routes, scenes, movers = _stage("plan", cfg)(params, scenes, keys)
     worlds = sim.build_worlds(cfg, scenes)
-    state0 = _stage("prepare", cfg)(params, scenes, keys, routes, movers, sim.initial_states(worlds, scenes.home_w))
+    state0 = _stage("prepare", cfg)(params, scenes, keys, routes, movers, worlds.mx_single)
     hooks = _hooks(cfg)
     s1, tr1 = sim.fly(cfg, params, worlds, to_waypoints(routes), state0, hooks)
     c1: Captures = s1.aux

@@ -29,6 +29,7 @@ import math
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from mujoco import mjx
 
 from uavjax.scene import MAX_BOXES, Scene
@@ -111,9 +112,15 @@ def world_xml(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool = T
 
 
 def build_model(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool = True):
-    """The C ``MjModel`` and its ``mjx.Model`` (shared by all worlds before per-world fields)."""
+    """The C ``MjModel`` and its ``mjx.Model`` (shared by all worlds before per-world fields).
+
+    The ``mjx.Model`` arrays are left uncommitted (not pinned to device 0, as
+    ``mjx.put_model`` does), so jitted code can combine them with world-sharded inputs.
+    """
     m = mujoco.MjModel.from_xml_string(world_xml(n_obs_boxes, n_obs_cyls, dt_s, contacts))
-    return m, mjx.put_model(m)
+    mx = mjx.put_model(m)
+    mx = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, mx)
+    return m, mx
 
 
 def quad_body_id(m: mujoco.MjModel) -> int:
