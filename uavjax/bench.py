@@ -10,7 +10,11 @@ Stages:
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import os
+import subprocess
+import sys
 import time
 
 import jax
@@ -83,28 +87,44 @@ def bench_mjx_step(n_worlds: int, n_steps: int) -> dict:
     )
 
 
-def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
-    """crazyflow's batched sim (attitude control) on the same device, or None if not installed."""
-    try:
-        from crazyflow.sim import Sim  # type: ignore[import-not-found]
-    except Exception:  # noqa: BLE001 - any import failure means "not available"
-        return None
-    s = Sim(n_worlds=n_worlds, control="attitude", freq=500, device=jax.devices()[0].platform)
-    cmd = jnp.zeros((n_worlds, s.n_drones, 4)).at[..., 3].set(0.3)
-    s.reset()
-    s.attitude_control(cmd)
-    t0 = time.perf_counter()
-    for _ in range(2):  # crazyflow's step compiles on its first two calls
-        s.step(n_steps)
-        jax.block_until_ready(s.data.states.pos)
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    s.step(n_steps)
+_CRAZYFLOW_CHILD = """
+import json, sys, time
+import jax, jax.numpy as jnp
+from crazyflow.sim import Sim
+w, n = int(sys.argv[1]), int(sys.argv[2])
+s = Sim(n_worlds=w, control="attitude", freq=500, device=jax.devices()[0].platform)
+cmd = jnp.zeros((w, s.n_drones, 4)).at[..., 3].set(0.3)
+s.reset()
+s.attitude_control(cmd)
+t0 = time.perf_counter()
+for _ in range(2):  # crazyflow's step compiles on its first two calls
+    s.step(n)
     jax.block_until_ready(s.data.states.pos)
-    run_s = time.perf_counter() - t0
+compile_s = time.perf_counter() - t0
+t0 = time.perf_counter()
+s.step(n)
+jax.block_until_ready(s.data.states.pos)
+print(json.dumps(dict(compile_s=compile_s, run_s=time.perf_counter() - t0)))
+"""
+
+
+def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
+    """crazyflow's batched sim (attitude control, 500 Hz) on the same device, or None if not installed.
+
+    Runs in a child process: crazyflow needs ``SCIPY_ARRAY_API=1`` set before SciPy is
+    first imported, which uavjax has already done here.
+    """
+    if importlib.util.find_spec("crazyflow") is None:
+        return None
+    env = dict(os.environ, SCIPY_ARRAY_API="1")
+    res = subprocess.run(
+        [sys.executable, "-c", _CRAZYFLOW_CHILD, str(n_worlds), str(n_steps)],
+        env=env, capture_output=True, text=True, check=True,
+    )
+    t = json.loads(res.stdout.strip().splitlines()[-1])
     return dict(
-        stage="crazyflow", n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / run_s,
-        compile_s=compile_s, run_s=run_s, device=_device(),
+        stage="crazyflow", n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / t["run_s"],
+        compile_s=t["compile_s"], run_s=t["run_s"], device=_device(),
     )
 
 
