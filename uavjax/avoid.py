@@ -49,10 +49,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax import quad
 from uavjax.config import ConfigError, param
+from uavjax.control import yaw_of
+from uavjax.lidar import LidarConfig, beam_angles, beam_dirs_w, scan
+from uavjax.obstacles import Movers, mover_distance_m, mover_ray_m
 
 LAWS = ("off", "paper", "field")
 FRAMES = ("body", "goal")
+COMPOSE = ("override", "replace")
 
 # Sector cases of the paper's law (AvoidState.case).
 CLEAR, RIGHT, LEFT, FRONT, FRONT_RIGHT, FRONT_LEFT, SIDES, ENCLOSED = range(8)
@@ -65,6 +70,12 @@ class AvoidConfig:
 
     law: str = param("paper", choices=LAWS, static=True, doc="off | paper | field")
     frame: str = param("body", choices=FRAMES, static=True, doc="paper law sectors from body +x or the goal")
+    front_escape: str = param(
+        "left", choices=("left", "right"), static=True, doc="paper law: escape side for a front obstacle"
+    )
+    compose: str = param(
+        "override", choices=COMPOSE, static=True, doc="paper law: replace the path velocity or override its escape axis"
+    )
     threshold_m: float = param(3.0, lo=0.0, lo_open=True, doc="range under which avoidance acts, m")
     release_m: float = param(0.0, lo=0.0, doc="hysteresis: released when all ranges exceed threshold + this, m")
     kp: float = param(1.0, lo=0.0, doc="P gain on the 1/d error, (m/s) m")
@@ -74,12 +85,20 @@ class AvoidConfig:
     front_width_deg: float = param(60.0, lo=0.0, lo_open=True, hi=360.0, doc="front sector width, deg")
     side_width_deg: float = param(105.0, lo=0.0, lo_open=True, hi=180.0, doc="left / right sector width, deg")
     max_speed_m_s: float = param(2.0, lo=0.0, lo_open=True, doc="avoidance speed limit, m/s")
-    safe_m: float = param(1.5, lo=0.0, lo_open=True, doc="field law: range of full slide and repulsion, m")
+    safe_m: float = param(1.5, lo=0.0, lo_open=True, doc="field law: range at which the slide is complete, m")
+    field_kp: float = param(2.0, lo=0.0, doc="field law: P gain of the repulsion on 1/d - 1/threshold, (m/s) m")
+    field_kd: float = param(1.0, lo=0.0, doc="field law: D gain of the repulsion (closing rate), (m/s) m s")
+    moving_m_s: float = param(0.4, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
+    dodge_m: float = param(2.0, lo=0.0, doc="field law: miss distance the dodge keeps from a mover's track, m")
+    track_m: float = param(8.0, lo=0.0, doc="field law: range within which the nearest obstacle is tracked, m")
+    memory_s: float = param(4.0, lo=0.0, doc="field law: how long a lost track (blind spot) is predicted, s")
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
         if self.law not in LAWS:
             raise ConfigError(f"{p}law: {self.law!r} is not one of {list(LAWS)}")
+        if self.compose not in COMPOSE:
+            raise ConfigError(f"{p}compose: {self.compose!r} is not one of {list(COMPOSE)}")
         if self.frame not in FRAMES:
             raise ConfigError(f"{p}frame: {self.frame!r} is not one of {list(FRAMES)}")
         thr, safe = self.threshold_m, self.safe_m
@@ -93,25 +112,43 @@ class AvoidState:
     """Avoidance memory of one world."""
 
     i_term_m_s: jax.Array  # () integral term of the PID (already times ki), m/s
-    prev_err: jax.Array  # () previous error, 1/m
+    prev_err: jax.Array  # () error at the previous scan, 1/m
+    d_err: jax.Array  # () error rate between the last two scans, 1/(m s)
+    t_since_scan_s: jax.Array  # () time since the scan of prev_err, s
     active: jax.Array  # () bool, avoidance has control
     time_avoiding_s: jax.Array  # () total time with avoidance active, s
     engagements: jax.Array  # () int32, number of times avoidance took control
     side: jax.Array  # () +1 left / -1 right of the approach (field law), 0 when inactive
     case: jax.Array  # () int32, last sector case (paper law; CASE_NAMES)
     min_range_m: jax.Array  # () nearest return seen so far, m
+    obs_rel_w: jax.Array  # (2,) m, tracked compact obstacle (return centroid) relative to the drone (field law)
+    obs_vel_w: jax.Array  # (2,) m/s, its estimated world velocity
+    obs_age_s: jax.Array  # () s since the track was last seen
+    obs_hits: jax.Array  # () int32, scans that updated the track
+    obs_valid: jax.Array  # () bool, a track exists
+    obs_moving: jax.Array  # () bool, the track is a mover (has moved faster than moving_m_s)
+    dodge_side: jax.Array  # () +1 / -1: side of the mover's track the drone dodges to, 0 when none
 
     @classmethod
     def init(cls) -> AvoidState:
         return cls(
             i_term_m_s=jnp.array(0.0),
             prev_err=jnp.array(0.0),
+            d_err=jnp.array(0.0),
+            t_since_scan_s=jnp.array(0.0),
             active=jnp.array(False),
             time_avoiding_s=jnp.array(0.0),
             engagements=jnp.array(0, jnp.int32),
             side=jnp.array(0.0),
             case=jnp.array(CLEAR, jnp.int32),
             min_range_m=jnp.array(jnp.inf),
+            obs_rel_w=jnp.zeros(2),
+            obs_vel_w=jnp.zeros(2),
+            obs_age_s=jnp.array(0.0),
+            obs_hits=jnp.array(0, jnp.int32),
+            obs_valid=jnp.array(False),
+            obs_moving=jnp.array(False),
+            dodge_side=jnp.array(0.0),
         )
 
 
@@ -129,19 +166,31 @@ def _unit(v, eps=1e-6):
     return jnp.where(n > eps, v / jnp.maximum(n, eps), jnp.zeros_like(v)), n > eps
 
 
-def pid_1_over_d(cfg: AvoidConfig, state: AvoidState, err, engaged, dt_s):
-    """PID speed ``u`` () m/s >= 0 on an error ``err`` () 1/m; resets while not ``engaged``.
+def pid_1_over_d(kp, ki, kd, cfg: AvoidConfig, state: AvoidState, err, engaged, dt_s, new_scan):
+    """PID speed ``u`` () m/s on an error ``err`` () 1/m, clipped to ``[0, max_speed_m_s]``.
 
-    The derivative starts at zero on engagement (no kick); ``u`` is clipped to ``[0, max_speed_m_s]``.
+    The derivative is taken between scans (``new_scan``; held in between, so a law
+    run at the control rate on a slower scan sees no spikes) and starts at zero on
+    engagement (no kick). Everything resets while not ``engaged``.
+
+    Returns:
+      u () m/s, and the updated PID fields of :class:`AvoidState` (a dict).
     """
     fresh = engaged & ~state.active
-    prev = jnp.where(fresh, err, state.prev_err)
-    d_err = (err - prev) / dt_s
-    i_term = jnp.clip(state.i_term_m_s + cfg.ki * err * dt_s, -cfg.i_limit_m_s, cfg.i_limit_m_s)
-    u = cfg.kp * err + i_term + cfg.kd * d_err
-    u = jnp.clip(u, 0.0, cfg.max_speed_m_s)
+    t_since = state.t_since_scan_s + dt_s
+    d_new = (err - state.prev_err) / jnp.maximum(t_since, 1e-6)
+    d_err = jnp.where(fresh | ~engaged, 0.0, jnp.where(new_scan, d_new, state.d_err))
+    prev = jnp.where(new_scan | fresh, err, state.prev_err)
+    i_term = jnp.clip(state.i_term_m_s + ki * err * dt_s, -cfg.i_limit_m_s, cfg.i_limit_m_s)
     i_term = jnp.where(engaged, i_term, 0.0)
-    return jnp.where(engaged, u, 0.0), i_term, jnp.where(engaged, err, 0.0)
+    u = jnp.clip(kp * err + i_term + kd * d_err, 0.0, cfg.max_speed_m_s)
+    fields = dict(
+        i_term_m_s=i_term,
+        prev_err=prev,
+        d_err=d_err,
+        t_since_scan_s=jnp.where(new_scan, 0.0, t_since),
+    )
+    return jnp.where(engaged, u, 0.0), fields
 
 
 def sectors(cfg: AvoidConfig, angles_rad):
@@ -164,7 +213,7 @@ def _finish(state, engaged, dt_s, ranges_m, **kw):
     )
 
 
-def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s):
+def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s, new_scan, vel_w):
     thr = cfg.threshold_m + jnp.where(state.active, cfg.release_m, 0.0)
     heading_b = jnp.zeros(())
     if cfg.frame == "goal":
@@ -183,7 +232,9 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
         [ENCLOSED, SIDES, FRONT_RIGHT, FRONT_LEFT, FRONT, RIGHT, LEFT],
         CLEAR,
     ).astype(jnp.int32)
-    to_left = (case == FRONT_RIGHT) | (case == FRONT) | (case == RIGHT) | ((case == SIDES) & (d_r < d_l))
+    front_left = cfg.front_escape == "left"
+    to_left = (case == FRONT_RIGHT) | (case == RIGHT) | ((case == SIDES) & (d_r < d_l))
+    to_left = to_left | ((case == FRONT) & front_left)
     dir_s = jnp.where(
         case == ENCLOSED,
         jnp.array([-1.0, 0.0]),
@@ -191,40 +242,155 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     )
     d = jnp.min(jnp.stack([d_f, d_l, d_r]))
     err = 1.0 / jnp.maximum(jnp.where(engaged, d, cfg.threshold_m), 1e-3)
-    u, i_term, prev = pid_1_over_d(cfg, state, err, engaged, dt_s)
-    v_xy = _rot(_rot(u * dir_s, heading_b), yaw_rad)
+    u, pid = pid_1_over_d(cfg.kp, cfg.ki, cfg.kd, cfg, state, err, engaged, dt_s, new_scan)
+    v_s = u * dir_s  # sector frame
+    if cfg.compose == "override":
+        # Keep the path's motion across the escape axis: forward while the front is clear
+        # (the drone passes a side obstacle), never forward into a front obstacle; straight
+        # back when enclosed.
+        vp_s = _rot(_rot(vel_path_w[:2], -yaw_rad), -heading_b)
+        fwd = jnp.where(f, jnp.minimum(vp_s[0], 0.0), vp_s[0])
+        v_s = jnp.where(case == ENCLOSED, jnp.stack([v_s[0], 0.0]), jnp.stack([fwd, v_s[1]]))
+        v_s = v_s * jnp.minimum(1.0, cfg.max_speed_m_s / jnp.maximum(jnp.linalg.norm(v_s), 1e-9))
+    v_xy = _rot(_rot(v_s, heading_b), yaw_rad)
     vel = jnp.where(engaged, jnp.concatenate([v_xy, vel_path_w[2:]]), vel_path_w)
-    st = _finish(state, engaged, dt_s, ranges_m, i_term_m_s=i_term, prev_err=prev, case=case)
+    st = _finish(state, engaged, dt_s, ranges_m, case=case, **pid)
     return vel, st, engaged
 
 
-def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s):
+def _compact_nearest(ranges_m, th, seen):
+    """Nearest compact obstacle in a scan: centroid (2,) of its returns (drone-relative, world axes), found.
+
+    The scan is cut into segments at range jumps over 0.5 m (and where ``seen``
+    changes); a segment is compact when its end points are under 1.5 m apart (a
+    pole, a mover; not a wall).
+    """
+    b = ranges_m.shape[0]
+    idx = jnp.arange(b)
+    jump = jnp.concatenate([jnp.array([True]), (jnp.abs(jnp.diff(ranges_m)) > 0.5) | (seen[1:] != seen[:-1])])
+    seg = jnp.cumsum(jump) - 1
+    pts = ranges_m[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
+    first = jax.ops.segment_min(idx, seg, num_segments=b)
+    last = jax.ops.segment_max(idx, seg, num_segments=b)
+    chord = jnp.linalg.norm(pts[jnp.clip(last, 0, b - 1)] - pts[jnp.clip(first, 0, b - 1)], axis=-1)
+    # A segment cut by the edge of the field of view has a biased centroid: not compact.
+    inside = (first > 0) & (last < b - 1)
+    ok = seen & ((chord < 1.5) & (first <= last) & inside)[seg]
+    k = jnp.argmin(jnp.where(ok, ranges_m, jnp.inf))
+    clus = ok & (seg == seg[k])
+    c = jnp.sum(jnp.where(clus[:, None], pts, 0.0), 0) / jnp.maximum(jnp.sum(clus), 1)
+    # Centre estimate: push the centroid of the visible arc back by half its chord, so
+    # it does not slide around a round obstacle as the viewing angle changes.
+    u_c, _ = _unit(c)
+    c = c + 0.5 * chord[seg[k]] * u_c
+    return c, jnp.any(ok)
+
+
+def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
+    """Alpha-beta track of the nearest compact obstacle, predicted through gaps (the blind spot).
+
+    Returns the updated ``obs_*`` fields of :class:`AvoidState` (a dict).
+    """
+    c_pred = state.obs_rel_w + (state.obs_vel_w - v_own) * dt_s
+    age = state.obs_age_s + dt_s
+    t_scan = state.t_since_scan_s + dt_s
+    c_meas, found = _compact_nearest(ranges_m, th, seen)
+    resid = c_meas - c_pred
+    same = state.obs_valid & found & (jnp.linalg.norm(resid) < 1.0)
+    alpha, beta = 0.5, 0.5
+    c_upd = jnp.where(same, c_pred + alpha * resid, c_meas)
+    v_upd = jnp.where(same, state.obs_vel_w + beta * resid / jnp.maximum(t_scan, 1e-3), 0.0)
+    hits = jnp.where(same, state.obs_hits + 1, 1)
+    alive = state.obs_valid & (age < cfg.memory_s)
+    upd = new_scan & found
+    # Once a track has moved it stays a mover (a centroid at rest is the harder estimate).
+    moving = jnp.where(same, state.obs_moving, False) | ((hits >= 3) & (jnp.linalg.norm(v_upd) > cfg.moving_m_s))
+    return dict(
+        obs_moving=jnp.where(upd, moving, state.obs_moving & alive),
+        obs_rel_w=jnp.where(upd, c_upd, c_pred),
+        obs_vel_w=jnp.where(upd, v_upd, state.obs_vel_w),
+        obs_age_s=jnp.where(upd, 0.0, age),
+        obs_hits=jnp.where(upd, hits, state.obs_hits).astype(jnp.int32),
+        obs_valid=jnp.where(upd, True, alive),
+    )
+
+
+def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s, new_scan, vel_w):
     thr = cfg.threshold_m + jnp.where(state.active, cfg.release_m, 0.0)
-    near = ranges_m < thr
-    engaged = jnp.any(near)
-    d = jnp.min(ranges_m)
     th = angles_rad + yaw_rad
     dirs = jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
-    w = jnp.where(near, 1.0 / jnp.maximum(ranges_m, 1e-3) - 1.0 / thr + 1e-3, 0.0)
-    n, _ = _unit(-jnp.sum(w[:, None] * dirs, axis=0))
     vp = vel_path_w[:2]
+    seen = ranges_m < jnp.maximum(cfg.track_m, thr)
+    v_own = vp if vel_w is None else vel_w[:2]
+    trk = _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s)
+    c, v_o = trk["obs_rel_w"], trk["obs_vel_w"]
+    moving = trk["obs_valid"] & trk["obs_moving"]
+    # Returns of a tracked mover are left to the dodge below, not slid around as if static.
+    of_mover = moving & (jnp.linalg.norm(ranges_m[:, None] * dirs - c, axis=-1) < 1.2)
+    near_all = ranges_m < thr
+    near = near_all & ~of_mover
+    engaged = jnp.any(near_all)
+    d = jnp.min(jnp.where(near, ranges_m, jnp.inf))
+    d_all = jnp.min(ranges_m)
+    w = 1.0 / jnp.maximum(ranges_m, 1e-3) - 1.0 / thr + 1e-3
+    n, _ = _unit(-jnp.sum(jnp.where(near, w, 0.0)[:, None] * dirs, axis=0))
+    n_all, _ = _unit(-jnp.sum(jnp.where(near_all, w, 0.0)[:, None] * dirs, axis=0))
     g, g_ok = _unit(goal_dir_w[:2])
     g = jnp.where(g_ok, g, _unit(vp)[0])
     t_left = jnp.stack([n[1], -n[0]])  # left of the approach direction -n
+    # Side: with the path's own tangential motion when it has some; else towards the goal;
+    # else (head-on) the side with more room; kept while head-on during an engagement.
+    vt = jnp.dot(vp, t_left)
     tg = jnp.dot(t_left, g)
-    side_new = jnp.where(tg < -1e-3, -1.0, 1.0)
-    side = jnp.where(state.active & (state.side != 0), state.side, side_new)
+    rel = _wrap(th - jnp.arctan2(-n[1], -n[0]))
+    room_l = jnp.min(jnp.where((rel > 0.35) & (rel < 1.9), ranges_m, jnp.inf))
+    room_r = jnp.min(jnp.where((rel < -0.35) & (rel > -1.9), ranges_m, jnp.inf))
+    by_room = jnp.where(room_l >= room_r, 1.0, -1.0)
+    by_goal = jnp.where(jnp.abs(tg) > 0.3, jnp.sign(tg), by_room)
+    head_on = jnp.abs(vt) <= 0.3 * jnp.linalg.norm(vp)
+    keep = state.active & (state.side != 0) & head_on
+    side = jnp.where(keep, state.side, jnp.where(head_on, by_goal, jnp.sign(vt)))
     tang = side * t_left
     into = jnp.minimum(jnp.dot(vp, n), 0.0)
     v_slide = vp - into * n - into * tang
     beta = jnp.clip((thr - d) / jnp.maximum(thr - cfg.safe_m, 1e-3), 0.0, 1.0)
-    err = jnp.maximum(1.0 / jnp.maximum(d, 1e-3) - 1.0 / cfg.safe_m, 0.0)
-    u, i_term, prev = pid_1_over_d(cfg, state, err, engaged, dt_s)
-    v = vp + beta * (v_slide - vp) + u * n
+    err = jnp.maximum(1.0 / jnp.maximum(d_all, 1e-3) - 1.0 / thr, 0.0)
+    u, pid = pid_1_over_d(cfg.field_kp, cfg.ki, cfg.field_kd, cfg, state, err, engaged, dt_s, new_scan)
+    v = vp + beta * (v_slide - vp) + u * n_all
+
+    # Movers: a tracked compact obstacle moving faster than moving_m_s whose track (the
+    # line through it along its velocity) passes within dodge_m of the drone in the next
+    # 5 s is a threat: the drone steps off that line to dodge_m by the time it arrives.
+    # Dodge across the mover's own track (line through it along v_o), to the side the
+    # drone is on (kept for the whole threat, so the dodge never dithers across it).
+    u_o, _ = _unit(v_o)
+    x = -c  # drone relative to the obstacle
+    along = jnp.dot(x, u_o)
+    tau = along / jnp.maximum(jnp.linalg.norm(v_o), 1e-6)  # time until the mover reaches the drone's abeam
+    left_o = jnp.stack([-u_o[1], u_o[0]])
+    off = jnp.dot(x, left_o)
+    side_new = jnp.where(jnp.abs(off) > 0.1, jnp.sign(off), jnp.where(jnp.dot(vp, left_o) >= 0, 1.0, -1.0))
+    threat = moving & (tau > -0.5) & (tau < 5.0) & (jnp.abs(off) < cfg.dodge_m)
+    dside = jnp.where(threat & (state.dodge_side != 0), state.dodge_side, side_new)
+    away = dside * left_o
+    need = jnp.maximum(cfg.dodge_m - dside * off, 0.0) / jnp.maximum(tau, 0.5)
+    need = jnp.minimum(need, cfg.max_speed_m_s)
+    v = v + jnp.where(threat, jnp.maximum(need - jnp.dot(v, away), 0.0), 0.0) * away
+    engaged = engaged | threat
+
     v_n = jnp.linalg.norm(v)
     v = v * jnp.minimum(1.0, cfg.max_speed_m_s / jnp.maximum(v_n, 1e-9))
     vel = jnp.where(engaged, jnp.concatenate([v, vel_path_w[2:]]), vel_path_w)
-    st = _finish(state, engaged, dt_s, ranges_m, i_term_m_s=i_term, prev_err=prev, side=jnp.where(engaged, side, 0.0))
+    st = _finish(
+        state,
+        engaged,
+        dt_s,
+        ranges_m,
+        side=jnp.where(engaged, side, 0.0),
+        dodge_side=jnp.where(threat, dside, 0.0),
+        **trk,
+        **pid,
+    )
     return vel, st, engaged
 
 
@@ -237,6 +403,8 @@ def command(
     yaw_rad: jax.Array,
     goal_dir_w: jax.Array,
     dt_s,
+    new_scan=True,
+    vel_w=None,
 ):
     """One avoidance update (at the scan rate).
 
@@ -249,6 +417,9 @@ def command(
       yaw_rad: () body heading.
       goal_dir_w: (3,) direction to the goal (next waypoint); used by ``frame="goal"`` and the field law.
       dt_s: () s since the previous update.
+      new_scan: () bool, ``ranges_m`` is a scan the law has not seen yet (the PID's
+        derivative is taken between scans); True when called once per scan.
+      vel_w: (3,) m/s, the drone's velocity (field law: movers' velocities); None: ``vel_path_w``.
 
     Returns:
       vel_cmd_w (3,) m/s, the new state, active () bool.
@@ -258,7 +429,7 @@ def command(
     fn = {"paper": _paper, "field": _field}.get(cfg.law)
     if fn is None:
         raise ConfigError(f"avoid.law: {cfg.law!r} is not one of {list(LAWS)}")
-    return fn(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s)
+    return fn(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s, jnp.asarray(new_scan), vel_w)
 
 
 def target_blocked(ranges_m, angles_rad, pos_w, yaw_rad, target_w, clearance_m, max_range_m) -> jax.Array:
@@ -301,3 +472,78 @@ def deviation_summary(pos_w, valid, route_pos_w, route_mask):
     d = route_deviation_m(pos_w, valid, route_pos_w, route_mask)
     n = jnp.maximum(jnp.sum(valid), 1)
     return jnp.max(d), jnp.sum(d) / n
+
+
+# ----------------------------------------------------------------------------- loop hooks
+
+
+@struct.dataclass
+class ScanAvoidState:
+    """Lidar + avoidance state carried in ``sim.SimState.avoid`` by :func:`make_hooks`."""
+
+    key: jax.Array  # PRNG key of the lidar noise (folded with the tick)
+    ranges_m: jax.Array  # (B,) latest scan
+    fresh: jax.Array  # () bool, the scan has not been used by the avoidance law yet
+    avoid: AvoidState
+    t_s: jax.Array  # () s, time (advanced at every control tick; movers are evaluated at it)
+    movers: Movers  # analytic moving obstacles (M may be 0)
+    mover_contacts: jax.Array  # () int32, onsets of hull contact with a mover
+    mover_in_contact: jax.Array  # () bool
+    mover_clearance_m: jax.Array  # () m, min hull-surface distance to a mover
+
+    @classmethod
+    def init(cls, key, n_beams: int, max_range_m, movers: Movers | None = None) -> ScanAvoidState:
+        return cls(
+            key=key,
+            ranges_m=jnp.full((n_beams,), max_range_m, jnp.float32),
+            fresh=jnp.array(True),
+            avoid=AvoidState.init(),
+            t_s=jnp.array(0.0),
+            movers=Movers.empty(0) if movers is None else movers,
+            mover_contacts=jnp.array(0, jnp.int32),
+            mover_in_contact=jnp.array(False),
+            mover_clearance_m=jnp.array(jnp.inf),
+        )
+
+
+def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float = quad.COLLISION_RADIUS_M):
+    """``(mid, avoid)`` hooks for :class:`uavjax.sim.Hooks` running the scanner and the avoidance law.
+
+    ``params`` (the loop's per-world tree) must carry ``lidar`` (:class:`LidarConfig`) and
+    ``avoid`` (:class:`AvoidConfig`) sections; ``lidar_cfg`` gives the static beam layout. The
+    scan happens at every record tick (``sim.record_hz`` is the scan rate), from the TRUE pose
+    (the scanner is where the drone is), including the analytic movers of the state; the
+    avoidance law runs at every control tick on the latest scan. Contacts with movers are
+    counted at control ticks from ``nav`` (the truth when the loop flies on truth).
+    """
+    angles = beam_angles(lidar_cfg)
+    body_exclude = int(body_exclude)
+
+    def mid(params, mx, d, st: ScanAvoidState, tick):
+        pos = d.qpos[0:3]
+        yaw = yaw_of(d.qpos[3:7])
+        extra = None
+        if st.movers.mask.shape[0]:
+            extra = mover_ray_m(st.movers, st.t_s, pos, beam_dirs_w(angles, yaw))
+        key = jax.random.fold_in(st.key, tick)
+        ranges = scan(params.lidar, mx, d, pos, yaw, key, body_exclude, extra)
+        return st.replace(ranges_m=ranges, fresh=jnp.array(True))
+
+    def avoid(params, st: ScanAvoidState, nav, vel_sp_w, target_w, dt_s):
+        yaw = yaw_of(nav.quat_wxyz)
+        goal = target_w - nav.pos_w
+        vel, a_st, _ = command(
+            params.avoid, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
+        )
+        t = st.t_s + dt_s
+        if st.movers.mask.shape[0]:
+            clear = mover_distance_m(st.movers, t, nav.pos_w) - hull_radius_m
+            touching = clear < 0.0
+            st = st.replace(
+                mover_contacts=st.mover_contacts + (touching & ~st.mover_in_contact).astype(jnp.int32),
+                mover_in_contact=touching,
+                mover_clearance_m=jnp.minimum(st.mover_clearance_m, clear),
+            )
+        return vel, st.replace(avoid=a_st, t_s=t, fresh=jnp.array(False))
+
+    return mid, avoid

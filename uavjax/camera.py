@@ -285,9 +285,9 @@ def raycast(scene: Scene, origin_w, dir_w, max_range_m=500.0) -> Hit:
     score = jnp.where(wmask[None], dist + 10.0 * mis, jnp.inf)
     e = jnp.argmin(score, axis=-1).astype(jnp.int32)
     u = jnp.sum(rel[jnp.arange(n), e] * tangent[e], -1)
-    code = jnp.where(
-        sky, SKY, jnp.where(is_gnd, GROUND, jnp.where(is_obs, OBSTACLE, jnp.where(roof, ROOF, e)))
-    ).astype(jnp.int32)
+    code = jnp.where(sky, SKY, jnp.where(is_gnd, GROUND, jnp.where(is_obs, OBSTACLE, jnp.where(roof, ROOF, e)))).astype(
+        jnp.int32
+    )
     on_wall = code >= 0
     return Hit(
         t=t,
@@ -315,7 +315,9 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     code = hit.code
     on_wall = code >= 0
 
-    a_wall, sun_f = walls.wall_albedo(look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, hit.wall_len_m, scene.height_m)
+    a_wall, sun_f = walls.wall_albedo(
+        look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, hit.wall_len_m, scene.height_m
+    )
     cov, dark, width = walls.crack_coverage(geom, scene.crack_wall, code, hit.u_m, hit.v_m, sigma)
     a_wall = a_wall * (1.0 - dark)
     px, py = hit.point_w[:, 0], hit.point_w[:, 1]
@@ -437,4 +439,3 @@ def ray_plane_point(origin_w, dir_w, plane_point_w, plane_normal_w):
     den = jnp.dot(dir_w, plane_normal_w)
     t = jnp.dot(plane_point_w - origin_w, plane_normal_w) / jnp.where(jnp.abs(den) < 1e-12, jnp.nan, den)
     return jnp.where(t > 0, origin_w + t * dir_w, jnp.nan)
-

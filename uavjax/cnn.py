@@ -1,14 +1,14 @@
 """Crack / no-crack CNN on grey image tiles (flax nnx), trained on rendered tiles only.
 
-Model: 4 conv layers (3x3; 16, 32, 64, 64 channels, ReLU, 2x2 max-pool after
-the first three), global mean + max pooling, a 64-unit hidden layer and one
-logit; ~68 k parameters, ~6 MFLOP per 32 px tile. Each tile is standardised
+Model: 4 conv layers (3x3; 8, 16, 32, 48 channels, ReLU, 2x2 max-pool after
+the first three), global mean + max pooling, a 32-unit hidden layer and one
+logit; ~23 k parameters, ~1.8 MFLOP per 32 px tile. Each tile is standardised
 inside the model (``(x - mean) / (std + 0.05)``), so the input is raw grey in
 [0, 1] and brightness / contrast differences between cameras drop out.
 
 Training data: tiles rendered on the fly by :func:`uavjax.camera.render_window`
 on random worlds (:func:`uavjax.scene.sample_scene`) with crack widths drawn
-log-uniformly in 0.3..40 mm, stand-off 0.5..8 m, oblique views, random camera
+log-uniformly in 0.3..50 mm, stand-off 0.35..8 m, oblique views, random camera
 FOV, optics blur, noise, exposure, gamma and motion blur, plus flips and
 rotations. A tile is labelled *crack* when its rendered crack coverage sums to
 at least ``LABEL_MIN_COV`` pixels with a peak coverage of at least
@@ -46,13 +46,13 @@ TILE_PX = 32
 DEFAULT_WEIGHTS = Path(
     os.environ.get("UAVJAX_CNN_WEIGHTS", Path(__file__).resolve().parent.parent / "models" / "crack_cnn.npz")
 )
-LABEL_MIN_COV = 4.0  # px of crack coverage in a tile for "crack"
-LABEL_MIN_PEAK = 0.2  # peak coverage of one pixel for "crack"
+LABEL_MIN_COV = 5.0  # px of crack coverage in a tile for "crack"
+LABEL_MIN_PEAK = 0.3  # peak coverage of one pixel for "crack"
 LABEL_CLEAN_COV = 0.5  # below this summed coverage: "clean"
 REAL_MIN_PX_AT_64 = 20  # real masks: crack pixels for "crack" at 64 px tiles (scaled linearly)
 
 TRAIN_SCENE = SceneConfig(n_cracks=2, crack_len_m=(0.15, 3.0))
-WIDTH_RANGE_M = (0.3e-3, 40e-3)
+WIDTH_RANGE_M = (0.3e-3, 50e-3)
 TEST_SEED_OFFSET = 1_000_003  # held-out sets use keys that training never draws
 
 
@@ -62,7 +62,7 @@ TEST_SEED_OFFSET = 1_000_003  # held-out sets use keys that training never draws
 class CrackCNN(nnx.Module):
     """Small conv net: grey tiles ``(N, t, t)`` in [0, 1] -> crack logits ``(N,)``."""
 
-    def __init__(self, tile_px: int = TILE_PX, widths=(16, 32, 64, 64), hidden: int = 64, *, rngs: nnx.Rngs):
+    def __init__(self, tile_px: int = TILE_PX, widths=(8, 16, 32, 48), hidden: int = 32, *, rngs: nnx.Rngs):
         self.tile_px = tile_px
         self.widths = tuple(widths)
         w1, w2, w3, w4 = self.widths
@@ -104,12 +104,16 @@ def _as_module(model_or_params) -> CrackCNN:
     return nnx.merge(graphdef, state)
 
 
+def _var_value(v):
+    return v.get_value() if hasattr(v, "get_value") else v.value
+
+
 def save_model(model: CrackCNN, path: str | Path, meta: dict | None = None) -> Path:
     """Write the weights as one ``.npz`` (arrays keyed by their path + a JSON ``__meta__``)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     flat = nnx.to_flat_state(nnx.state(model, nnx.Param))
-    arrays = {"/".join(str(k) for k in key): np.asarray(v.get_value()) for key, v in flat}
+    arrays = {"/".join(str(k) for k in key): np.asarray(_var_value(v)) for key, v in flat}
     info = dict(meta or {}, tile_px=model.tile_px, widths=list(model.widths), hidden=model.fc.out_features)
     arrays["__meta__"] = np.frombuffer(json.dumps(info).encode(), dtype=np.uint8)
     with open(path, "wb") as f:
@@ -131,8 +135,8 @@ def load_model(path: str | Path | None = None) -> CrackCNN:
         name = "/".join(str(k) for k in key)
         if name not in data:
             raise ValueError(f"{path}: missing array {name!r}")
-        if data[name].shape != var.get_value().shape:
-            raise ValueError(f"{path}: {name!r} has shape {data[name].shape}, expected {var.get_value().shape}")
+        if data[name].shape != _var_value(var).shape:
+            raise ValueError(f"{path}: {name!r} has shape {data[name].shape}, expected {_var_value(var).shape}")
         var.set_value(jnp.asarray(data[name]))
     model.meta_json = json.dumps(meta)
     return model
@@ -247,7 +251,7 @@ def _random_camera(key, base: CameraConfig) -> CameraConfig:
     )
 
 
-def _view(key, cfg: CameraConfig, scene, tile_px: int, p_crack: float, standoff=(0.5, 8.0), frame=False):
+def _view(key, cfg: CameraConfig, scene, tile_px: int, p_crack: float, standoff=(0.35, 8.0), frame=False):
     """Random camera pose looking at a crack point (prob. ``p_crack``) or a random wall point."""
     ks = jax.random.split(key, 12)
     uv, valid = walls.crack_polyline_uv(scene)
@@ -306,6 +310,30 @@ def _tile_stats(mask, width_m, gsd, hit_wall):
     return cov_sum, cov_peak, wpx, wm, jnp.where(jnp.any(on), gmed, jnp.median(gsd))
 
 
+def augment_tiles(key, tiles: jax.Array) -> jax.Array:
+    """Random rotation by k * 90 deg, flip, gamma, extra blur and noise of tiles ``(N, t, t)``."""
+    n, t = tiles.shape[0], tiles.shape[1]
+    ks = jax.random.split(key, 7)
+    rots = [lambda x: x, jnp.rot90, lambda x: jnp.rot90(x, 2), lambda x: jnp.rot90(x, 3)]
+    k = jax.random.randint(ks[0], (n,), 0, 4)
+    x = jax.vmap(lambda kk, im: jax.lax.switch(kk, rots, im))(k, tiles)
+    flip = jax.random.uniform(ks[1], (n, 1, 1)) < 0.5
+    x = jnp.where(flip, x[:, :, ::-1], x)
+    x = jnp.clip(x, 0.0, 1.0) ** jax.random.uniform(ks[2], (n, 1, 1), minval=0.75, maxval=1.33)
+    # separable Gaussian blur, std 0..0.8 px, on 40% of the tiles
+    sig = jax.random.uniform(ks[3], (n,), minval=0.05, maxval=0.8)
+    sig = jnp.where(jax.random.uniform(ks[4], (n,)) < 0.4, sig, 0.05)
+    taps = jnp.arange(-2, 3, dtype=jnp.float32)
+    g = jnp.exp(-0.5 * (taps[None] / sig[:, None]) ** 2)
+    g = g / g.sum(-1, keepdims=True)  # (n, 5)
+    pad = jnp.pad(x, ((0, 0), (2, 2), (0, 0)), mode="edge")
+    x = sum(g[:, i, None, None] * pad[:, i : i + t, :] for i in range(5))
+    pad = jnp.pad(x, ((0, 0), (0, 0), (2, 2)), mode="edge")
+    x = sum(g[:, i, None, None] * pad[:, :, i : i + t] for i in range(5))
+    noise = jax.random.uniform(ks[5], (n, 1, 1), maxval=0.02) * jax.random.normal(ks[6], x.shape)
+    return jnp.clip(x + noise, 0.0, 1.0)
+
+
 def _sample_one(key, tile_px: int, base_cam: CameraConfig, p_crack: float, augment: bool):
     ks = jax.random.split(key, 10)
     scene = sample_scene(ks[0], TRAIN_SCENE)
@@ -331,8 +359,9 @@ def _sample_one(key, tile_px: int, base_cam: CameraConfig, p_crack: float, augme
     return img, cov_sum, cov_peak, wpx, wm, gsd, dist
 
 
-def sample_tiles(key, n: int, tile_px: int = TILE_PX, p_crack: float = 0.7, augment: bool = False,
-                 motion_blur: bool = True) -> TileBatch:
+def sample_tiles(
+    key, n: int, tile_px: int = TILE_PX, p_crack: float = 0.7, augment: bool = False, motion_blur: bool = True
+) -> TileBatch:
     """Render ``n`` labelled tiles from random worlds and poses (jittable; ``n``, ``tile_px`` static)."""
     base = CameraConfig(motion_blur=motion_blur, blur_samples=3)
     out = jax.vmap(lambda k: _sample_one(k, tile_px, base, p_crack, augment))(jax.random.split(key, n))
@@ -450,9 +479,11 @@ def _loss(params, graphdef, tiles, label):
     return jnp.sum(loss * w) / jnp.maximum(jnp.sum(w), 1.0), (logits, w, y)
 
 
-def evaluate_rendered_tiles(params, key, n: int = 2048, tile_px: int = TILE_PX, chunk: int = 256):
+def evaluate_rendered_tiles(
+    params, key, n: int = 2048, tile_px: int = TILE_PX, chunk: int = 256, motion_blur: bool = True
+):
     """Fresh held-out rendered tiles -> (metrics dict, breakdown dict, TileBatch, probs)."""
-    sampler = jax.jit(lambda k: sample_tiles(k, chunk, tile_px, augment=False))
+    sampler = jax.jit(lambda k: sample_tiles(k, chunk, tile_px, augment=False, motion_blur=motion_blur))
     parts = [sampler(k) for k in jax.random.split(key, max(1, n // chunk))]
     batch = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
     probs = _predict_np(params, batch.tiles)
@@ -480,6 +511,10 @@ def train(
     chunk: int = 50,
     tile_px: int = TILE_PX,
     time_budget_s: float | None = None,
+    data_tiles: int = 0,
+    data_cache: str | Path | None = None,
+    dump_test: str | Path | None = None,
+    init: str | Path | None = None,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -489,30 +524,63 @@ def train(
     of steps is cut (after timing the first chunks) so training ends within the budget;
     the learning-rate schedule follows the revised length. The held-out test set is
     rendered from keys that training never draws.
+
+    With ``data_tiles > 0`` (for CPUs, where rendering dominates) a fixed set of that
+    many tiles is rendered first (no motion blur; ambiguous tiles dropped) and the steps
+    draw augmented minibatches from it (:func:`augment_tiles`) instead of rendering
+    every batch afresh (the GPU mode, with motion blur).
     """
     from tqdm import tqdm
 
-    model = CrackCNN(tile_px, rngs=nnx.Rngs(seed))
+    key = jax.random.PRNGKey(seed)
+    data = None
+    if data_tiles > 0:
+        if data_cache is not None and Path(data_cache).exists():
+            with np.load(data_cache) as z:
+                tiles, cov_sum, cov_peak = z["tiles"], z["cov_sum"], z["cov_peak"]
+        else:
+            rchunk = 256
+            sampler = jax.jit(lambda k: sample_tiles(k, rchunk, tile_px, augment=False, motion_blur=False))
+            parts = []
+            dkey = jax.random.fold_in(key, 999_999)
+            n_r = -(-data_tiles // rchunk)
+            for i in tqdm(range(n_r), desc="render tiles", disable=not progress, file=sys.stderr):
+                tb = sampler(jax.random.fold_in(dkey, i))
+                parts.append((np.asarray(tb.tiles), np.asarray(tb.cov_sum), np.asarray(tb.cov_peak)))
+            tiles, cov_sum, cov_peak = (np.concatenate(x) for x in zip(*parts, strict=True))
+            if data_cache is not None:
+                np.savez(data_cache, tiles=tiles, cov_sum=cov_sum, cov_peak=cov_peak)
+        lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
+        data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
+
+    model = CrackCNN(tile_px, rngs=nnx.Rngs(seed)) if init is None else load_model(init)
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
 
-    def one_step(carry, k):
+    def one_step(carry, k, data):
         params, opt_state = carry
-        tb = sample_tiles(k, batch, tile_px, augment=True)
-        (loss, (logits, w, y)), grads = jax.value_and_grad(_loss, has_aux=True)(params, graphdef, tb.tiles, tb.label)
+        if data is None:
+            tb = sample_tiles(k, batch, tile_px, augment=True)
+            x, lab = tb.tiles, tb.label
+        else:
+            k1, k2 = jax.random.split(k)
+            idx = jax.random.randint(k1, (batch,), 0, data[1].shape[0])
+            x, lab = augment_tiles(k2, data[0][idx]), data[1][idx]
+        (loss, (logits, w, y)), grads = jax.value_and_grad(_loss, has_aux=True)(params, graphdef, x, lab)
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         acc = jnp.sum(((logits > 0) == (y > 0.5)) * w) / jnp.maximum(jnp.sum(w), 1.0)
         return (params, opt_state), (loss, acc, jnp.sum(y * w) / jnp.maximum(jnp.sum(w), 1.0))
 
     @jax.jit
-    def run_chunk(params, opt_state, key, lr_now):
+    def run_chunk(params, opt_state, key, lr_now, data):
         opt_state.hyperparams["learning_rate"] = lr_now
-        (params, opt_state), (loss, acc, pos) = jax.lax.scan(one_step, (params, opt_state), jax.random.split(key, chunk))
+        (params, opt_state), (loss, acc, pos) = jax.lax.scan(
+            lambda c, k: one_step(c, k, data), (params, opt_state), jax.random.split(key, chunk)
+        )
         return params, opt_state, jnp.mean(loss), jnp.mean(acc), jnp.mean(pos)
 
-    key = jax.random.PRNGKey(seed)
     n_chunks = max(1, steps // chunk)
     t0 = time.time()
     history = []
@@ -521,7 +589,7 @@ def train(
     t_first = None
     while i < n_chunks:
         lr_now = jnp.float32(_lr_at(i / n_chunks, lr))
-        params, opt_state, loss, acc, pos = run_chunk(params, opt_state, jax.random.fold_in(key, i), lr_now)
+        params, opt_state, loss, acc, pos = run_chunk(params, opt_state, jax.random.fold_in(key, i), lr_now, data)
         history.append((float(loss), float(acc)))
         i += 1
         bar.update(1)
@@ -538,9 +606,16 @@ def train(
     bar.close()
     train_s = time.time() - t0
     nnx.update(model, params)
-    m, bd, _, _ = evaluate_rendered_tiles(
-        (graphdef, params), jax.random.PRNGKey(seed + TEST_SEED_OFFSET), test_tiles, tile_px
+    m, bd, tb, probs = evaluate_rendered_tiles(
+        (graphdef, params),
+        jax.random.PRNGKey(seed + TEST_SEED_OFFSET),
+        test_tiles,
+        tile_px,
+        motion_blur=data is None,
     )
+    if dump_test is not None:
+        stats = ("label", "cov_sum", "cov_peak", "width_px", "width_m", "gsd_m", "standoff_m")
+        np.savez_compressed(dump_test, probs=probs, **{k: np.asarray(getattr(tb, k)) for k in stats})
     meta = dict(
         steps=n_chunks * chunk,
         batch=batch,
@@ -551,6 +626,11 @@ def train(
         test=m,
         final_train_loss=history[-1][0],
         final_train_acc=history[-1][1],
+        data_tiles=int(data[1].shape[0]) if data is not None else 0,
+        init=str(init) if init is not None else None,
+        init_steps=model_meta(model).get("steps") if init is not None else 0,
+        data_crack_frac=float(jnp.mean(data[1] == 1)) if data is not None else None,
+        test_motion_blur=data is None,
         n_params=n_params(model),
     )
     if out is not None:
@@ -614,8 +694,14 @@ def real_photo_tiles(images_dir, masks_dir, tile_px: int, model_tile_px: int, ma
     return tiles.astype(np.float32), np.asarray(labels, int), n_amb, n_img
 
 
-def evaluate_real(model: CrackCNN, images_dir, masks_dir, tile_px: int | None = None, threshold: float = 0.5,
-                  max_images: int | None = None) -> dict:
+def evaluate_real(
+    model: CrackCNN,
+    images_dir,
+    masks_dir,
+    tile_px: int | None = None,
+    threshold: float = 0.5,
+    max_images: int | None = None,
+) -> dict:
     """Metrics of the model on real photographs with masks."""
     t = model.tile_px if tile_px is None else int(tile_px)
     tiles, labels, n_amb, n_img = real_photo_tiles(images_dir, masks_dir, t, model.tile_px, max_images)
@@ -640,8 +726,14 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
             lst.append(np.asarray(s))
     cat = np.concatenate
     batch = TileBatch(
-        tiles=cat(tiles), label=np.asarray(label_from_coverage(cat(cs), cat(cp))), cov_sum=cat(cs),
-        cov_peak=cat(cp), width_px=cat(wpx), width_m=cat(wm), gsd_m=cat(gs), standoff_m=np.zeros(len(cat(cs))),
+        tiles=cat(tiles),
+        label=np.asarray(label_from_coverage(cat(cs), cat(cp))),
+        cov_sum=cat(cs),
+        cov_peak=cat(cp),
+        width_px=cat(wpx),
+        width_m=cat(wm),
+        gsd_m=cat(gs),
+        standoff_m=np.zeros(len(cat(cs))),
     )
     probs = _predict_np(nnx.split(model), batch.tiles)
     sel = batch.label >= 0
@@ -655,8 +747,20 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
 
 
 def _cmd_train(args) -> int:
-    res = train(steps=args.steps, batch=args.batch, seed=args.seed, lr=args.lr, out=args.out,
-                test_tiles=args.test_tiles, chunk=args.chunk, time_budget_s=args.time_budget_s)
+    res = train(
+        steps=args.steps,
+        batch=args.batch,
+        seed=args.seed,
+        lr=args.lr,
+        out=args.out,
+        test_tiles=args.test_tiles,
+        chunk=args.chunk,
+        time_budget_s=args.time_budget_s,
+        data_tiles=args.data_tiles,
+        data_cache=args.data_cache,
+        dump_test=args.dump_test,
+        init=args.init,
+    )
     print(json.dumps(res, indent=None if args.json else 2, default=float))
     return 0
 
@@ -693,6 +797,16 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--out", default=str(DEFAULT_WEIGHTS), help="weights file to write (.npz)")
     t.add_argument("--test-tiles", type=int, default=4096, help="held-out rendered tiles for the final test")
     t.add_argument("--chunk", type=int, default=50, help="steps per jitted call")
+    t.add_argument(
+        "--data-tiles",
+        type=int,
+        default=0,
+        help="render a fixed set of N tiles first and train on augmented draws from it (CPU mode); "
+        "0 renders every batch afresh (GPU mode)",
+    )
+    t.add_argument("--data-cache", default=None, help="npz file to keep / reuse the rendered --data-tiles set")
+    t.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random")
+    t.add_argument("--dump-test", default=None, help="npz file for the held-out tiles' stats and probabilities")
     t.add_argument("--time-budget-s", type=float, default=None, help="cut the steps to end training within this")
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
@@ -701,8 +815,8 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         help="accuracy on rendered frames or on real photographs",
         description=(
             "Without --images: render fresh frames (default camera, 2-6 m stand-off), cut the centred 32 px "
-            "tile grid and label tiles from the rendered crack coverage (crack: >= 4 px covered and a "
-            "pixel >= 20%% covered; clean: < 0.5 px; else ambiguous, left out). With --images DIR --masks "
+            "tile grid and label tiles from the rendered crack coverage (crack: >= 5 px covered and a "
+            "pixel >= 30%% covered; clean: < 0.5 px; else ambiguous, left out). With --images DIR --masks "
             "DIR: real photographs (any format opencv reads, converted to grey with BGR2GRAY), masks are "
             "same-stem PNGs (non-zero = crack); tiles of --tile px are cut on the centred grid and resized "
             "to the model's tile size; a tile is 'crack' when its mask has >= ceil(20 * tile / 64) crack "

@@ -166,27 +166,38 @@ def cast_rays(mx: mjx.Model, d: mjx.Data, pnt_w: jax.Array, dirs_w: jax.Array, b
     return jax.vmap(one)(dirs_w)
 
 
-def true_ranges(cfg: LidarConfig, mx: mjx.Model, d: mjx.Data, pos_w, yaw_rad, body_exclude: int):
-    """Noise-free scan: ``(ranges_m (B,), geom (B,))``; ranges beyond ``max_range_m`` read ``max_range_m``."""
+def true_ranges(cfg: LidarConfig, mx: mjx.Model, d: mjx.Data, pos_w, yaw_rad, body_exclude: int, extra_dist_m=None):
+    """Noise-free scan: ``(ranges_m (B,), geom (B,))``; ranges beyond ``max_range_m`` read ``max_range_m``.
+
+    ``extra_dist_m`` (B,) optional: hit distances of things outside the model (e.g. analytic
+    movers, ``inf`` = none); where nearer they win and their geom reads ``-2``.
+    """
     dirs = beam_dirs_w(beam_angles(cfg), yaw_rad)
     dist, geom = cast_rays(mx, d, pos_w, dirs, body_exclude)
+    if extra_dist_m is not None:
+        nearer = extra_dist_m < dist
+        dist = jnp.where(nearer, extra_dist_m, dist)
+        geom = jnp.where(nearer, -2, geom)
     hit = dist <= cfg.max_range_m
     return jnp.where(hit, dist, cfg.max_range_m), jnp.where(hit, geom, -1)
 
 
-def scan(cfg: LidarConfig, mx: mjx.Model, d: mjx.Data, pos_w, yaw_rad, key, body_exclude: int) -> jax.Array:
+def scan(
+    cfg: LidarConfig, mx: mjx.Model, d: mjx.Data, pos_w, yaw_rad, key, body_exclude: int, extra_dist_m=None
+) -> jax.Array:
     """One noisy scan from ``pos_w`` (3,) at heading ``yaw_rad`` (); ``ranges_m (B,)``.
 
     A hit reads ``clip(true + N(0, range_sigma_m^2), min_range_m, max_range_m)``; no hit
     within range, or a dropout (probability ``dropout_prob``), reads ``max_range_m``.
+    ``extra_dist_m``: see :func:`true_ranges`.
     """
-    clean, geom = true_ranges(cfg, mx, d, pos_w, yaw_rad, body_exclude)
+    clean, geom = true_ranges(cfg, mx, d, pos_w, yaw_rad, body_exclude, extra_dist_m)
     k_n, k_d = jax.random.split(key)
     b = clean.shape[0]
     noisy = clean + cfg.range_sigma_m * jax.random.normal(k_n, (b,))
     noisy = jnp.clip(noisy, cfg.min_range_m, cfg.max_range_m)
     drop = jax.random.uniform(k_d, (b,)) < cfg.dropout_prob
-    return jnp.where((geom < 0) | drop, cfg.max_range_m, noisy)
+    return jnp.where((geom == -1) | drop, cfg.max_range_m, noisy)
 
 
 def scan_points_w(ranges_m: jax.Array, angles_rad: jax.Array, pos_w: jax.Array, yaw_rad) -> jax.Array:

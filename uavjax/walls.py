@@ -199,6 +199,7 @@ class WallLook:
     brick_h_m: jax.Array  # () brick height, m
     mortar_m: jax.Array  # () mortar joint width, m
     mortar_rel: jax.Array  # () mortar albedo relative to brick
+    joint_shadow: jax.Array  # () fraction of the bed joint height shaded by the brick above
     brick_tone_amp: jax.Array  # () per-brick tone variation
     stain_amp: jax.Array  # () darkening of blotchy stains
     stain_freq: jax.Array  # () 1/m
@@ -237,8 +238,8 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         grain_amp=U(0.04, 0.35),
         hurst=U(0.35, 0.95),
         pore_amp=U(0.0, 0.5),
-        speckle_amp=U(0.0, 0.45) * (P() < 0.6),
-        speckle_freq=U(60.0, 300.0),
+        speckle_amp=U(0.0, 0.6) * (P() < 0.7),
+        speckle_freq=U(40.0, 400.0),
         pore_freq=U(120.0, 400.0),
         board_w_m=U(0.08, 0.3),
         board_line_w_m=U(0.002, 0.012),
@@ -255,6 +256,7 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         mortar_m=U(0.006, 0.016),
         mortar_rel=jnp.where(P() < 0.75, U(1.1, 2.2), U(0.4, 0.85)),
         brick_tone_amp=U(0.03, 0.25),
+        joint_shadow=U(0.0, 0.6) * (P() < 0.6),
         stain_amp=U(0.0, 0.35) * (P() < 0.7),
         stain_freq=U(0.3, 2.5),
         streak_amp=U(0.0, 0.3) * (P() < 0.5),
@@ -344,10 +346,12 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
     mortar = look.base * look.mortar_rel * (1.0 + 0.3 * fbm(x, y, seed + jnp.uint32(3), sg, 60.0, 2, 0.5))
     a_brick = (a * brick_tone) * (1.0 - mcov) + mortar * mcov
+    # recessed joints: the brick above shades the top of each bed joint
+    shade_w = look.mortar_m * look.joint_shadow
+    dtop = _periodic_dist(y, pv, 0.5 * look.mortar_m - 0.5 * shade_w)
+    a_brick = a_brick * (1.0 - 0.6 * line_coverage(dtop, shade_w, sg))
 
-    a = jnp.select(
-        [look.kind == 0, look.kind == 1, look.kind == 2], [a_board, a_panel, a_plaster], a_brick
-    )
+    a = jnp.select([look.kind == 0, look.kind == 1, look.kind == 2], [a_board, a_panel, a_plaster], a_brick)
 
     # stains and run-off streaks
     st = smoothstep(0.05, 0.5, fbm(x, y, seed + jnp.uint32(2000), sg, look.stain_freq, 3, 0.5))
@@ -457,7 +461,7 @@ def _one_crack(seed, center_uv, length, width, angle, present):
     arcs = [arc]
     valid = [jnp.full((STEM_PTS,), present)]
     nb = BRANCH_PTS - 1
-    for b in range(N_BRANCHES):
+    for _ in range(N_BRANCHES):
         on = present & (rng.uniform() < 0.55)
         j = jnp.floor(rng.uniform((), 3.0, STEM_PTS - 3.0)).astype(jnp.int32)
         tang = stem[j + 1] - stem[j - 1]
