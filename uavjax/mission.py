@@ -21,6 +21,7 @@ import csv
 import json
 from functools import partial
 from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -165,7 +166,6 @@ def make_hooks(cfg) -> sim.Hooks:
     """
     mc: MissionConfig = cfg.mission
     dt_c = 1.0 / cfg.sim.ctrl_hz
-    cam_cfg: camera.CameraConfig = cfg.camera
     if mc.classifier == "cnn":
         model = cnn.load_model(mc.weights or None)
         gdef, state = cnn.split_model(model)

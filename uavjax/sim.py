@@ -274,13 +274,14 @@ def _attitude_for_inner(q_true0, q_nav, q_true):
     return control.quat_to_rot(q_true) @ r_err
 
 
-def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks = Hooks()):
+def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None):
     """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
 
     ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the
     per-world config tree with ``control`` and ``follow`` sections (and what the
     hooks read).
     """
+    hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
     dt = sim.dt_s
     dt_c = dt * sim.n_sub
@@ -446,8 +447,9 @@ def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
 _JIT_CACHE: dict = {}
 
 
-def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks = Hooks()):
+def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks | None = None):
     """Batched rollout, compiled once per static config. Returns ``(SimState, Trajectory)``."""
+    hooks = Hooks() if hooks is None else hooks
     key = (cfg.sim, jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(state), worlds.ids, hooks)
     if key not in _JIT_CACHE:
         rollout = make_rollout(cfg, *worlds.ids, hooks=hooks)
