@@ -1,0 +1,240 @@
+"""Camera and wall renderer: geometry against analytic references, cracks where they project."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from uavjax import camera, walls
+from uavjax.config import ConfigError, from_dict
+from uavjax.scene import SceneConfig, sample_scene, wall_frames
+
+W, H = 64, 48
+CFG_CLEAN = camera.CameraConfig(
+    width_px=W, height_px=H, hfov_deg=70.0, mount_pitch_deg=10.0, read_noise=0.0, shot_noise=0.0, quantize=False
+)
+
+
+_render_window = jax.jit(camera.render_window, static_argnums=(8, 9))
+
+
+def _render(cfg, s, pos, quat, vel, key):
+    """``camera.render`` through one shared jitted window renderer (fewer compiles)."""
+    fr = _render_window(cfg, s, pos, quat, vel, key, 0.0, 0.0, cfg.width_px, cfg.height_px)
+    return fr.image, fr.crack_mask, fr.hit_w, fr.hit_wall
+
+
+def _rect_scene(seed=0, n_cracks=1, width_m=0.02, len_m=1.2):
+    cfg = SceneConfig(shape_probs=(1.0, 0.0, 0.0, 0.0), n_cracks=n_cracks)
+    s = sample_scene(jax.random.PRNGKey(seed), cfg)
+    return s.replace(
+        crack_width_m=jnp.full((n_cracks,), width_m),
+        crack_len_m=jnp.full((n_cracks,), len_m),
+    )
+
+
+def _quat_wxyz(yaw_deg, pitch_deg, roll_deg):
+    # scipy reference: intrinsic Z-Y-X (yaw, pitch about body y, roll about body x); scipy quats are xyzw.
+    x, y, z, w = Rotation.from_euler("ZYX", [yaw_deg, pitch_deg, roll_deg], degrees=True).as_quat()
+    return jnp.array([w, x, y, z], jnp.float32)
+
+
+@pytest.fixture(scope="module")
+def wall0_view():
+    """A rect building, a camera 5 m in front of wall 0 (outward normal -y), yawed and pitched."""
+    s = _rect_scene(seed=3)
+    p0, p1, _, tangent, normal, _ = (np.asarray(a) for a in wall_frames(s.fp_xy_w, s.fp_mask))
+    assert np.allclose(tangent[0], [1, 0]) and np.allclose(normal[0], [0, -1])
+    mid = 0.5 * (p0[0] + p1[0])
+    pos = jnp.array([mid[0] + 0.4, mid[1] - 5.0, 1.5], jnp.float32)
+    quat = _quat_wxyz(90.0 + 12.0, 5.0, 3.0)  # looking roughly +y, a bit rotated; 5 deg nose down
+    frame = _render_window(CFG_CLEAN, s, pos, quat, jnp.zeros(3), jax.random.PRNGKey(0), 0.0, 0.0, W, H)
+    return s, pos, quat, frame, float(p0[0][1]), (float(p0[0][0]), float(p1[0][0]), float(s.height_m))
+
+
+def test_pixel_hits_equal_analytic_ray_plane_intersection(wall0_view):
+    s, pos, quat, fr, y_wall, (x_lo, x_hi, height) = wall0_view
+    r = Rotation.from_quat(np.r_[np.asarray(quat)[1:], np.asarray(quat)[0]]).as_matrix()
+    p = math.radians(CFG_CLEAN.mount_pitch_deg)
+    fwd_b = np.array([math.cos(p), 0.0, -math.sin(p)])
+    right_b = np.array([0.0, -1.0, 0.0])
+    down_b = np.cross(fwd_b, right_b)  # right-handed camera frame (x right, y down, z forward)
+    f = (W / 2) / math.tan(math.radians(CFG_CLEAN.hfov_deg) / 2)
+    hit_w = np.asarray(fr.hit_w)
+    code = np.asarray(fr.hit_wall)
+    n_wall = n_ground = 0
+    for j in range(0, H, 5):
+        for i in range(0, W, 7):
+            d = r @ (fwd_b + (i + 0.5 - W / 2) / f * right_b + (j + 0.5 - H / 2) / f * down_b)
+            t_wall = (y_wall - float(pos[1])) / d[1]
+            t_gnd = -float(pos[2]) / d[2] if d[2] < 0 else np.inf
+            on_wall = np.asarray(pos) + t_wall * d
+            if t_wall > 0 and x_lo < on_wall[0] < x_hi and 0 < on_wall[2] < height and t_wall < t_gnd:
+                assert code[j, i] == 0, (i, j, code[j, i])
+                np.testing.assert_allclose(hit_w[j, i], on_wall, atol=2e-3)
+                n_wall += 1
+            elif t_gnd < np.inf and (t_wall < 0 or t_gnd < t_wall):
+                expect = np.asarray(pos) + t_gnd * d
+                assert code[j, i] == camera.GROUND
+                np.testing.assert_allclose(hit_w[j, i], expect, atol=2e-3)
+                n_ground += 1
+    assert n_wall > 20 and n_ground > 3
+
+
+def test_pixel_ray_and_project_are_inverse(wall0_view):
+    _, pos, quat, fr, _, _ = wall0_view
+    px = jnp.array([0.5, 10.25, 33.0, 63.5])
+    py = jnp.array([0.5, 40.0, 21.7, 47.5])
+    d = camera.pixel_ray(CFG_CLEAN, pos, quat, px, py)
+    np.testing.assert_allclose(np.linalg.norm(d, axis=-1), 1.0, atol=1e-6)
+    qx, qy, depth = camera.project(CFG_CLEAN, pos, quat, pos + 7.0 * d)
+    np.testing.assert_allclose(qx, px, atol=1e-3)
+    np.testing.assert_allclose(qy, py, atol=1e-3)
+    assert np.all(depth > 0)
+    # the rendered hit points project back onto their own pixel centres
+    hx, hy, _ = camera.project(CFG_CLEAN, pos, quat, fr.hit_w)
+    gx, gy = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    np.testing.assert_allclose(hx, gx, atol=2e-2)
+    np.testing.assert_allclose(hy, gy, atol=2e-2)
+
+
+def test_image_axes_follow_the_body_frame():
+    """A point to the body's left (+y) projects left of centre; a point below projects below."""
+    cfg = camera.CameraConfig()
+    pos = jnp.zeros(3)
+    quat = jnp.array([1.0, 0.0, 0.0, 0.0])
+    px, py, _ = camera.project(cfg, pos, quat, jnp.array([[5.0, 1.0, 0.0], [5.0, 0.0, -1.0]]))
+    assert px[0] < cfg.width_px / 2 and abs(py[0] - cfg.height_px / 2) < 1e-3
+    assert py[1] > cfg.height_px / 2 and abs(px[1] - cfg.width_px / 2) < 1e-3
+    np.testing.assert_allclose(camera.gsd_m(cfg, 4.0), 4.0 / (128 / math.tan(math.radians(30))), rtol=1e-6)
+
+
+def test_look_at_quat_points_the_optical_axis():
+    cfg = camera.CameraConfig(mount_pitch_deg=20.0)
+    d = jnp.array([0.3, -0.8, -0.2])
+    q = camera.look_at_quat(cfg, d)
+    ray = camera.pixel_ray(cfg, jnp.zeros(3), q, cfg.width_px / 2, cfg.height_px / 2)
+    np.testing.assert_allclose(ray, d / jnp.linalg.norm(d), atol=1e-5)
+
+
+def test_crack_mask_lands_where_the_polyline_projects():
+    s = _rect_scene(seed=5, width_m=0.025)
+    cfg = CFG_CLEAN  # 64 x 48 px, 70 deg: f = 45.7 px
+    _, _, _, _, normal, _ = wall_frames(s.fp_xy_w, s.fp_mask)
+    e = int(s.crack_wall[0])
+    n3 = jnp.array([normal[e][0], normal[e][1], 0.0])
+    pos = s.crack_center_w[0] + 0.75 * n3
+    quat = camera.look_at_quat(cfg, -n3 + jnp.array([0.0, 0.0, 0.05]))
+    img, mask, _, code = _render(cfg, s, pos, quat, jnp.zeros(3), jax.random.PRNGKey(1))
+    img, mask, code = np.asarray(img), np.asarray(mask), np.asarray(code)
+    pts, valid = walls.crack_polyline_w(s)
+    stem = np.asarray(pts[0][: walls.STEM_PTS])[2:-2]  # interior stem points (width > 0)
+    px, py, depth = (np.asarray(a) for a in camera.project(cfg, pos, quat, jnp.asarray(stem)))
+    inside = (px > 1) & (px < W - 1) & (py > 1) & (py < H - 1) & (depth > 0)
+    assert inside.sum() >= 5
+    cols, rows = np.floor(px[inside]).astype(int), np.floor(py[inside]).astype(int)
+    assert np.all(code[rows, cols] == e)
+    # 25 mm (max) crack at 16 mm/px: the pixels under the centre line are largely covered
+    assert np.median(mask[rows, cols]) > 0.4
+    # ... and darker than the wall a few pixels away
+    assert np.median(img[rows, cols]) < np.median(img[code == e]) - 0.03
+    # far from every projected segment (dense samples of all valid segments) there is no coverage
+    dense = []
+    pv, vv = np.asarray(pts[0]), np.asarray(valid[0])
+    for a, b, ok in zip(pv[:-1], pv[1:], vv[:-1] & vv[1:], strict=True):
+        if ok:
+            dense.append(a + np.linspace(0, 1, 20)[:, None] * (b - a))
+    qx, qy, _ = (np.asarray(a) for a in camera.project(cfg, pos, quat, jnp.asarray(np.concatenate(dense))))
+    gx, gy = np.meshgrid(np.arange(W) + 0.5, np.arange(H) + 0.5)
+    dmin = np.min(np.hypot(gx[..., None] - qx, gy[..., None] - qy), axis=-1)
+    assert mask[dmin > 5].max() < 0.01
+    assert mask[dmin < 0.5].mean() > 0.3
+
+
+def test_crack_polyline_matches_scene_parameters():
+    s = _rect_scene(seed=7, n_cracks=3, len_m=1.5)
+    uv, valid = walls.crack_polyline_uv(s)
+    stem = np.asarray(uv[:, : walls.STEM_PTS])
+    ends = stem[:, -1] - stem[:, 0]
+    np.testing.assert_allclose(np.linalg.norm(ends, axis=-1), 1.5, rtol=1e-4)
+    np.testing.assert_allclose(0.5 * (stem[:, 0] + stem[:, -1]), np.asarray(s.crack_uv_m), atol=1e-4)
+    ang = np.arctan2(ends[:, 1], ends[:, 0])
+    np.testing.assert_allclose(np.cos(ang - np.asarray(s.crack_angle_rad)), 1.0, atol=1e-5)
+    g = walls.crack_geometry(s)
+    assert np.all(np.asarray(g.width_m) <= np.asarray(s.crack_width_m)[:, None] + 1e-9)
+    np.testing.assert_allclose(
+        np.asarray(g.width_m)[:, : walls.STEM_PTS].max(-1), np.asarray(s.crack_width_m), rtol=1e-5
+    )
+    # world points lie on their wall's plane; distance_to_cracks is zero on the polyline
+    pts, _ = walls.crack_polyline_w(s)
+    p0, _, _, tangent, normal, _ = wall_frames(s.fp_xy_w, s.fp_mask)
+    for c in range(3):
+        e = int(s.crack_wall[c])
+        off = np.asarray(pts[c, :, :2] - p0[e]) @ np.asarray(normal[e])
+        np.testing.assert_allclose(off[np.asarray(valid[c])], 0.0, atol=1e-4)
+        d = walls.distance_to_cracks(s, pts[c, 5])
+        assert float(d[c]) < 1e-5
+        d_off = walls.distance_to_cracks(s, pts[c, 5] + jnp.concatenate([normal[e], jnp.zeros(1)]) * 0.3)
+        np.testing.assert_allclose(float(d_off[c]), 0.3, atol=1e-4)
+    # deterministic from the seed
+    uv2, _ = walls.crack_polyline_uv(s)
+    np.testing.assert_array_equal(np.asarray(uv), np.asarray(uv2))
+    s3 = s.replace(crack_mask=jnp.array([True, False, True]))
+    _, v3 = walls.crack_polyline_w(s3)
+    assert not np.any(np.asarray(v3[1]))
+    assert np.isinf(float(walls.distance_to_cracks(s3, pts[1, 3])[1]))
+
+
+def test_line_coverage_conserves_area():
+    d = np.linspace(-0.2, 0.2, 40001)
+    step = d[1] - d[0]
+    for w, sg in [(0.005, 0.02), (0.03, 0.004), (0.001, 0.0001)]:
+        area = float(np.sum(walls.line_coverage(jnp.abs(jnp.asarray(d)), w, sg)) * step)
+        np.testing.assert_allclose(area, w, rtol=2e-3)
+    # a 5 mm crack under a 2 cm footprint is faint: peak coverage ~ w / (sqrt(2 pi) sigma)
+    peak = float(walls.line_coverage(0.0, 0.005, 0.02))
+    np.testing.assert_allclose(peak, 0.005 / (math.sqrt(2 * math.pi) * 0.02), rtol=0.02)
+
+
+def test_texture_is_seeded_and_antialiased():
+    u = jnp.asarray(np.random.default_rng(0).uniform(0, 8, 4000), jnp.float32)
+    v = jnp.asarray(np.random.default_rng(1).uniform(0, 6, 4000), jnp.float32)
+    e = jnp.zeros(4000, jnp.int32)
+
+    def alb(seed, sigma):
+        look = walls.wall_look(jnp.uint32(seed))
+        return np.asarray(walls.wall_albedo(look, e, u, v, jnp.full(4000, sigma), 20.0, 10.0)[0])
+
+    a1, a2, b = alb(11, 0.002), alb(11, 0.002), alb(12, 0.002)
+    np.testing.assert_array_equal(a1, a2)
+    assert np.abs(a1 - b).mean() > 1e-3
+    # a wide footprint removes fine detail: neighbouring samples agree better
+    du = 0.004
+    fine = alb(11, 0.001) - np.asarray(
+        walls.wall_albedo(walls.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.001), 20.0, 10.0)[0]
+    )
+    coarse = alb(11, 0.05) - np.asarray(
+        walls.wall_albedo(walls.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.05), 20.0, 10.0)[0]
+    )
+    assert np.std(coarse) < 0.5 * np.std(fine)
+
+
+def test_noise_motion_blur_and_config_checks(wall0_view):
+    s, pos, quat, fr, _, _ = wall0_view
+    blur = CFG_CLEAN.replace(motion_blur=True, blur_samples=4, exposure_time_s=0.05)
+    fn = _render
+    still = fn(blur, s, pos, quat, jnp.zeros(3), jax.random.PRNGKey(0))[0]
+    np.testing.assert_allclose(np.asarray(still), np.asarray(fr.image), atol=2e-4)
+    moving = fn(blur, s, pos, quat, jnp.array([8.0, 0.0, 0.0]), jax.random.PRNGKey(0))[0]
+    sharp = np.abs(np.diff(np.asarray(fr.image), axis=1)).mean()
+    smeared = np.abs(np.diff(np.asarray(moving), axis=1)).mean()
+    assert smeared < sharp
+    noisy = _render(CFG_CLEAN.replace(read_noise=0.05), s, pos, quat, jnp.zeros(3), jax.random.PRNGKey(0))[0]
+    np.testing.assert_allclose(np.std(np.asarray(noisy) - np.asarray(fr.image)), 0.05, rtol=0.25)
+    with pytest.raises(ConfigError, match="camera.hfov_deg"):
+        from_dict(camera.CameraConfig, {"hfov_deg": 200.0}, "camera")
+    with pytest.raises(ConfigError, match="camera.width_px"):
+        from_dict(camera.CameraConfig, {"width_px": 2}, "camera")

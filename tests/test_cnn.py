@@ -1,0 +1,144 @@
+"""Crack CNN: shipped weights, functional inference under jit/vmap, metrics, real-photo evaluation."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from uavjax import cnn
+
+# Held-out accuracy the shipped weights must reach on fresh rendered tiles (no motion blur, so the
+# test compiles quickly). models/MODEL_CARD.md gives the full-size figure (94.4% on 1273 labelled
+# tiles; the project's target of 99% is NOT reached by the CPU-trained model); this bound sits ~3
+# standard errors below it for the ~300 labelled tiles drawn here.
+MIN_HELDOUT_ACCURACY = 0.90
+
+
+@pytest.fixture(scope="module")
+def model():
+    return cnn.load_model()
+
+
+def test_shipped_weights_load_small_and_described(model):
+    path = cnn.DEFAULT_WEIGHTS
+    assert path.exists() and path.stat().st_size < 3_000_000
+    assert 10_000 < cnn.n_params(model) < 200_000
+    assert model.tile_px == cnn.TILE_PX
+    card = Path(path).with_name("MODEL_CARD.md").read_text()
+    assert "uavjax cnn train" in card
+    meta = cnn.model_meta(model)
+    assert meta["steps"] > 0 and 0.0 <= meta["test"]["accuracy"] <= 1.0
+
+
+def test_heldout_rendered_accuracy(model):
+    sampler = jax.jit(lambda k: cnn.sample_tiles(k, 256, motion_blur=False))
+    key = jax.random.PRNGKey(424242 + cnn.TEST_SEED_OFFSET)  # never drawn in training
+    parts = [sampler(k) for k in jax.random.split(key, 2)]
+    tiles = np.concatenate([np.asarray(p.tiles) for p in parts])
+    label = np.concatenate([np.asarray(p.label) for p in parts])
+    probs = np.asarray(jax.jit(cnn.predict_tiles)(cnn.split_model(model), jnp.asarray(tiles)))
+    sel = label >= 0
+    m = cnn.binary_metrics(label[sel], probs[sel])
+    assert m["n_crack"] >= 60 and m["n_clean"] >= 60
+    assert m["accuracy"] >= MIN_HELDOUT_ACCURACY, m
+
+
+def test_classify_tiles_jit_vmap_matches_unbatched(model):
+    rng = np.random.default_rng(0)
+    imgs = rng.uniform(0.2, 0.8, (3, 100, 140)).astype(np.float32)
+    imgs[1, 40:42, :] = 0.05  # a dark line through one image
+    params = cnn.split_model(model)
+    batched = jax.jit(jax.vmap(cnn.classify_tiles, in_axes=(None, 0)))(params, jnp.asarray(imgs))
+    assert batched.shape == (3, 100 // 32, 140 // 32)
+    for i in range(3):
+        single = cnn.classify_tiles(model, jnp.asarray(imgs[i]))
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single), atol=1e-5)
+    # the tile grid is centred; tile (r, c) is exactly what predict_tiles sees
+    nh, nw, y0, x0 = cnn.tile_grid(100, 140, 32)
+    assert (nh, nw, y0, x0) == (3, 4, 2, 6)
+    t = imgs[1, y0 + 32 : y0 + 64, x0 + 64 : x0 + 96]
+    p = cnn.predict_tiles(model, jnp.asarray(t[None]))
+    np.testing.assert_allclose(float(p[0]), float(batched[1, 1, 2]), atol=1e-5)
+    c = cnn.tile_centers_px(100, 140, 32)
+    np.testing.assert_allclose(c[1, 2], [x0 + 2.5 * 32, y0 + 1.5 * 32])
+    # a larger cut tile is resampled to the model's size
+    assert cnn.classify_tiles(params, jnp.asarray(imgs[0]), 64).shape == (1, 2)
+
+
+def test_save_load_roundtrip(model, tmp_path):
+    path = cnn.save_model(model, tmp_path / "w.npz", {"note": "x"})
+    m2 = cnn.load_model(path)
+    x = jnp.asarray(np.random.default_rng(1).uniform(0, 1, (4, 32, 32)), jnp.float32)
+    np.testing.assert_allclose(np.asarray(m2(x)), np.asarray(model(x)), atol=1e-6)
+    assert cnn.model_meta(m2)["note"] == "x"
+    with pytest.raises(FileNotFoundError):
+        cnn.load_model(tmp_path / "missing.npz")
+
+
+def test_binary_metrics_hand_computed():
+    y = np.array([1, 1, 1, 0, 0, 0, 0, 1])
+    p = np.array([0.9, 0.6, 0.2, 0.1, 0.7, 0.3, 0.0, 0.5])
+    m = cnn.binary_metrics(y, p)
+    # tp=3 (0.9, 0.6, 0.5), fn=1, fp=1 (0.7), tn=3
+    assert m["confusion"] == [[3, 1], [1, 3]]
+    assert m["accuracy"] == 6 / 8 and m["precision"] == 0.75 and m["recall"] == 0.75
+    assert math.isclose(m["f1"], 0.75)
+    assert cnn.real_min_crack_px(64) == 20 and cnn.real_min_crack_px(32) == 10
+
+
+def _real_root():
+    root = os.environ.get("UAVJAX_REAL_CRACKS")
+    if not root or not Path(root).is_dir():
+        pytest.skip("UAVJAX_REAL_CRACKS not set or not a folder")
+    return Path(root)
+
+
+@pytest.mark.parametrize("subset", ["masonry", "crackforest"])
+def test_real_photo_eval_cli(subset, capsys):
+    root = _real_root() / subset
+    if not (root / "images").is_dir():
+        pytest.skip(f"{root} has no images/")
+    n_img, tile = 6, 32
+    rc = cnn.main(
+        [
+            "cnn",
+            "eval",
+            "--images",
+            str(root / "images"),
+            "--masks",
+            str(root / "masks"),
+            "--tile",
+            str(tile),
+            "--max-images",
+            str(n_img),
+            "--json",
+        ]
+    )
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for k in ("accuracy", "precision", "recall", "f1", "n_crack", "n_clean", "confusion"):
+        assert k in res
+    # the tile labels follow the stated rule, recomputed here from the masks
+    files = sorted(p for p in (root / "images").iterdir() if p.suffix.lower() in cnn.IMAGE_EXTS)[:n_img]
+    n_crack = n_clean = 0
+    for f in files:
+        img = cv2.imread(str(f))
+        m = cv2.imread(str(root / "masks" / (f.stem + ".png")), cv2.IMREAD_GRAYSCALE)
+        if m.shape != img.shape[:2]:
+            m = cv2.resize(m, (img.shape[1], img.shape[0]), interpolation=cv2.INTER_NEAREST)
+        h, w = m.shape
+        y0, x0 = (h - h // tile * tile) // 2, (w - w // tile * tile) // 2
+        for r in range(h // tile):
+            for c in range(w // tile):
+                k = np.count_nonzero(m[y0 + r * tile : y0 + (r + 1) * tile, x0 + c * tile : x0 + (c + 1) * tile])
+                n_crack += k >= 10
+                n_clean += k == 0
+    assert (res["n_crack"], res["n_clean"]) == (n_crack, n_clean)
+    assert sum(map(sum, res["confusion"])) == n_crack + n_clean
+    assert 0.0 <= res["accuracy"] <= 1.0 and res["n_images"] == n_img
