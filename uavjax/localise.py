@@ -33,7 +33,8 @@ METHODS = ("drone_position", "wall_projection")
 @struct.dataclass
 class LocaliseConfig:
     method: str = param("wall_projection", choices=METHODS, static=True, doc="how a detection becomes a point")
-    threshold: float = param(0.5, lo=0.0, hi=1.0, doc="tile crack probability that counts as a detection")
+    # 0.9: at 0.5 the shipped CNN reports ~1.8 false tiles per rendered frame (models/MODEL_CARD.md).
+    threshold: float = param(0.9, lo=0.0, hi=1.0, doc="tile crack probability that counts as a detection")
     cluster_radius_m: float = param(2.0, lo=0.0, lo_open=True, doc="detections closer than this merge, m")
     gate_m: float = param(1.5, lo=0.0, lo_open=True, doc="max fault-to-crack distance of a match, m")
     min_votes: float = param(1.0, lo=1.0, doc="detections a cluster needs to become a fault")
