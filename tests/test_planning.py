@@ -347,7 +347,7 @@ def test_fault_visits_match_networkx():
     faults = np.asarray(scn.crack_center_w + noise)
     fmask = np.ones((8, nf), bool)
     fmask[1, 2] = fmask[3, 0] = fmask[5, 1] = False
-    cfg = pl.RouteConfig(max_faults=nf)
+    cfg = pl.RouteConfig(max_faults=nf, corner_style="manhattan")  # exact in shapely (round uses chords)
     route = np_tree(_visits_batch(scn, cfg, jnp.asarray(faults), jnp.asarray(fmask), scn.home_w))
     d = s = cfg.buffer_m
     join = pl.SHAPELY_JOIN[cfg.corner_style]
