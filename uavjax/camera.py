@@ -25,6 +25,7 @@ from flax import struct
 from uavjax import walls
 from uavjax.config import ConfigError, param
 from uavjax.scene import Scene, wall_frames
+from uavjax.sensors import quat_to_rotmat as quat_to_mat
 
 SKY, GROUND, ROOF, OBSTACLE = -1, -2, -3, -4
 
@@ -72,19 +73,6 @@ class Frame:
 
 
 # ----------------------------------------------------------------------------- geometry
-
-
-def quat_to_mat(q: jax.Array) -> jax.Array:
-    """Rotation matrix (3, 3) of a unit quaternion (w, x, y, z), body -> world."""
-    q = q / jnp.linalg.norm(q)
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
 
 
 def _qmul(a, b):

@@ -72,18 +72,6 @@ class AttitudeCmd:
     thrust_w: jax.Array  # (3,) desired thrust force, world frame, N
 
 
-def quat_to_rot(q: jax.Array) -> jax.Array:
-    """(4,) wxyz unit quaternion -> (3,3) rotation matrix (body->world)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
-
-
 def yaw_of(q: jax.Array) -> jax.Array:
     """Yaw (rad, about world z) of a wxyz quaternion."""
     w, x, y, z = q[0], q[1], q[2], q[3]

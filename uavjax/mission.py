@@ -28,7 +28,7 @@ import numpy as np
 from flax import struct
 
 from uavjax import avoid, camera, cnn, estimation, lidar, localise, obstacles, planning, quad, sensors, sim
-from uavjax.config import ConfigError, param
+from uavjax.config import param
 from uavjax.scene import Scene, sample_scenes
 
 NAV_SOURCES = ("estimate", "truth")
@@ -134,7 +134,7 @@ def _init_estimator(params, scene: Scene, d, key) -> EstBundle:
     geom = sensors.building_geom(scene)
     sstate = sensors.init_sensor_state(k_bias, params.sensors)
     truth = _true_state(d, jnp.zeros(6))
-    dt_c = 1.0 / params_ctrl_hz(params)
+    dt_c = 1.0 / params.sim.ctrl_hz
     _, readings = sensors.sensors_step(k_meas, params.sensors, sstate, truth, geom, 0, dt_c)
     est = estimation.estimator_init(params.sensors, params.estimation, readings, d.qpos[0:3])
     z = jnp.zeros(())
@@ -152,10 +152,6 @@ def _init_estimator(params, scene: Scene, d, key) -> EstBundle:
         att_err_max_rad=z,
         n=z,
     )
-
-
-def params_ctrl_hz(params) -> float:
-    return params.sim.ctrl_hz
 
 
 def make_hooks(cfg) -> sim.Hooks:
@@ -618,9 +614,3 @@ def register_cli(sub) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--rerun", help="write a rerun recording to this .rrd file")
     p.set_defaults(func=_mission_cmd)
-
-
-def check(cfg) -> None:
-    """Cross-section checks of a root config."""
-    if cfg.route.max_faults < 1:
-        raise ConfigError("route.max_faults: must be >= 1")
