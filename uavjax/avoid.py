@@ -88,7 +88,7 @@ class AvoidConfig:
     safe_m: float = param(1.5, lo=0.0, lo_open=True, doc="field law: range at which the slide is complete, m")
     field_kp: float = param(2.0, lo=0.0, doc="field law: P gain of the repulsion on 1/d - 1/threshold, (m/s) m")
     field_kd: float = param(1.0, lo=0.0, doc="field law: D gain of the repulsion (closing rate), (m/s) m s")
-    moving_m_s: float = param(0.4, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
+    moving_m_s: float = param(0.6, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
     dodge_m: float = param(2.0, lo=0.0, doc="field law: miss distance the dodge keeps from a mover's track, m")
     track_m: float = param(8.0, lo=0.0, doc="field law: range within which the nearest obstacle is tracked, m")
     memory_s: float = param(4.0, lo=0.0, doc="field law: how long a lost track (blind spot) is predicted, s")
@@ -258,12 +258,18 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     return vel, st, engaged
 
 
-def _compact_nearest(ranges_m, th, seen):
-    """Nearest compact obstacle in a scan: centroid (2,) of its returns (drone-relative, world axes), found.
+def _compact_segments(ranges_m, th, seen):
+    """Compact obstacles in a scan: per-segment centre estimates.
 
     The scan is cut into segments at range jumps over 0.5 m (and where ``seen``
     changes); a segment is compact when its end points are under 1.5 m apart (a
-    pole, a mover; not a wall).
+    pole, a mover; not a wall) and it is not cut by the edge of the field of view.
+    Its centre estimate is the centroid of its returns pushed back by half its
+    chord (so it does not slide around a round obstacle as the view changes).
+
+    Returns:
+      centre (B, 2) m (drone-relative, world axes; row ``j`` for segment ``j``),
+      ok (B,) bool (segment ``j`` exists and is compact), near_m (B,) its nearest range.
     """
     b = ranges_m.shape[0]
     idx = jnp.arange(b)
@@ -272,18 +278,16 @@ def _compact_nearest(ranges_m, th, seen):
     pts = ranges_m[:, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)
     first = jax.ops.segment_min(idx, seg, num_segments=b)
     last = jax.ops.segment_max(idx, seg, num_segments=b)
-    chord = jnp.linalg.norm(pts[jnp.clip(last, 0, b - 1)] - pts[jnp.clip(first, 0, b - 1)], axis=-1)
-    # A segment cut by the edge of the field of view has a biased centroid: not compact.
-    inside = (first > 0) & (last < b - 1)
-    ok = seen & ((chord < 1.5) & (first <= last) & inside)[seg]
-    k = jnp.argmin(jnp.where(ok, ranges_m, jnp.inf))
-    clus = ok & (seg == seg[k])
-    c = jnp.sum(jnp.where(clus[:, None], pts, 0.0), 0) / jnp.maximum(jnp.sum(clus), 1)
-    # Centre estimate: push the centroid of the visible arc back by half its chord, so
-    # it does not slide around a round obstacle as the viewing angle changes.
-    u_c, _ = _unit(c)
-    c = c + 0.5 * chord[seg[k]] * u_c
-    return c, jnp.any(ok)
+    exists = first <= last
+    f, la = jnp.clip(first, 0, b - 1), jnp.clip(last, 0, b - 1)
+    chord = jnp.linalg.norm(pts[la] - pts[f], axis=-1)
+    any_seen = jax.ops.segment_max(seen.astype(jnp.int32), seg, num_segments=b) > 0
+    ok = exists & any_seen & (chord < 1.5) & (first > 0) & (last < b - 1)
+    cnt = jax.ops.segment_sum(jnp.ones(b), seg, num_segments=b)
+    cen = jax.ops.segment_sum(pts, seg, num_segments=b) / jnp.maximum(cnt, 1.0)[:, None]
+    u_c = cen / jnp.maximum(jnp.linalg.norm(cen, axis=-1, keepdims=True), 1e-6)
+    near = jax.ops.segment_min(ranges_m, seg, num_segments=b)
+    return cen + 0.5 * chord[:, None] * u_c, ok, near
 
 
 def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
@@ -294,17 +298,26 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     c_pred = state.obs_rel_w + (state.obs_vel_w - v_own) * dt_s
     age = state.obs_age_s + dt_s
     t_scan = state.t_since_scan_s + dt_s
-    c_meas, found = _compact_nearest(ranges_m, th, seen)
+    cen, ok, near = _compact_segments(ranges_m, th, seen)
+    # Associate: the compact segment nearest the predicted track if within 1 m, else the nearest one.
+    gap = jnp.where(ok, jnp.linalg.norm(cen - c_pred, axis=-1), jnp.inf)
+    j_trk = jnp.argmin(gap)
+    j_near = jnp.argmin(jnp.where(ok, near, jnp.inf))
+    same = state.obs_valid & (gap[j_trk] < 1.0)
+    c_meas = cen[jnp.where(same, j_trk, j_near)]
+    found = jnp.any(ok)
     resid = c_meas - c_pred
-    same = state.obs_valid & found & (jnp.linalg.norm(resid) < 1.0)
-    alpha, beta = 0.5, 0.5
+    alpha, beta = 0.5, 0.2
     c_upd = jnp.where(same, c_pred + alpha * resid, c_meas)
     v_upd = jnp.where(same, state.obs_vel_w + beta * resid / jnp.maximum(t_scan, 1e-3), 0.0)
-    hits = jnp.where(same, state.obs_hits + 1, 1)
+    # Consecutive updates: a track re-found after a gap (blind spot) must settle again.
+    hits = jnp.where(same & (age < 0.5), state.obs_hits + 1, jnp.where(same, 1, 0))
     alive = state.obs_valid & (age < cfg.memory_s)
     upd = new_scan & found
-    # Once a track has moved it stays a mover (a centroid at rest is the harder estimate).
-    moving = jnp.where(same, state.obs_moving, False) | ((hits >= 3) & (jnp.linalg.norm(v_upd) > cfg.moving_m_s))
+    speed = jnp.linalg.norm(v_upd)
+    settled = hits >= 5
+    # A track that has moved stays a mover (it may stop to turn round).
+    moving = (state.obs_moving & same) | (settled & (speed > cfg.moving_m_s))
     return dict(
         obs_moving=jnp.where(upd, moving, state.obs_moving & alive),
         obs_rel_w=jnp.where(upd, c_upd, c_pred),
