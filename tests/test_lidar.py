@@ -11,7 +11,6 @@ from uavjax import lidar, quad
 from uavjax.config import ConfigError, from_dict
 from uavjax.scene import SceneConfig, sample_scene
 
-
 # ----------------------------------------------------------------------------- references (float64 numpy)
 
 
@@ -74,13 +73,18 @@ def _world(seed, n_boxes=3, n_cyls=3):
 def _geoms_np(scene):
     """(kind, centre, size) of every building box, obstacle box and obstacle cylinder."""
     out = []
-    for c, h, ok in zip(np.asarray(scene.box_center_w), np.asarray(scene.box_half_m), np.asarray(scene.box_mask)):
+    for c, h, ok in zip(
+        np.asarray(scene.box_center_w), np.asarray(scene.box_half_m), np.asarray(scene.box_mask), strict=True
+    ):
         if ok:
             out.append(("box", c.astype(np.float64), h.astype(np.float64)))
-    for c, h in zip(np.asarray(scene.obs_box_center_w), np.asarray(scene.obs_box_half_m)):
+    for c, h in zip(np.asarray(scene.obs_box_center_w), np.asarray(scene.obs_box_half_m), strict=True):
         out.append(("box", c.astype(np.float64), h.astype(np.float64)))
     for c, r, hh in zip(
-        np.asarray(scene.obs_cyl_center_w), np.asarray(scene.obs_cyl_radius_m), np.asarray(scene.obs_cyl_half_h_m)
+        np.asarray(scene.obs_cyl_center_w),
+        np.asarray(scene.obs_cyl_radius_m),
+        np.asarray(scene.obs_cyl_half_h_m),
+        strict=True,
     ):
         out.append(("cyl", c.astype(np.float64), (float(r), float(hh))))
     return out
@@ -98,7 +102,7 @@ def _inside(p, geoms, margin=0.05):
 def _data_at(mx, pos):
     d = mjx.make_data(mx)
     d = d.replace(qpos=d.qpos.at[0:3].set(jnp.asarray(pos, jnp.float32)))
-    return mjx.kinematics(mx, d)
+    return jax.jit(mjx.kinematics)(mx, d)
 
 
 # ----------------------------------------------------------------------------- config
@@ -128,6 +132,8 @@ def test_body_exclude_must_be_python_int():
     d = _data_at(mx, [30.0, 30.0, 2.0])
     with pytest.raises(ConfigError, match="body_exclude"):
         lidar.cast_rays(mx, d, jnp.zeros(3), jnp.array([[1.0, 0.0, 0.0]]), jnp.array(1))
+    with pytest.raises(ConfigError, match="body_exclude"):
+        lidar.cast_rays(mx, d, jnp.zeros(3), jnp.array([[1.0, 0.0, 0.0]]), 1.0)
 
 
 # ----------------------------------------------------------------------------- geometry
@@ -158,9 +164,7 @@ def test_scan_matches_analytic_ray_box_and_ray_cylinder(seed):
         for k, a in enumerate(angles):
             o = p
             v = np.array([np.cos(a + yaw), np.sin(a + yaw), 0.0])
-            ts = [
-                ray_aabb(o, v, c, s) if kind == "box" else ray_vertical_cylinder(o, v, c, *s) for kind, c, s in geoms
-            ]
+            ts = [ray_aabb(o, v, c, s) if kind == "box" else ray_vertical_cylinder(o, v, c, *s) for kind, c, s in geoms]
             ref = min(min(ts), cfg.max_range_m)
             assert abs(got[k] - ref) < 2e-3, (p, yaw, a, got[k], ref)
             srt = np.sort(ts)
@@ -213,8 +217,9 @@ def test_body_exclude_hides_the_drone_itself():
     _, m, mx = _world(0)
     d = _data_at(mx, [30.0, 30.0, 2.0])  # far from everything
     cfg = lidar.LidarConfig()
-    own, g_own = lidar.true_ranges(cfg, mx, d, jnp.array([30.0, 30.0, 2.0]), 0.0, -1)
-    excl, _ = lidar.true_ranges(cfg, mx, d, jnp.array([30.0, 30.0, 2.0]), 0.0, quad.quad_body_id(m))
+    pos = jnp.array([30.0, 30.0, 2.0])
+    own, g_own = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, -1))(d)
+    excl, _ = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, quad.quad_body_id(m)))(d)
     assert np.all(np.asarray(excl) == cfg.max_range_m)
     assert np.all(np.asarray(own) <= quad.COLLISION_RADIUS_M + 1e-4)  # its own geoms, from inside
     assert np.all(m.geom_bodyid[np.asarray(g_own)] == quad.quad_body_id(m))
@@ -238,11 +243,11 @@ def test_noise_dropout_and_clamping():
     d = _data_at(mx, pos)
     sigma, p_drop = 0.05, 0.3
     cfg = lidar.LidarConfig(range_sigma_m=sigma, dropout_prob=p_drop, max_range_m=25.0)
-    clean, geom = lidar.true_ranges(cfg, mx, d, pos, 0.0, body)
+    clean, geom = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, body))(d)
     hit = np.asarray(geom) >= 0
     assert hit.sum() > 100
     keys = jax.random.split(jax.random.key(0), 20)
-    noisy = np.asarray(jax.vmap(lambda k: lidar.scan(cfg, mx, d, pos, 0.0, k, body))(keys))
+    noisy = np.asarray(jax.jit(jax.vmap(lambda k: lidar.scan(cfg, mx, d, pos, 0.0, k, body)))(keys))
     dropped = noisy[:, hit] == cfg.max_range_m
     n = dropped.size
     assert abs(dropped.mean() - p_drop) < 4 * np.sqrt(p_drop * (1 - p_drop) / n)
@@ -251,6 +256,7 @@ def test_noise_dropout_and_clamping():
     assert abs(err.std() / sigma - 1) < 0.06
     assert np.all(noisy[:, ~hit] == cfg.max_range_m)  # no return reads max range
     # Returns nearer than min_range_m clamp to it.
-    near = lidar.scan(lidar.LidarConfig(min_range_m=3.5, range_sigma_m=0.0), mx, d, pos, 0.0, keys[0], body)
+    cfg_near = lidar.LidarConfig(min_range_m=3.5, range_sigma_m=0.0)
+    near = jax.jit(lambda k: lidar.scan(cfg_near, mx, d, pos, 0.0, k, body))(keys[0])
     front = np.abs(np.asarray(lidar.beam_angles(cfg))) < 0.2
     np.testing.assert_allclose(np.asarray(near)[front], 3.5)
