@@ -242,6 +242,20 @@ def _place_poles(key, scene: Scene, route, cfg: ObstacleConfig, n: int):
     return center, radius, height / 2, jnp.full((n,), jnp.any(ok))
 
 
+def _ray_to_polygon_m(origin, direction, scene: Scene) -> jax.Array:
+    """Distance (...,) along 2-D rays ``origin + t direction`` (..., 2) to the footprint boundary (inf: none)."""
+    p0, p1, _, _, _, m = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    e = p1 - p0
+    o, d = origin[..., None, :], direction[..., None, :]
+    den = d[..., 0] * e[:, 1] - d[..., 1] * e[:, 0]
+    w = p0 - o
+    den_s = jnp.where(jnp.abs(den) < 1e-9, 1e-9, den)
+    t = (w[..., 0] * e[:, 1] - w[..., 1] * e[:, 0]) / den_s
+    u = (w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]) / den_s
+    hit = m & (jnp.abs(den) >= 1e-9) & (t > 0) & (u >= 0) & (u <= 1)
+    return jnp.min(jnp.where(hit, t, jnp.inf), axis=-1)
+
+
 def _place_ledges(key, scene: Scene, route, cfg: ObstacleConfig, n: int):
     p0, _, wlen, tang, nrm, wmask = wall_frames(scene.fp_xy_w, scene.fp_mask)
     ks = jax.random.split(key, 6)
@@ -256,7 +270,11 @@ def _place_ledges(key, scene: Scene, route, cfg: ObstacleConfig, n: int):
     f = jnp.linspace(-0.5, 0.5, 9)
     strip = q[:, None] + (width[:, None, None] * f[None, :, None]) * t[:, None]
     d_route = points_to_segments_m(strip.reshape(-1, 2), a[:, :2], b[:, :2], ok).reshape(n, -1).min(-1)
+    # Free space in front of the strip (a narrow court's opposite wall), along the normal.
+    free = _ray_to_polygon_m(strip + 1e-3 * nn[:, None], jnp.broadcast_to(nn[:, None], strip.shape), scene)
+    free = jnp.min(free, axis=-1)
     depth = jnp.minimum(_uniform(ks[3], cfg.ledge_depth_m, (n,)), d_route - cfg.ledge_route_gap_m)
+    depth = jnp.minimum(depth, free - 0.3)
     valid = depth > 0.05
     depth = jnp.maximum(depth, 0.05)
     thick = _uniform(ks[4], cfg.ledge_thickness_m, (n,))
@@ -355,15 +373,42 @@ def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Mo
     ang = jnp.deg2rad(cfg.mover_cross_angle_deg) * jax.random.uniform(ks[7], (n,), minval=-1.0, maxval=1.0)
     ca, sa = jnp.cos(ang), jnp.sin(ang)
     axis_xy = jnp.stack([ca * out[:, 0] - sa * out[:, 1], sa * out[:, 0] + ca * out[:, 1]], -1)
-    a_in = jnp.minimum(extent, room)
-    half_len = 0.5 * (a_in + extent)
-    shift = 0.5 * (extent - a_in)  # the segment runs from p - a_in axis to p + extent axis
-    straight_c = p[:, :2] + axis_xy * shift[:, None]
-    # A circle of radius R centred at p + R tangent passes through p heading along the normal (it
-    # crosses the lap line there, and again 2 R further on) and stays within R of the lap line.
-    circ_r = jnp.minimum(extent, room)
-    circ_c = p[:, :2] + tang * circ_r[:, None]
+    a_in0 = jnp.minimum(extent, room)
+    circ_r0 = jnp.minimum(extent, room)
     is_straight = kind == STRAIGHT
+
+    def geometry(scale):
+        """Path of each mover with its extent scaled about p: (straight centre, half-length,
+        shift of p from the centre, circle centre, circle radius)."""
+        a_in, a_out = a_in0 * scale, extent * scale
+        half_len = 0.5 * (a_in + a_out)
+        shift = 0.5 * (a_out - a_in)  # the segment runs from p - a_in axis to p + a_out axis
+        # A circle of radius R centred at p + R tangent passes through p heading along the normal
+        # (it crosses the lap line there, and again 2 R further on).
+        circ_r = circ_r0 * scale
+        return p[:, :2] + axis_xy * shift[:, None], half_len, shift, p[:, :2] + tang * circ_r[:, None], circ_r
+
+    def clearance(scale):
+        """Nearest approach (M,) of each path to the building (negative inside), sampled."""
+        sc, half_len, _, cc, cr = geometry(scale)
+        f = jnp.linspace(-1.0, 1.0, 17)
+        line = sc[:, None] + (half_len[:, None, None] * f[None, :, None]) * axis_xy[:, None]
+        th = jnp.linspace(0.0, 2 * jnp.pi, 33)[:-1]
+        ring = cc[:, None] + cr[:, None, None] * jnp.stack([jnp.cos(th), jnp.sin(th)], -1)[None]
+        pts = jnp.where(is_straight[:, None, None], line[:, jnp.arange(32) % 17], ring)
+        flat = pts.reshape(-1, 2)
+        _, _, dist = closest_on_polygon(flat, scene.fp_xy_w, scene.fp_mask)
+        inside = point_in_polygon(flat, scene.fp_xy_w, scene.fp_mask)
+        return jnp.where(inside, -dist, dist).reshape(n, -1).min(-1)
+
+    # Shrink a path about p until it keeps its gap from the building (a concave corner or a court
+    # can be in its way); a mover that cannot is switched off.
+    need = radius + cfg.mover_wall_gap_m - 0.05
+    scales = jnp.array([1.0, 0.75, 0.5, 0.35, 0.25, 0.15])
+    fits = jnp.stack([clearance(sc_) >= need for sc_ in scales])  # (S, M)
+    first = jnp.argmax(fits, axis=0)
+    any_fit = jnp.any(fits, axis=0)
+    straight_c, half_len, shift, circ_c, circ_r = geometry(scales[first])
     sense = jnp.where(jax.random.bernoulli(ks[8], 0.5, (n,)), 1.0, -1.0)
     movers = Movers(
         center_w=jnp.concatenate([jnp.where(is_straight[:, None], straight_c, circ_c), p[:, 2:3]], -1),
@@ -375,7 +420,7 @@ def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Mo
         speed_m_s=speed,
         phase=jnp.zeros((n,)),
         sense=sense,
-        mask=jnp.full((n,), jnp.any(ok)),
+        mask=jnp.any(ok) & any_fit,
     )
     # Phase tau_p at which the mover is at p: straight, on the outbound branch (x = -shift);
     # circular, at angle atan2(-tangent) (mover_pos: angle = 2 pi tau sense).
