@@ -1,45 +1,60 @@
-"""Laserscan obstacle avoidance: the paper's sector law and a repulsive slide-along law.
+"""Laserscan obstacle avoidance: the paper's sector law and a slide-and-dodge law.
 
-Avoidance runs at every scan and has priority over path following: while it
-is active its command replaces the path velocity in the horizontal plane (the
-vertical component of the path velocity is kept, so altitude is held).
+Avoidance runs at every control tick on the latest scan and has priority over
+path following: while it is active its command takes the place of the path
+velocity in the horizontal plane (the vertical path velocity is kept, so the
+altitude is held). It hands control back when no return is under
+``threshold_m + release_m`` (hysteresis; 0 in the paper).
 
 ``law = "paper"`` (Thalanki et al.)
   The scan (body angles, 0 = front = body +x, +90 deg = left) is split into a
   front sector ``|a| <= front_width/2`` and left / right sectors of
   ``side_width`` beside it. A sector holds an obstacle when its nearest return
-  is under ``threshold_m`` (3 m). The escape direction (body frame):
+  is under ``threshold_m`` (3 m). The escape direction (sector frame):
 
     =====================  ==============================
     obstacle in            velocity
     =====================  ==============================
     right (+ front)        +y (left)
     left (+ front)         -y (right)
-    front only             +y (left, the default side)
+    front only             +y (left by default; ``front_escape``)
     left and right         away from the nearer side (y)
     front, left and right  -x (back out)
     none                   path velocity (mission resumes)
     =====================  ==============================
 
   Its speed is a PID on the error ``e = 1 / d`` (``d``: nearest return of the
-  obstacle sectors), ``u = kp e + ki int(e) + kd de/dt``, clipped to
-  ``[0, max_speed_m_s]``. ``frame = "goal"`` measures the sectors from the
-  direction to the goal instead of body +x (a reading of the law for a drone
-  that flies sideways, camera on the wall; ``"body"`` is the paper's).
+  obstacle sectors), ``u = kp e + ki int(e) + kd de/dt`` (the derivative taken
+  between scans), clipped to ``[0, max_speed_m_s]``. ``compose = "override"``
+  (default) sets the velocity along the escape axis and keeps the path's motion
+  across it (so the drone passes a side obstacle and the obstacle ends up
+  behind), never forward into a front obstacle; ``"replace"`` drops the path
+  velocity altogether. ``frame = "body"`` is the paper's; ``"goal"`` measures
+  the sectors from the direction to the goal instead of body +x. The inspection
+  drone flies sideways (camera on the wall), so in the body frame an obstacle
+  ahead on the lap is "right" and the paper's escape (+y) is straight back: it
+  backs off to 3 m and re-approaches for ever (see tests/test_avoid.py).
 
 ``law = "field"``
-  Returns under the threshold give a repulsive normal ``n`` (away from them,
-  weighted by ``1/r - 1/threshold``). The component of the path velocity
-  into the obstacle is turned along the obstacle (tangent ``t``, on the side
-  of the goal, kept for the whole engagement), blended in from nothing at the
-  threshold to fully at ``safe_m``; under ``safe_m`` a PID on
-  ``1/d - 1/safe_m`` pushes along ``n``. So the drone slides around a pole
-  and keeps moving towards its goal instead of backing off.
+  Static obstacles: the returns under the threshold give a repulsive normal
+  ``n`` (weighted by ``1/r - 1/threshold``). The component of the path
+  velocity into the obstacle is turned along it (tangent on the path's own
+  side, else the goal's, else the side with more room; kept while head-on),
+  blended in from nothing at the threshold to fully at ``safe_m``, plus a PID
+  push along ``n`` on ``1/d - 1/threshold``. The drone slides around a pole
+  and keeps going instead of backing off.
+  Movers: the nearest compact return cluster (chord under 1.5 m: a pole or a
+  mover, not a wall) within ``track_m`` is tracked by an alpha-beta filter on
+  its centre, predicted through gaps such as the blind spot for ``memory_s``.
+  A track that has moved faster than ``moving_m_s`` is a mover: its returns are
+  not slid around; if its track line (through it along its velocity) comes
+  within ``dodge_m`` of the drone in the next 5 s, the drone steps across that
+  line, away from it, fast enough to clear ``dodge_m`` by the time it arrives.
 
 ``law = "off"``: the path velocity, untouched.
 
-Both laws hand control back when no return is under ``threshold_m +
-release_m`` (hysteresis; 0 in the paper).
+:func:`make_hooks` plugs scanner and law into :mod:`uavjax.sim` (``Hooks.mid``
+scans at the record rate, ``Hooks.avoid`` runs the law at the control rate).
 """
 
 from __future__ import annotations
