@@ -105,7 +105,10 @@ class AvoidConfig:
     field_kd: float = param(1.0, lo=0.0, doc="field law: D gain of the repulsion (closing rate), (m/s) m s")
     moving_m_s: float = param(0.6, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
     dodge_m: float = param(2.0, lo=0.0, doc="field law: miss distance the dodge keeps from a mover's track, m")
-    track_m: float = param(8.0, lo=0.0, doc="field law: range within which the nearest obstacle is tracked, m")
+    track_m: float = param(12.0, lo=0.0, doc="field law: range within which the nearest obstacle is tracked, m")
+    track_alpha: float = param(0.5, lo=0.0, hi=1.0, doc="field law: tracker position gain (alpha-beta), -")
+    track_beta: float = param(0.2, lo=0.0, hi=2.0, doc="field law: tracker velocity gain (alpha-beta), -")
+    track_min_scans: float = param(5.0, lo=1.0, doc="field law: consecutive scans before a track may be a mover")
     memory_s: float = param(4.0, lo=0.0, doc="field law: how long a lost track (blind spot) is predicted, s")
 
     def check(self, path: str = "") -> None:
@@ -322,7 +325,7 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     c_meas = cen[jnp.where(same, j_trk, j_near)]
     found = jnp.any(ok)
     resid = c_meas - c_pred
-    alpha, beta = 0.5, 0.2
+    alpha, beta = cfg.track_alpha, cfg.track_beta
     c_upd = jnp.where(same, c_pred + alpha * resid, c_meas)
     v_upd = jnp.where(same, state.obs_vel_w + beta * resid / jnp.maximum(t_scan, 1e-3), 0.0)
     # Consecutive updates: a track re-found after a gap (blind spot) must settle again.
@@ -330,7 +333,7 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     alive = state.obs_valid & (age < cfg.memory_s)
     upd = new_scan & found
     speed = jnp.linalg.norm(v_upd)
-    settled = hits >= 5
+    settled = hits >= cfg.track_min_scans
     # A track that has moved stays a mover (it may stop to turn round).
     moving = (state.obs_moving & same) | (settled & (speed > cfg.moving_m_s))
     return dict(
