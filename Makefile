@@ -21,9 +21,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 test: $(STAMP) lint
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra \
-	  --deselect tests/test_avoid.py::test_closed_loop_pole_on_the_route \
-	  --deselect tests/test_avoid.py::test_closed_loop_movers_crossing_the_route
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500
