@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-from functools import partial
+from functools import lru_cache, partial
 from pathlib import Path
 
 import jax
@@ -163,7 +163,7 @@ def make_hooks(cfg) -> sim.Hooks:
     mc: MissionConfig = cfg.mission
     dt_c = 1.0 / cfg.sim.ctrl_hz
     if mc.classifier == "cnn":
-        model = cnn.load_model(mc.weights or None)
+        model = _model(mc.weights)
         gdef, state = cnn.split_model(model)
         tile_px = model.tile_px
     else:
@@ -265,8 +265,15 @@ def _hooks(cfg):
     return _HOOKS[key]
 
 
-def n_tiles(cfg) -> int:
-    tile = cnn.load_model(cfg.mission.weights or None).tile_px if cfg.mission.classifier == "cnn" else cnn.TILE_PX
+@lru_cache(maxsize=8)
+def _model(weights: str):
+    """The CNN of ``weights`` ('' = default), loaded once per process."""
+    return cnn.load_model(weights or None)
+
+
+def n_tiles(cfg) -> tuple[int, int]:
+    """Tiles per image and the tile size (px) of the configured detector."""
+    tile = _model(cfg.mission.weights).tile_px if cfg.mission.classifier == "cnn" else cnn.TILE_PX
     nh, nw, _, _ = cnn.tile_grid(cfg.camera.height_px, cfg.camera.width_px, tile)
     return nh * nw, tile
 

@@ -47,17 +47,10 @@ class Config:
 
     def check(self, path: str = "") -> None:
         """Cross-section checks (each subsection validated itself)."""
-        if self.obstacles.n_poles > self.scene.n_obstacle_cyls:
-            raise ConfigError(
-                f"obstacles.n_poles: {self.obstacles.n_poles} poles need scene.n_obstacle_cyls >= that "
-                f"(is {self.scene.n_obstacle_cyls})"
-            )
-        if self.obstacles.n_ledges > self.scene.n_obstacle_boxes:
-            raise ConfigError(
-                f"obstacles.n_ledges: {self.obstacles.n_ledges} ledges need scene.n_obstacle_boxes >= that "
-                f"(is {self.scene.n_obstacle_boxes})"
-            )
-
+        for need, have, what in (("n_poles", "n_obstacle_cyls", "poles"), ("n_ledges", "n_obstacle_boxes", "ledges")):
+            n, slots = getattr(self.obstacles, need), getattr(self.scene, have)
+            if n > slots:
+                raise ConfigError(f"obstacles.{need}: {n} {what} need scene.{have} >= that (is {slots})")
 
 def from_mapping(data: dict[str, Any] | None) -> Config:
     """Validated root config from a nested mapping (unknown keys raise)."""
