@@ -267,8 +267,12 @@ def _hooks(cfg):
 
 @lru_cache(maxsize=8)
 def _model(weights: str):
-    """The CNN of ``weights`` ('' = default), loaded once per process."""
-    return cnn.load_model(weights or None)
+    """The CNN of ``weights`` ('' = default), loaded once per process.
+
+    Loaded eagerly even when first asked for inside a jit trace, so the cached arrays are concrete.
+    """
+    with jax.ensure_compile_time_eval():
+        return cnn.load_model(weights or None)
 
 
 def n_tiles(cfg) -> tuple[int, int]:
