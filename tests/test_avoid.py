@@ -68,7 +68,9 @@ def _pole_scan(pos, yaw, poles):
 # ----------------------------------------------------------------------------- the paper's law
 
 
-PAPER = avoid.AvoidConfig(law="paper", compose="replace", kp=1.0)
+# The paper read literally: sectors from body +x, a front obstacle escaped to the left.
+BODY = dict(frame="body", front_escape="left")
+PAPER = avoid.AvoidConfig(law="paper", compose="replace", kp=1.0, **BODY)
 
 
 @pytest.mark.parametrize("yaw", [0.0, 0.7, -2.5])
@@ -98,7 +100,7 @@ def test_paper_clear_scan_leaves_path_velocity_and_blind_spot_is_ignored():
     vp = (0.7, -1.2, 0.3)
     for ranges in (_scan(), _scan((-10, 10, 3.5)), _scan((136, 180, 0.5))):
         for law in ("paper", "field"):
-            v, st, act = _cmd(avoid.AvoidConfig(law=law), ranges, vel_path_w=vp, yaw=0.4)
+            v, st, act = _cmd(avoid.AvoidConfig(law=law, **BODY), ranges, vel_path_w=vp, yaw=0.4)
             assert not act and not bool(st.active)
             np.testing.assert_array_equal(v, np.asarray(vp, np.float32))
     v, st, act = _cmd(avoid.AvoidConfig(law="off"), _scan((-100, -80, 0.5)), vel_path_w=vp)
@@ -109,7 +111,7 @@ def test_paper_clear_scan_leaves_path_velocity_and_blind_spot_is_ignored():
 def test_paper_priority_over_path_and_altitude_kept():
     """Override (default): the escape axis is avoidance's, the other axis keeps the path's motion
     unless it heads into a front obstacle; the vertical path velocity is kept."""
-    cfg = avoid.AvoidConfig(law="paper", kp=1.0)
+    cfg = avoid.AvoidConfig(law="paper", kp=1.0, **BODY)
     v, _, _ = _cmd(cfg, _scan((-100, -80, 2.0)), vel_path_w=(1.0, -1.5, 0.4))  # right; path forward + right
     np.testing.assert_allclose(v, [1.0, 0.5, 0.4], atol=1e-5)
     v, _, _ = _cmd(cfg, _scan((-10, 10, 2.0)), vel_path_w=(1.0, 0.0, 0.0))  # front: no advance into it
@@ -615,7 +617,7 @@ def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     )
 
 
-PAPER_CL = avoid.AvoidConfig(law="paper", frame="goal", front_escape="right")
+PAPER_CL = avoid.AvoidConfig(law="paper")  # the default: sectors from the goal, front escape right
 
 
 def _report(name, r):
@@ -643,7 +645,7 @@ def test_closed_loop_pole_on_the_route():
     paper = _fly(scenes, routes, movers, PAPER_CL)
     field = _fly(scenes, routes, movers, avoid.AvoidConfig(law="field"))
     sub = jax.tree_util.tree_map(lambda x: x[:64], (scenes, routes, movers))
-    literal = _fly(*sub, avoid.AvoidConfig(law="paper"))
+    literal = _fly(*sub, avoid.AvoidConfig(law="paper", **BODY))
     for name, r in (("off", off), ("paper (goal frame)", paper), ("field", field), ("paper (body, 64)", literal)):
         _report(name, r)
     assert off["static_hit"].mean() > 0.5 and off["done"].all()

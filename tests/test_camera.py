@@ -109,7 +109,8 @@ def test_image_axes_follow_the_body_frame():
     px, py, _ = camera.project(cfg, pos, quat, jnp.array([[5.0, 1.0, 0.0], [5.0, 0.0, -1.0]]))
     assert px[0] < cfg.width_px / 2 and abs(py[0] - cfg.height_px / 2) < 1e-3
     assert py[1] > cfg.height_px / 2 and abs(px[1] - cfg.width_px / 2) < 1e-3
-    np.testing.assert_allclose(camera.gsd_m(cfg, 4.0), 4.0 / (128 / math.tan(math.radians(30))), rtol=1e-6)
+    f_px = 0.5 * cfg.width_px / math.tan(math.radians(0.5 * cfg.hfov_deg))
+    np.testing.assert_allclose(camera.gsd_m(cfg, 4.0), 4.0 / f_px, rtol=1e-6)
 
 
 def test_look_at_quat_points_the_optical_axis():

@@ -5,19 +5,22 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uavjax import camera, localise, mission, quad, settings
+from uavjax import camera, control, localise, mission, planning, quad, settings
 from uavjax.config import broadcast
-from uavjax.scene import sample_scenes
+from uavjax.scene import SHAPES, sample_scenes
 
 # CI flies 64 worlds (2-core budget); UAVJAX_TEST_WORLDS=256 for the issue's full check.
 N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "64"))
 N_EMPTY = 8
 SMALL = {
     "sim": {"max_time_s": 240.0},
-    "scene": {"length_m": [8.0, 11.0], "width_m": [8.0, 11.0], "height_m": [4.0, 5.0], "n_cracks": 2},
-    "camera": {"width_px": 128, "height_px": 96},
+    # The default sweep's buildings (uavjax/default_sweep.toml).
+    "scene": {"length_m": [8.0, 12.0], "width_m": [8.0, 12.0], "height_m": [4.0, 6.0], "n_cracks": 2},
     # 128 px wide at 60 deg: 36 mm/px at the 4 m stand-off (x2 at the image edge, oblique), so
-    # coverage counts cells seen at up to 80 mm/px here.
+    # coverage counts cells seen at up to 80 mm/px here; test_coverage_at_the_default_camera
+    # re-counts the same capture poses for the default 384 x 288 camera (same 4:3 field of view,
+    # so the same laps and the same flight).
+    "camera": {"width_px": 128, "height_px": 96},
     "mission": {"classifier": "truth_mask", "nav_source": "truth", "max_captures": 96, "coverage_max_gsd_m": 0.08},
     "route": {"max_waypoints": 512, "max_faults": 8},
 }
@@ -44,6 +47,9 @@ def test_both_phases_complete_without_collisions(truth_run):
     assert m["home_error_m"].max() < 0.5
     assert (m["time_visit_s"][N_EMPTY:] > 0).all()  # every world with cracks flew to its faults
     assert not m["capture_overflow"].any() and not m["route_overflow"].any()
+    # No obstacles here: the building alone never engages the (default, paper's) avoidance law in
+    # flight, inspection laps and fault visits alike (the buffer exceeds its 3 m threshold).
+    assert cfg.avoid.law == "paper" and m["avoid_engagements"].sum() == 0, np.nonzero(m["avoid_engagements"])
 
 
 def test_coverage_reported(truth_run):
@@ -51,6 +57,48 @@ def test_coverage_reported(truth_run):
     assert np.all((m["coverage"] >= 0) & (m["coverage"] <= 1))
     print(f"coverage median {np.median(m['coverage']):.3f} min {m['coverage'].min():.3f} "
           f"unreachable median {np.median(m['unreachable_frac']):.3f}")
+
+
+def _default_camera_coverage(cfg, scenes, caps, every: int = 1):
+    """Coverage of the flown captures (true poses) for the default camera and coverage threshold."""
+    cam, d = camera.CameraConfig(), settings.from_mapping({}).mission
+    hfov, vfov = jnp.deg2rad(cam.hfov_deg), mission._vfov_rad(cam)
+    assert abs(float(vfov) - float(mission._vfov_rad(cfg.camera))) < 1e-6  # same laps as the flight
+
+    def one(scene, c):
+        keep = c.mask & (jnp.arange(c.mask.shape[0]) % every == 0)
+        yaw = jax.vmap(control.yaw_of)(c.true_quat)
+        return planning.coverage(scene, c.true_pos_w, yaw, keep, hfov, vfov, 0.0, d.coverage_max_gsd_m,
+                                 d.coverage_grid_m, cam.width_px, route_cfg=cfg.route)
+
+    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(scenes, caps).items()}
+
+
+def test_coverage_at_the_default_camera(truth_run):
+    """Default camera (384 x 288, 60 deg) and threshold (25 mm/px) on the flown capture poses: the
+    median world covers >= 90% of its wall area, rectangles all but completely; L/T/U lose the
+    strips next to concave corners, and U courts narrower than twice the buffer are unreachable
+    from the buffered laps (counted in the wall area, reported as unreachable_frac). The paper's
+    10 s interval (every 5th capture of the 2 s schedule: the same flight) covers less."""
+    cfg, scenes, _, out = truth_run
+    c2 = _default_camera_coverage(cfg, scenes, out["caps1"])
+    c10 = _default_camera_coverage(cfg, scenes, out["caps1"], every=5)
+    shape = np.asarray(scenes.shape)
+    for k, name in enumerate(SHAPES):
+        sel = shape == k
+        if sel.any():
+            med = {k: np.median(c2[k][sel]) for k in ("coverage", "coverage_reachable", "unreachable_frac")}
+            print(f"{name:>5} n {sel.sum():3d}: coverage median {med['coverage']:.3f} min "
+                  f"{c2['coverage'][sel].min():.3f}, reachable walls {med['coverage_reachable']:.3f}, "
+                  f"unreachable {med['unreachable_frac']:.3f}; at 10 s {np.median(c10['coverage'][sel]):.3f}")
+    med2, med10 = np.median(c2["coverage"]), np.median(c10["coverage"])
+    print(f"all: coverage median {med2:.3f} (reachable walls {np.median(c2['coverage_reachable']):.3f}); "
+          f"paper's 10 s interval {med10:.3f} ({med2 - med10:.3f} lower)")
+    assert med2 >= 0.9
+    assert np.median(c2["coverage_reachable"]) >= 0.95
+    assert np.min(c2["coverage"][shape == 0]) >= 0.97
+    assert med10 < med2 - 0.1
+    assert not c2["overflow"].any()
 
 
 def test_wall_projection_error_below_pixel_bound(truth_run):

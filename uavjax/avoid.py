@@ -17,7 +17,7 @@ altitude is held). It hands control back when no return is under
     =====================  ==============================
     right (+ front)        +y (left)
     left (+ front)         -y (right)
-    front only             +y (left by default; ``front_escape``)
+    front only             -y (right by default; ``front_escape``)
     left and right         away from the nearer side (y)
     front, left and right  -x (back out)
     none                   path velocity (mission resumes)
@@ -29,8 +29,9 @@ altitude is held). It hands control back when no return is under
   (default) sets the velocity along the escape axis and keeps the path's motion
   across it (so the drone passes a side obstacle and the obstacle ends up
   behind), never forward into a front obstacle; ``"replace"`` drops the path
-  velocity altogether. ``frame = "body"`` is the paper's; ``"goal"`` measures
-  the sectors from the direction to the goal instead of body +x. The inspection
+  velocity altogether. ``frame = "body"`` is the paper's literal reading;
+  ``"goal"`` (default) measures the sectors from the direction to the goal
+  instead of body +x. The inspection
   drone flies sideways (camera on the wall), so in the body frame an obstacle
   ahead on the lap is "right" and the paper's escape (+y) is straight back: it
   backs off to 3 m and re-approaches for ever (see tests/test_avoid.py).
@@ -84,9 +85,12 @@ class AvoidConfig:
     """Avoidance law (static) and its per-world parameters."""
 
     law: str = param("paper", choices=LAWS, static=True, doc="off | paper | field")
-    frame: str = param("body", choices=FRAMES, static=True, doc="paper law sectors from body +x or the goal")
+    # Default: sectors from the goal direction, front obstacles escaped to the right (outwards on the
+    # CCW laps). Read literally (frame "body", escape "left") the law backs away from a pole ahead of a
+    # drone flying sideways with its camera on the wall, and 92% of such missions never finish.
+    frame: str = param("goal", choices=FRAMES, static=True, doc="paper law sectors from body +x or the goal")
     front_escape: str = param(
-        "left", choices=("left", "right"), static=True, doc="paper law: escape side for a front obstacle"
+        "right", choices=("left", "right"), static=True, doc="paper law: escape side for a front obstacle"
     )
     compose: str = param(
         "override", choices=COMPOSE, static=True, doc="paper law: replace the path velocity or override its escape axis"

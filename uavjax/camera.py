@@ -8,9 +8,11 @@ its centre at continuous coordinates ``(px, py) = (i + 0.5, j + 0.5)``;
 Focal length ``fx = fy = (width_px / 2) / tan(hfov / 2)``, principal point at
 the image centre.
 
-Defaults: 256 x 192 px, 60 deg horizontal FOV, so ``fx = 221.7 px`` and the
-ground sampling distance at a 4 m frontal stand-off is 4 / 221.7 = 18.0 mm/px
-(a 32 px tile covers 0.58 m of wall).
+Defaults: 384 x 288 px, 60 deg horizontal FOV, so ``fx = 332.6 px`` and the
+ground sampling distance at a 4 m frontal stand-off is 4 / 332.6 = 12.0 mm/px
+(a 32 px tile covers 0.38 m of wall). At 256 x 192 (the CNN's evaluation
+camera) the oblique ends of each image were too coarse for the 25 mm/px
+coverage threshold (coverage of L/T buildings 0.69-0.82 instead of 0.86-0.92).
 
 ``hit_wall`` codes: ``>= 0`` footprint wall index, ``-1`` sky (no hit),
 ``-2`` ground, ``-3`` roof, ``-4`` obstacle.
@@ -34,8 +36,8 @@ SKY, GROUND, ROOF, OBSTACLE = -1, -2, -3, -4
 class CameraConfig:
     """Camera intrinsics, mount and sensor model."""
 
-    width_px: int = param(256, lo=8, hi=4096, static=True, doc="image width, px")
-    height_px: int = param(192, lo=8, hi=4096, static=True, doc="image height, px")
+    width_px: int = param(384, lo=8, hi=4096, static=True, doc="image width, px")
+    height_px: int = param(288, lo=8, hi=4096, static=True, doc="image height, px")
     hfov_deg: float = param(60.0, lo=5.0, hi=150.0, doc="horizontal field of view, deg")
     mount_pitch_deg: float = param(0.0, lo=-90.0, hi=90.0, doc="camera pitch below body +x, deg (positive = down)")
     psf_sigma_px: float = param(0.5, lo=0.0, hi=5.0, doc="optical blur (Gaussian PSF std), px")

@@ -391,12 +391,12 @@ def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
             cfg.camera.width_px,
             route_cfg=p.route,
         )
-        return r["coverage"], r["unreachable_frac"]
+        return r["coverage"], r["unreachable_frac"], r["coverage_reachable"]
 
-    coverage, unreach = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
+    coverage, unreach, cov_reach = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
     d0 = jax.vmap(localise.fault_crack_distances)(scenes, faults)
     d1 = jax.vmap(localise.fault_crack_distances)(scenes, refined)
-    return coverage, unreach, d0, d1
+    return coverage, unreach, cov_reach, d0, d1
 
 
 _STAGES: dict = {}
@@ -451,8 +451,8 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
         out.update(visits=visits, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
         final = s2
     out["final"] = final
-    cov, unreach, d0, d1 = _stage("evaluate", cfg)(params, scenes, c1, faults, refined)
-    out.update(coverage=cov, unreachable_frac=unreach, dist_fc=d0)
+    cov, unreach, cov_reach, d0, d1 = _stage("evaluate", cfg)(params, scenes, c1, faults, refined)
+    out.update(coverage=cov, unreachable_frac=unreach, coverage_reachable=cov_reach, dist_fc=d0)
     if cfg.mission.visit_faults:
         out["dist_fc_refined"] = d1
     return out
@@ -490,6 +490,7 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
         cols[f"{k}_revisit"] = after[k]
     cols["coverage"] = _np(out["coverage"])
     cols["unreachable_frac"] = _np(out["unreachable_frac"])
+    cols["coverage_reachable"] = _np(out["coverage_reachable"])
     cols["collisions"] = _np(m.collisions)
     cols["min_clearance_m"] = _np(m.min_clearance_m)
     av = final.avoid

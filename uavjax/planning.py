@@ -94,7 +94,7 @@ class RouteConfig:
     )
     corner_points: int = param(5, lo=2, hi=64, static=True, doc="points per rounded corner (round style)")
     spacing_m: float = param(2.0, lo=0.0, lo_open=True, doc="max distance between consecutive waypoints, m")
-    min_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="altitude of the first lap, m")
+    min_alt_m: float = param(1.5, lo=0.0, lo_open=True, doc="altitude of the first lap, m")
     overlap: float = param(0.3, lo=0.0, hi=0.9, doc="vertical image overlap between laps, fraction")
     max_waypoints: int = param(2048, lo=4, hi=1 << 20, static=True, doc="padded waypoint count")
     max_laps: int = param(16, lo=1, hi=256, static=True, doc="max inspection laps")
@@ -950,6 +950,7 @@ def coverage(
       dict: ``coverage`` (), ``seen_area_m2`` (), ``wall_area_m2`` (), ``unreachable_frac`` ()
       (fraction of the wall area that no point of the buffered lap polygon sees sharply,
       horizontally, within the planned yaw's hfov: a bound the captures cannot beat),
+      ``coverage_reachable`` () (the seen fraction of the wall area the lap polygon can see),
       ``overflow`` (); with ``return_grid`` also ``seen`` (G,) and ``grid`` (see :func:`wall_grid`).
     """
     route_cfg = RouteConfig() if route_cfg is None else route_cfg
@@ -978,14 +979,18 @@ def coverage(
         reach = _reachable_columns(
             scene, grid, route_cfg, hfov_rad, vfov_rad, mount_pitch_rad, pix, max_gsd_m, n_route_samples, chunk
         )
-        unreach = jnp.sum(jnp.where(grid["mask"] & ~reach[grid["column"]], area, 0.0))
+        reach_cell = grid["mask"] & reach[grid["column"]]
+        unreach = jnp.sum(jnp.where(grid["mask"] & ~reach_cell, area, 0.0))
+        seen_reach = jnp.sum(jnp.where(seen & reach_cell, area, 0.0))
+        cov_reach = seen_reach / jnp.maximum(wall_area - unreach, 1e-9)
     else:
-        unreach = jnp.full((), jnp.nan)
+        unreach = cov_reach = jnp.full((), jnp.nan)
     out = dict(
         coverage=seen_area / jnp.maximum(wall_area, 1e-9),
         seen_area_m2=seen_area,
         wall_area_m2=wall_area,
         unreachable_frac=unreach / jnp.maximum(wall_area, 1e-9),
+        coverage_reachable=cov_reach,
         overflow=grid["overflow"],
     )
     if return_grid:

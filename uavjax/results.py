@@ -29,7 +29,7 @@ import numpy as np
 import pandas as pd
 
 #: Metrics where larger is better (for picking the best world).
-HIGHER_IS_BETTER = frozenset({"recall", "precision", "coverage", "min_clearance_m"})
+HIGHER_IS_BETTER = frozenset({"recall", "precision", "coverage", "coverage_reachable", "min_clearance_m"})
 ERROR_METRIC = "loc_err_median_m"
 INDEX_COLUMNS = ("world", "seed", "setting", "building", "crack_placement", "noise_seed")
 

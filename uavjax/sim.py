@@ -75,7 +75,7 @@ class FollowConfig:
     """Waypoint follower (per world)."""
 
     accept_m: float = param(
-        3.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius (carrot distance), m"
+        2.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius (carrot distance), m"
     )
     precise_m: float = param(0.15, lo=0.0, lo_open=True, doc="acceptance radius at hover/final waypoints, m")
     precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
@@ -274,6 +274,22 @@ def _attitude_for_inner(q_true0, q_nav, q_true):
     return control.quat_to_rot(q_true) @ r_err
 
 
+def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
+    """Planned yaw (rad) at the route point nearest ``pos_w`` (3,) m, on the ``back`` segments before target ``i``.
+
+    The target is a carrot up to ``accept_m`` ahead; taking its yaw would turn the camera early
+    by the carrot's angle on every corner arc (~45 deg at a 3 m carrot on a 4 m radius).
+    """
+    k = jnp.maximum(i - back + jnp.arange(back), 0)  # segment starts (back,)
+    a, b = wps.pos_w[k], wps.pos_w[jnp.minimum(k + 1, i)]
+    ab = b - a
+    t = jnp.clip(jnp.sum((pos_w - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-9), 0.0, 1.0)
+    dist = jnp.linalg.norm(a + t[:, None] * ab - pos_w, axis=-1)
+    j = jnp.argmin(dist)
+    ya, yb = wps.yaw_rad[k[j]], wps.yaw_rad[jnp.minimum(k[j] + 1, i)]
+    return control.wrap_pi(ya + t[j] * control.wrap_pi(yb - ya))
+
+
 def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None):
     """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
 
@@ -313,7 +329,8 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         avoid = s.avoid
         if hooks.avoid is not None:
             vel_sp, avoid = hooks.avoid(params, s.avoid, nav, vel_sp, target, dt_c)
-        att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, wps.yaw_rad[i], dt_c)
+        yaw_sp = route_yaw(wps, i, nav.pos_w)
+        att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, yaw_sp, dt_c)
 
         def phys(carry, _):
             d, energy, contact_steps, acc_sum = carry

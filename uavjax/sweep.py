@@ -93,6 +93,8 @@ METRICS = (
     "loc_err_median_m",
     "loc_err_p95_m",
     "coverage",
+    "coverage_reachable",
+    "unreachable_frac",
     "collisions",
     "min_clearance_m",
     "mission_time_s",
