@@ -4,6 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import shapely
+from shapely.geometry import LineString, Polygon
 
 from uavjax import camera, control, localise, mission, planning, quad, settings
 from uavjax.config import broadcast
@@ -45,7 +47,11 @@ def test_both_phases_complete_without_collisions(truth_run):
     assert m["collisions"].sum() == 0
     assert m["min_clearance_m"].min() > 0.5
     assert m["home_error_m"].max() < 0.5
-    assert (m["time_visit_s"][N_EMPTY:] > 0).all()  # every world with cracks flew to its faults
+    # Every world that reported faults flew to them (a world whose cracks all lie on walls no capture
+    # saw, e.g. in a U court, reports none: 2 of 248 at 256 worlds).
+    has = m["n_faults"] > 0
+    assert has[N_EMPTY:].mean() > 0.9 and (m["time_visit_s"][has] > 0).all()
+    assert (m["time_visit_s"][~has] == 0).all()
     assert not m["capture_overflow"].any() and not m["route_overflow"].any()
     # No obstacles here: the building alone never engages the (default, paper's) avoidance law in
     # flight, inspection laps and fault visits alike (the buffer exceeds its 3 m threshold).
@@ -99,6 +105,35 @@ def test_coverage_at_the_default_camera(truth_run):
     assert np.min(c2["coverage"][shape == 0]) >= 0.97
     assert med10 < med2 - 0.1
     assert not c2["overflow"].any()
+
+
+def test_flown_capture_yaw_faces_the_wall_on_straight_segments(truth_run):
+    """Inspection captures on the laps (within 0.5 m of the stand-off) whose nearest wall is unique
+    by > 1 m (away from corners, where the planned yaw turns) were taken with the camera (body +x,
+    TRUE yaw) within 5 deg of the direction to that wall (shapely)."""
+    cfg, scenes, _, out = truth_run
+    c = jax.tree_util.tree_map(np.asarray, out["caps1"])
+    errs, margins, offs = [], [], []
+    for w in range(N_WORLDS):
+        fp = Polygon(np.asarray(scenes.fp_xy_w[w])[np.asarray(scenes.fp_mask[w])])
+        coords = np.asarray(fp.exterior.coords)
+        edges = [LineString([coords[i], coords[i + 1]]) for i in range(len(coords) - 1)]
+        pos = c.true_pos_w[w][c.mask[w]]
+        yaw = np.asarray(jax.vmap(control.yaw_of)(c.true_quat[w][c.mask[w]]))
+        pts = shapely.points(pos[:, :2])
+        de = np.sort(np.stack([shapely.distance(pts, e) for e in edges], axis=1), axis=1)
+        near = shapely.get_coordinates(shapely.shortest_line(pts, fp.exterior)).reshape(-1, 2, 2)[:, 1]
+        want = np.arctan2(near[:, 1] - pos[:, 1], near[:, 0] - pos[:, 0])
+        errs.append(np.degrees(np.abs((yaw - want + np.pi) % (2 * np.pi) - np.pi)))
+        margins.append(de[:, 1] - de[:, 0])
+        offs.append(np.abs(de[:, 0] - cfg.route.buffer_m))
+    err, margin, off = (np.concatenate(x) for x in (errs, margins, offs))
+    for m_min in (0.1, 0.5, 1.0, 2.0):
+        e = err[(margin > m_min) & (off < 0.5)]
+        print(f"flown capture yaw error, nearest wall unique by > {m_min} m, on the laps: n {e.size}, "
+              f"median {np.median(e):.2f} deg, p99 {np.percentile(e, 99):.2f}, max {e.max():.2f}")
+    sel = (margin > 1.0) & (off < 0.5)
+    assert sel.sum() > 5 * N_WORLDS and err[sel].max() < 5.0
 
 
 def test_wall_projection_error_below_pixel_bound(truth_run):

@@ -567,9 +567,13 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
     def avoid(params, st: ScanAvoidState, nav, vel_sp_w, target_w, dt_s):
         yaw = yaw_of(nav.quat_wxyz)
         goal = target_w - nav.pos_w
-        vel, a_st, _ = command(
+        vel, a_st, active = command(
             params.avoid, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
         )
+        # A pass-through waypoint within the threshold of a return can't be reached while the law
+        # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
+        clear_m = params.avoid.threshold_m
+        skip = active & target_blocked(st.ranges_m, angles, nav.pos_w, yaw, target_w, clear_m, params.lidar.max_range_m)
         t = st.t_s + dt_s
         if st.movers.mask.shape[0]:
             clear = mover_distance_m(st.movers, t, nav.pos_w) - hull_radius_m
@@ -579,6 +583,6 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
                 mover_in_contact=touching,
                 mover_clearance_m=jnp.minimum(st.mover_clearance_m, clear),
             )
-        return vel, st.replace(avoid=a_st, t_s=t, fresh=jnp.array(False))
+        return vel, st.replace(avoid=a_st, t_s=t, fresh=jnp.array(False)), skip
 
     return mid, avoid
