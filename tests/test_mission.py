@@ -48,7 +48,7 @@ def test_both_phases_complete_without_collisions(truth_run):
     assert m["min_clearance_m"].min() > 0.5
     assert m["home_error_m"].max() < 0.5
     # Every world that reported faults flew to them (a world whose cracks all lie on walls no capture
-    # saw, e.g. in a U court, reports none: 2 of 248 at 256 worlds).
+    # saw, e.g. in a U court, reports none and flies no visit).
     has = m["n_faults"] > 0
     assert has[N_EMPTY:].mean() > 0.9 and (m["time_visit_s"][has] > 0).all()
     assert (m["time_visit_s"][~has] == 0).all()
