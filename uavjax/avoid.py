@@ -87,7 +87,7 @@ class AvoidConfig:
     law: str = param("paper", choices=LAWS, static=True, doc="off | paper | field")
     # Default: sectors from the goal direction, front obstacles escaped to the right (outwards on the
     # CCW laps). Read literally (frame "body", escape "left") the law backs away from a pole ahead of a
-    # drone flying sideways with its camera on the wall, and 92% of such missions never finish.
+    # drone flying sideways with its camera on the wall: 98 % of such missions never finish (test_avoid).
     frame: str = param("goal", choices=FRAMES, static=True, doc="paper law sectors from body +x or the goal")
     front_escape: str = param(
         "right", choices=("left", "right"), static=True, doc="paper law: escape side for a front obstacle"
