@@ -420,14 +420,19 @@ def _placed(n_worlds=32, **ocfg):
     )
     rc = planning.RouteConfig(max_waypoints=512, max_laps=3)
     oc = obstacles.ObstacleConfig(**ocfg)
+    return oc, rc, _sample_placed(scfg, rc, oc, 5, n_worlds)
+
+
+def _sample_placed(scfg, rc, oc, seed, n):
+    """(scenes, routes, movers) of ``n`` worlds: scenes sampled, laps planned, obstacles placed around them."""
 
     def one(k):
         s = sample_scene(k, scfg)
         r = planning.plan_inspection(s, rc, jnp.deg2rad(60.0), 0.0)
-        s2 = obstacles.place_obstacles(jax.random.fold_in(k, 1), s, r, oc)
-        return s2, r, obstacles.place_movers(jax.random.fold_in(k, 2), s2, r, oc)
+        s = obstacles.place_obstacles(jax.random.fold_in(k, 1), s, r, oc)
+        return s, r, obstacles.place_movers(jax.random.fold_in(k, 2), s, r, oc)
 
-    return oc, rc, jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(5), n_worlds))
+    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(seed), n))
 
 
 def _np(t):
@@ -572,15 +577,7 @@ SCENE_CL = SceneConfig(
 
 def _worlds(n, seed, **ocfg):
     rc = planning.RouteConfig(max_waypoints=128, max_laps=1)
-    oc = obstacles.ObstacleConfig(**ocfg)
-
-    def one(k):
-        s = sample_scene(k, SCENE_CL)
-        r = planning.plan_inspection(s, rc, jnp.deg2rad(60.0), 0.0)
-        s = obstacles.place_obstacles(jax.random.fold_in(k, 1), s, r, oc)
-        return s, r, obstacles.place_movers(jax.random.fold_in(k, 2), s, r, oc)
-
-    return jax.jit(jax.vmap(one))(jax.random.split(jax.random.key(seed), n))
+    return _sample_placed(SCENE_CL, rc, obstacles.ObstacleConfig(**ocfg), seed, n)
 
 
 def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):

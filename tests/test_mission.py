@@ -4,8 +4,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-import shapely
-from shapely.geometry import LineString, Polygon
+from shapely.geometry import Polygon
+from wall_reference import wall_yaw_errors
 
 from uavjax import camera, control, localise, mission, planning, quad, settings
 from uavjax.config import broadcast
@@ -116,17 +116,11 @@ def test_flown_capture_yaw_faces_the_wall_on_straight_segments(truth_run):
     errs, margins, offs = [], [], []
     for w in range(N_WORLDS):
         fp = Polygon(np.asarray(scenes.fp_xy_w[w])[np.asarray(scenes.fp_mask[w])])
-        coords = np.asarray(fp.exterior.coords)
-        edges = [LineString([coords[i], coords[i + 1]]) for i in range(len(coords) - 1)]
-        pos = c.true_pos_w[w][c.mask[w]]
         yaw = np.asarray(jax.vmap(control.yaw_of)(c.true_quat[w][c.mask[w]]))
-        pts = shapely.points(pos[:, :2])
-        de = np.sort(np.stack([shapely.distance(pts, e) for e in edges], axis=1), axis=1)
-        near = shapely.get_coordinates(shapely.shortest_line(pts, fp.exterior)).reshape(-1, 2, 2)[:, 1]
-        want = np.arctan2(near[:, 1] - pos[:, 1], near[:, 0] - pos[:, 0])
-        errs.append(np.degrees(np.abs((yaw - want + np.pi) % (2 * np.pi) - np.pi)))
-        margins.append(de[:, 1] - de[:, 0])
-        offs.append(np.abs(de[:, 0] - cfg.route.buffer_m))
+        err, margin, dist = wall_yaw_errors(c.true_pos_w[w][c.mask[w]], yaw, fp)
+        errs.append(err)
+        margins.append(margin)
+        offs.append(np.abs(dist - cfg.route.buffer_m))
     err, margin, off = (np.concatenate(x) for x in (errs, margins, offs))
     for m_min in (0.1, 0.5, 1.0, 2.0):
         e = err[(margin > m_min) & (off < 0.5)]

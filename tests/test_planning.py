@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 import shapely
 from shapely.geometry import LineString, Polygon
+from wall_reference import wall_yaw_errors
 
 from uavjax import planning as pl
 from uavjax import scene as sc
@@ -191,15 +192,8 @@ def _check_route_clearance(scn, route, cfg, w):
 
 def _yaw_errors_on_straight(pos, yaw, fp):
     """Yaw error (deg) vs the direction to the nearest wall, at points whose nearest wall is unique."""
-    coords = np.asarray(fp.exterior.coords)
-    edges = [LineString([coords[i], coords[i + 1]]) for i in range(len(coords) - 1)]
-    pts = shapely.points(pos[:, :2])
-    de = np.stack([shapely.distance(pts, e) for e in edges], axis=1)
-    srt = np.sort(de, axis=1)
-    straight = srt[:, 1] - srt[:, 0] > 0.1
-    near = shapely.get_coordinates(shapely.shortest_line(pts, fp.exterior)).reshape(-1, 2, 2)[:, 1]
-    want = np.arctan2(near[:, 1] - pos[:, 1], near[:, 0] - pos[:, 0])
-    err = np.degrees(np.abs((yaw - want + np.pi) % (2 * np.pi) - np.pi))
+    err, margin, _ = wall_yaw_errors(pos, yaw, fp)
+    straight = margin > 0.1
     return err[straight], straight
 
 
