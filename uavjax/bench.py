@@ -6,6 +6,9 @@ Stages:
                    contacts, metrics, divergence checks), flying a long leg
   ``crazyflow``    crazyflow's own batched attitude-control sim on the same device,
                    reported with its ratio to ``closed_loop`` (only if installed)
+  ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
+                   default sweep), its first ``n_worlds`` worlds in the sweep's own
+                   chunks, exactly as ``uavjax sweep`` flies them (no file output)
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from uavjax import quad, settings, sim
 from uavjax.config import broadcast
@@ -60,6 +64,40 @@ def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dic
         stage="closed_loop" if contacts else "closed_loop_nocontact",
         n_worlds=n_worlds, n_steps=n_steps, world_steps_per_s=n_worlds * n_steps / run_s,
         compile_s=compile_s, run_s=run_s, device=_device(),
+    )
+
+
+def bench_sweep(n_worlds: int, path=None, chunk: int | None = None) -> dict:
+    """Worlds/s of the first ``n_worlds`` worlds of sweep ``path``, flown chunk by chunk as the sweep runner does.
+
+    ``compile_s`` is the extra time of the first chunk (it compiles); ``worlds_per_s`` counts every
+    chunk, ``worlds_per_s_steady`` only the chunks after the first (None with one chunk).
+    """
+    from uavjax import sweep
+
+    plan = sweep.load_sweep(path)
+    if not 1 <= n_worlds <= plan.n_worlds:
+        raise ValueError(f"--worlds {n_worlds}: the sweep {plan.source} has {plan.n_worlds} worlds")
+    devices = sweep._local_devices()
+    size = chunk or sweep.auto_chunk_size(plan.cfg, n_worlds, devices)
+    size = -(-size // len(devices)) * len(devices)
+    sp = sweep._setting_params(plan)
+    walls = []
+    for start in range(0, n_worlds, size):
+        worlds = np.arange(start, min(start + size, n_worlds))
+        t0 = time.perf_counter()
+        cols = sweep.run_chunk(plan, worlds, size, devices, sp)
+        walls.append((len(worlds), time.perf_counter() - t0))
+    sc = plan.cfg.sim
+    steady = walls[1:]
+    total_s = sum(w for _, w in walls)
+    steady_rate = sum(n for n, _ in steady) / sum(w for _, w in steady) if steady else None
+    return dict(
+        stage="sweep", sweep=str(plan.source), n_worlds=n_worlds, chunk=size, n_chunks=len(walls),
+        n_devices=len(devices), physics_steps_per_world=sc.n_slow * sc.n_sub * sc.n_ctrl_per_slow,
+        worlds_per_s=n_worlds / total_s, worlds_per_s_steady=steady_rate,
+        first_chunk_s=walls[0][1], compile_s=walls[0][1] - walls[0][0] / steady_rate if steady else None,
+        run_s=total_s, finished_frac=float(np.mean(np.isfinite(cols["mission_time_s"]))), device=_device(),
     )
 
 
@@ -128,12 +166,17 @@ def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
     )
 
 
-def run(world_counts, n_steps: int, stages=("mjx_step", "closed_loop", "crazyflow"), out=print) -> list[dict]:
+def run(
+    world_counts, n_steps: int, stages=("mjx_step", "closed_loop", "crazyflow"), out=print,
+    sweep_file=None, chunk: int | None = None,
+) -> list[dict]:
     rows = []
     for w in world_counts:
         loop = None
         for stage in stages:
-            if stage == "mjx_step":
+            if stage == "sweep":
+                row = bench_sweep(w, sweep_file, chunk)
+            elif stage == "mjx_step":
                 row = bench_mjx_step(w, n_steps)
             elif stage == "closed_loop":
                 row = loop = bench_closed_loop(w, n_steps)
@@ -159,6 +202,12 @@ def register_cli(sub) -> None:
     p.add_argument("--steps", type=int, default=500, help="physics steps per run")
     p.add_argument(
         "--stages", default="mjx_step,closed_loop,crazyflow",
-        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, mission",
+        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, sweep",
     )
-    p.set_defaults(func=lambda a: run([int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(",")) and 0)
+    p.add_argument("--sweep", default=None, help="sweep TOML file of the sweep stage (default: the built-in one)")
+    p.add_argument("--chunk", type=int, default=None, help="worlds per chunk of the sweep stage (default: automatic)")
+    p.set_defaults(
+        func=lambda a: run(
+            [int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(","), sweep_file=a.sweep, chunk=a.chunk
+        ) and 0
+    )
