@@ -35,6 +35,7 @@ from uavjax.sensors import (
     SensorState,
     beam_dir_w,
     beam_range,
+    building_distance,
     euler_from_quat,
     fuse_imus,
     fused_accel_bias_b,
@@ -107,6 +108,10 @@ class EstimationConfig:
     gps_cov_m2: tuple = param(
         (1.0, 0.0, 0.0, 1.0, 0.0, 4.0), doc="GPS covariance, upper triangle xx, xy, xz, yy, yz, zz, m^2"
     )
+    gps_multipath_m: float = param(
+        5.0, lo=0.0, doc="extra GPS sigma per axis at the wall (multipath bias and noise), m; 0: open sky only"
+    )
+    gps_multipath_scale_m: float = param(5.0, lo=0.0, lo_open=True, doc="e-folding distance of gps_multipath_m, m")
     p0_pos_m: float = param(0.1, lo=0.0, doc="initial position sigma per axis, m")
     p0_vel_mps: float = param(0.1, lo=0.0, doc="initial velocity sigma per axis, m/s")
     p0_accel_bias_mps2: float = param(0.02 / math.sqrt(2), lo=0.0, doc="initial accelerometer bias sigma, m/s^2")
@@ -114,6 +119,10 @@ class EstimationConfig:
     gate_nis: float = param(
         25.0, lo=0.0, lo_open=True, doc="reject an aiding update whose NIS (chi-square) exceeds this"
     )
+    gps_reset_after: float = param(
+        10.0, lo=0.0, doc="reset position to the GPS fix after this many consecutive gated-out fixes (0: never)"
+    )
+    reset_vel_sigma_mps: float = param(2.0, lo=0.0, doc="velocity sigma after a GPS reset (cross-covariances cleared), m/s")
     cf: CFConfig = param(CFConfig())
 
     def check(self, path: str = "") -> None:
@@ -184,8 +193,10 @@ def with_suite(cfg: EstimationConfig, name: str) -> EstimationConfig:
 def matched_estimation_config(sens: SensorsConfig, base: EstimationConfig | None = None) -> EstimationConfig:
     """``base`` with process/measurement noise and initial bias sigmas matched to ``sens``.
 
-    GPS covariance uses the open-sky sigmas (the multipath terms are not modelled),
-    position/velocity initial sigmas and CF gains are kept from ``base``.
+    GPS covariance: the open-sky sigmas, plus the multipath bias and noise at the
+    wall as one extra sigma (``gps_multipath_m``, same e-folding distance; the
+    bias, constant per world, is treated as noise). Position/velocity initial
+    sigmas and CF gains are kept from ``base``.
     """
     base = EstimationConfig() if base is None else base
     fz = fused_imu_noise(sens)
@@ -197,6 +208,8 @@ def matched_estimation_config(sens: SensorsConfig, base: EstimationConfig | None
         r_baro_m=sens.baro.noise_m,
         r_range_m=sens.range.noise_m,
         gps_cov_m2=(sh2, 0.0 * sh2, 0.0 * sh2, sh2, 0.0 * sh2, sv2),
+        gps_multipath_m=(sens.gps.multipath_bias_m**2 + sens.gps.multipath_noise_m**2) ** 0.5,
+        gps_multipath_scale_m=sens.gps.multipath_scale_m,
         p0_accel_bias_mps2=fz["accel_bias_sigma_mps2"],
         p0_baro_bias_m=sens.baro.bias_sigma_m,
     )
@@ -348,6 +361,8 @@ class INSState:
     nis: jax.Array  # (3,) NIS of the last attempted baro, range, GPS update
     n_accepted: jax.Array  # (3,) int32, updates applied per aiding sensor
     n_rejected: jax.Array  # (3,) int32, updates rejected by the NIS gate
+    reject_run: jax.Array  # (3,) int32, consecutive rejections per aiding sensor (0 after an accepted update)
+    n_resets: jax.Array  # () int32, position resets to a GPS fix (see EstimationConfig.gps_reset_after)
 
     @property
     def pos_w(self):
@@ -377,6 +392,8 @@ def ins_init(cfg: EstimationConfig, pos_w, vel_w=None, dtype=None) -> INSState:
         nis=jnp.zeros(3, dtype),
         n_accepted=jnp.zeros(3, jnp.int32),
         n_rejected=jnp.zeros(3, jnp.int32),
+        reject_run=jnp.zeros(3, jnp.int32),
+        n_resets=jnp.zeros((), jnp.int32),
     )
 
 
@@ -439,6 +456,7 @@ def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
         nis=state.nis.at[i].set(jnp.where(active, value, state.nis[i])),
         n_accepted=state.n_accepted.at[i].add(ok.astype(jnp.int32)),
         n_rejected=state.n_rejected.at[i].add((active & ~ok).astype(jnp.int32)),
+        reject_run=state.reject_run.at[i].set(jnp.where(ok, 0, state.reject_run[i] + (active & ~ok))),
     )
 
 
@@ -473,19 +491,58 @@ def ins_update_range(
     return _gated(cfg, state, 1, z, H, R, on)
 
 
-def ins_update_gps(cfg: EstimationConfig, state: INSState, pos_w, active=True) -> INSState:
-    """GPS position update ``z = pos_w`` with covariance ``gps_cov_m2`` (where ``active`` and ``use_gps``)."""
+def gps_cov_near(cfg: EstimationConfig, dist_m, dtype=jnp.float32) -> jax.Array:
+    """GPS covariance ``(3, 3)`` the filter assumes at distance ``dist_m`` from the building:
+    ``gps_cov_m2 + (gps_multipath_m * exp(-d / gps_multipath_scale_m))^2 I``."""
+    mp = jnp.asarray(cfg.gps_multipath_m, dtype) * jnp.exp(
+        -jnp.maximum(jnp.asarray(dist_m, dtype), 0.0) / jnp.asarray(cfg.gps_multipath_scale_m, dtype)
+    )
+    return gps_cov_matrix(cfg.gps_cov_m2).astype(dtype) + mp**2 * jnp.eye(3, dtype=dtype)
+
+
+def ins_update_gps(cfg: EstimationConfig, state: INSState, pos_w, active=True, geom: BuildingGeom | None = None) -> INSState:
+    """GPS position update ``z = pos_w`` (where ``active`` and ``use_gps``).
+
+    Covariance :func:`gps_cov_near` at the estimated distance to the known building
+    ``geom`` (open sky, ``gps_cov_m2`` alone, without ``geom``).
+    """
     dtype = state.x.dtype
     H = jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
-    R = gps_cov_matrix(cfg.gps_cov_m2).astype(dtype)
-    return _gated(cfg, state, 2, jnp.asarray(pos_w, dtype), H, R, jnp.asarray(active).astype(bool) & _on(cfg.use_gps))
+    dist = jnp.inf if geom is None else building_distance(state.x[IDX_POS], geom)
+    R = gps_cov_near(cfg, dist, dtype)
+    z = jnp.asarray(pos_w, dtype)
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_gps)
+    state = _gated(cfg, state, 2, z, H, R, on)
+    reset = on & (cfg.gps_reset_after > 0) & (state.reject_run[2] >= cfg.gps_reset_after)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(reset, a, b), _gps_reset(cfg, state, z, R), state)
+
+
+def _gps_reset(cfg: EstimationConfig, state: INSState, z, R) -> INSState:
+    """Position reset to GPS fix ``z (3,)`` (covariance ``R``): the filter lost the drone.
+
+    After ``gps_reset_after`` consecutive fixes gated out, the innovations say the
+    estimate, not the fixes, is wrong: position := fix, position covariance := ``R``,
+    velocity covariance := ``reset_vel_sigma_mps^2 I``, their cross-covariances cleared.
+    """
+    dtype = state.x.dtype
+    P = state.P
+    keep = jnp.ones(N_STATES, bool).at[IDX_POS].set(False).at[IDX_VEL].set(False)
+    P = jnp.where(keep[:, None] & keep[None, :], P, 0.0)
+    P = P.at[IDX_POS, IDX_POS].set(R)
+    P = P.at[IDX_VEL, IDX_VEL].set(jnp.asarray(cfg.reset_vel_sigma_mps, dtype) ** 2 * jnp.eye(3, dtype=dtype))
+    return state.replace(
+        x=state.x.at[IDX_POS].set(z),
+        P=P,
+        reject_run=state.reject_run.at[2].set(0),
+        n_resets=state.n_resets + 1,
+    )
 
 
 def ins_update(cfg: EstimationConfig, state: INSState, readings: Readings, quat_wxyz, geom: BuildingGeom) -> INSState:
     """All aiding updates of one tick: baro, range, GPS, each where due and switched on."""
     state = ins_update_baro(cfg, state, readings.baro_alt_m, readings.baro_due)
     state = ins_update_range(cfg, state, readings.range_m, readings.range_hit, quat_wxyz, geom, readings.range_due)
-    return ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due)
+    return ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due, geom)
 
 
 # --------------------------------------------------------------------------- full estimator (sim-facing)

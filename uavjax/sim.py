@@ -78,6 +78,10 @@ class FollowConfig:
         2.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius (carrot distance), m"
     )
     precise_m: float = param(0.15, lo=0.0, lo_open=True, doc="acceptance radius at hover/final waypoints, m")
+    hover_m: float = param(
+        0.5, lo=0.0, lo_open=True,
+        doc="acceptance radius at hover waypoints (fault viewpoints), m; hover time accumulates while inside",
+    )
     precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
     max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
     max_range_m: float = param(2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m")
@@ -317,14 +321,20 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         i = jnp.minimum(s.wp_idx, n - 1)
         target = wps.pos_w[i]
         is_last = i >= n - 1
-        precise = (wps.hover_s[i] > 0) | is_last
+        hover = (wps.hover_s[i] > 0) & ~is_last
+        precise = hover | is_last
         dist = jnp.linalg.norm(nav.pos_w - target)
         speed = jnp.linalg.norm(nav.vel_w)
-        reached = jnp.where(precise, (dist < fc.precise_m) & (speed < fc.precise_speed_m_s), dist < fc.accept_m)
-        hold = jnp.where(reached, s.hold_s + dt_c, 0.0)
+        slow = speed < fc.precise_speed_m_s
+        radius = jnp.where(hover, fc.hover_m, fc.precise_m)
+        reached = jnp.where(precise, (dist < radius) & slow, dist < fc.accept_m)
+        # At a hover waypoint the time inside accumulates (an estimate that jitters by a few
+        # decimetres near a wall leaves the radius now and then); elsewhere it must be unbroken.
+        hold = jnp.where(reached, s.hold_s + dt_c, jnp.where(hover, s.hold_s, 0.0))
         complete = reached & (hold >= wps.hover_s[i])
         done_now = complete & is_last & ~s.done
         wp_idx = jnp.where(complete & ~is_last, s.wp_idx + 1, s.wp_idx)
+        hold = jnp.where(wp_idx != s.wp_idx, 0.0, hold)
         done = s.done | done_now
 
         vel_sp, cst = control.position_pid(cc, s.ctrl, nav.pos_w, nav.vel_w, target, jnp.zeros(3), dt_c)
