@@ -99,7 +99,8 @@ CHECK_STEPS = [N_STEPS // 2, N_STEPS - 1]
 
 def consistency_setup():
     sens = S.SensorsConfig(gps=S.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0))
-    est = E.matched_estimation_config(sens, E.EstimationConfig(p0_pos_m=0.5, p0_vel_mps=0.2, att_sigma_rad=0.0))
+    base = E.EstimationConfig(p0_pos_m=0.5, p0_vel_mps=0.2, att_sigma_rad=0.0, range_pointing_sigma_rad=0.0)
+    est = E.matched_estimation_config(sens, base)
     return sens, est
 
 

@@ -105,6 +105,11 @@ class EstimationConfig:
     )
     r_baro_m: float = param(0.1, lo=0.0, lo_open=True, doc="barometer noise sigma, m")
     r_range_m: float = param(0.02, lo=0.0, lo_open=True, doc="laser range noise sigma, m")
+    range_pointing_sigma_rad: float = param(
+        0.03, lo=0.0,
+        doc="beam pointing error of the attitude estimate, rad: adds (sigma * range * tan(incidence))^2 to the"
+        " range variance (0 when the filter is fed the true attitude)",
+    )
     gps_cov_m2: tuple = param(
         (1.0, 0.0, 0.0, 1.0, 0.0, 4.0), doc="GPS covariance, upper triangle xx, xy, xz, yy, yz, zz, m^2"
     )
@@ -122,7 +127,9 @@ class EstimationConfig:
     gps_reset_after: float = param(
         10.0, lo=0.0, doc="reset position to the GPS fix after this many consecutive gated-out fixes (0: never)"
     )
-    reset_vel_sigma_mps: float = param(2.0, lo=0.0, doc="velocity sigma after a GPS reset (cross-covariances cleared), m/s")
+    reset_vel_sigma_mps: float = param(
+        2.0, lo=0.0, doc="velocity sigma after a GPS reset (cross-covariances cleared), m/s"
+    )
     cf: CFConfig = param(CFConfig())
 
     def check(self, path: str = "") -> None:
@@ -478,14 +485,19 @@ def ins_update_range(
 ) -> INSState:
     """Laser range update (EKF) against the known building along body +x of ``quat_wxyz``.
 
-    Linearised at the estimated position: ``H = d range / d pos``; applied where
+    Linearised at the estimated position: ``H = d range / d pos``; variance
+    ``r_range_m^2`` plus the attitude's pointing error ``range_pointing_sigma_rad``
+    seen at the beam's incidence on the surface; applied where
     ``active``, ``use_range``, the sensor reported a hit and the predicted beam
     hits a surface too.
     """
     dtype = state.x.dtype
     pred, grad, hit_pred = beam_range(state.x[IDX_POS], beam_dir_w(quat_wxyz).astype(dtype), geom)
     H = jnp.zeros((1, N_STATES), dtype).at[0, IDX_POS].set(grad)
-    R = jnp.reshape(jnp.asarray(cfg.r_range_m, dtype) ** 2, (1, 1))
+    # A pointing error d_alpha moves the hit by range * tan(incidence) * d_alpha; |grad| = 1 / cos(incidence).
+    tan_inc = jnp.sqrt(jnp.maximum(grad @ grad - 1.0, 0.0))
+    point = jnp.asarray(cfg.range_pointing_sigma_rad, dtype) * jnp.where(hit_pred, pred, 0.0) * tan_inc
+    R = jnp.reshape(jnp.asarray(cfg.r_range_m, dtype) ** 2 + point**2, (1, 1))
     z = jnp.reshape(jnp.asarray(range_m, dtype) - pred + grad @ state.x[IDX_POS], (1,))
     on = jnp.asarray(active).astype(bool) & _on(cfg.use_range) & jnp.asarray(hit) & hit_pred
     return _gated(cfg, state, 1, z, H, R, on)
@@ -500,7 +512,9 @@ def gps_cov_near(cfg: EstimationConfig, dist_m, dtype=jnp.float32) -> jax.Array:
     return gps_cov_matrix(cfg.gps_cov_m2).astype(dtype) + mp**2 * jnp.eye(3, dtype=dtype)
 
 
-def ins_update_gps(cfg: EstimationConfig, state: INSState, pos_w, active=True, geom: BuildingGeom | None = None) -> INSState:
+def ins_update_gps(
+    cfg: EstimationConfig, state: INSState, pos_w, active=True, geom: BuildingGeom | None = None
+) -> INSState:
     """GPS position update ``z = pos_w`` (where ``active`` and ``use_gps``).
 
     Covariance :func:`gps_cov_near` at the estimated distance to the known building
