@@ -67,11 +67,12 @@ def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dic
     )
 
 
-def bench_sweep(n_worlds: int, path=None, chunk: int | None = None) -> dict:
+def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | None = None) -> dict:
     """Worlds/s of the first ``n_worlds`` worlds of sweep ``path``, flown chunk by chunk as the sweep runner does.
 
     ``compile_s`` is the extra time of the first chunk (it compiles); ``worlds_per_s`` counts every
     chunk, ``worlds_per_s_steady`` only the chunks after the first (None with one chunk).
+    With ``save``, the chunks' result columns go to that ``.npz`` file (the sweep's chunk format).
     """
     from uavjax import sweep
 
@@ -82,12 +83,15 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None) -> dict:
     size = chunk or sweep.auto_chunk_size(plan.cfg, n_worlds, devices)
     size = -(-size // len(devices)) * len(devices)
     sp = sweep._setting_params(plan)
-    walls = []
+    walls, parts = [], []
     for start in range(0, n_worlds, size):
         worlds = np.arange(start, min(start + size, n_worlds))
         t0 = time.perf_counter()
         cols = sweep.run_chunk(plan, worlds, size, devices, sp)
         walls.append((len(worlds), time.perf_counter() - t0))
+        parts.append(cols)
+    if save:
+        np.savez(save, **{k: np.concatenate([c[k] for c in parts]) for k in parts[0]})
     sc = plan.cfg.sim
     steady = walls[1:]
     total_s = sum(w for _, w in walls)
@@ -168,14 +172,14 @@ def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
 
 def run(
     world_counts, n_steps: int, stages=("mjx_step", "closed_loop", "crazyflow"), out=print,
-    sweep_file=None, chunk: int | None = None,
+    sweep_file=None, chunk: int | None = None, save: str | None = None,
 ) -> list[dict]:
     rows = []
     for w in world_counts:
         loop = None
         for stage in stages:
             if stage == "sweep":
-                row = bench_sweep(w, sweep_file, chunk)
+                row = bench_sweep(w, sweep_file, chunk, save)
             elif stage == "mjx_step":
                 row = bench_mjx_step(w, n_steps)
             elif stage == "closed_loop":
@@ -206,8 +210,9 @@ def register_cli(sub) -> None:
     )
     p.add_argument("--sweep", default=None, help="sweep TOML file of the sweep stage (default: the built-in one)")
     p.add_argument("--chunk", type=int, default=None, help="worlds per chunk of the sweep stage (default: automatic)")
+    p.add_argument("--save", default=None, help="sweep stage: write the result columns to this .npz file")
     p.set_defaults(
         func=lambda a: run(
-            [int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(","), sweep_file=a.sweep, chunk=a.chunk
+            [int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(","), sweep_file=a.sweep, chunk=a.chunk, save=a.save
         ) and 0
     )
