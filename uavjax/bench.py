@@ -213,6 +213,7 @@ def register_cli(sub) -> None:
     p.add_argument("--save", default=None, help="sweep stage: write the result columns to this .npz file")
     p.set_defaults(
         func=lambda a: run(
-            [int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(","), sweep_file=a.sweep, chunk=a.chunk, save=a.save
+            [int(x) for x in a.worlds.split(",")], a.steps, a.stages.split(","),
+            sweep_file=a.sweep, chunk=a.chunk, save=a.save,
         ) and 0
     )
