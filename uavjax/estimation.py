@@ -130,6 +130,11 @@ class EstimationConfig:
     reset_vel_sigma_mps: float = param(
         2.0, lo=0.0, doc="velocity sigma after a GPS reset (cross-covariances cleared), m/s"
     )
+    align_s: float = param(
+        2.0, lo=0.0, static=True,
+        doc="pre-flight alignment at rest on the ground: attitude from the mean accel/mag and gyro bias from the"
+        " mean gyro over this time, s (0: one sample, no gyro bias)",
+    )
     cf: CFConfig = param(CFConfig())
 
     def check(self, path: str = "") -> None:
@@ -232,6 +237,7 @@ class CFState:
     euler_rad: jax.Array  # (3,) rad, roll, pitch, yaw (z-y'-x'', body-to-world)
     quat_wxyz: jax.Array  # (4,) unit, body-to-world, same attitude as euler_rad
     gyro_prev_b: jax.Array  # (3,) rad/s, previous gyro sample (trapezoidal integration)
+    gyro_bias_b: jax.Array  # (3,) rad/s, gyro bias removed before integration (at-rest alignment)
 
 
 def tilt_from_accel(accel_b: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -254,28 +260,34 @@ def _cf_cfg(cfg) -> CFConfig:
     return cfg.cf if isinstance(cfg, EstimationConfig) else cfg
 
 
-def cf_init(cfg, accel_b: jax.Array, mag_b: jax.Array, gyro_b: jax.Array | None = None) -> CFState:
+def cf_init(
+    cfg, accel_b: jax.Array, mag_b: jax.Array, gyro_b: jax.Array | None = None, gyro_bias_b: jax.Array | None = None
+) -> CFState:
     """Attitude from one accelerometer and magnetometer sample (static alignment).
 
     Args:
       cfg: :class:`CFConfig` (or an :class:`EstimationConfig`, whose ``cf`` is used).
       accel_b (3,) m/s^2, mag_b (3,) uT, gyro_b (3,) rad/s (default zeros): body frame.
+      gyro_bias_b (3,) rad/s: gyro bias to remove from every later sample (default zeros),
+        e.g. the mean gyro over an at-rest alignment.
     """
     cfg = _cf_cfg(cfg)
     roll, pitch = tilt_from_accel(accel_b)
     yaw = yaw_from_mag(mag_b, roll, pitch, cfg.mag_declination_rad)
     gyro_b = jnp.zeros_like(accel_b) if gyro_b is None else gyro_b
+    gyro_bias_b = jnp.zeros_like(accel_b) if gyro_bias_b is None else jnp.asarray(gyro_bias_b, accel_b.dtype)
     return CFState(
         euler_rad=jnp.stack([roll, pitch, yaw]),
         quat_wxyz=quat_normalize(quat_from_euler(roll, pitch, yaw)),
         gyro_prev_b=gyro_b,
+        gyro_bias_b=gyro_bias_b,
     )
 
 
 def cf_update(cfg, state: CFState, gyro_b, accel_b, mag_b, dt, mag_due=True) -> CFState:
     """One complementary filter step.
 
-    The attitude is propagated by the gyro (trapezoidal rate, quaternion
+    The attitude is propagated by the gyro less ``state.gyro_bias_b`` (trapezoidal rate, quaternion
     exponential), then roll/pitch are pulled toward the accelerometer's with
     gain ``dt / (tau_tilt + dt)`` and yaw toward the tilt-compensated
     magnetometer heading with gain ``dt / (tau_yaw + dt)`` (zero where
@@ -287,7 +299,7 @@ def cf_update(cfg, state: CFState, gyro_b, accel_b, mag_b, dt, mag_due=True) -> 
       dt: s since the previous update.
     """
     cfg = _cf_cfg(cfg)
-    w = 0.5 * (state.gyro_prev_b + gyro_b)
+    w = 0.5 * (state.gyro_prev_b + gyro_b) - state.gyro_bias_b
     q_pred = quat_mul(state.quat_wxyz, quat_from_rotvec(w * dt))
     roll_p, pitch_p, yaw_p = euler_from_quat(q_pred)
     roll_a, pitch_a = tilt_from_accel(accel_b)
@@ -301,6 +313,7 @@ def cf_update(cfg, state: CFState, gyro_b, accel_b, mag_b, dt, mag_due=True) -> 
         euler_rad=jnp.stack([roll, pitch, yaw]),
         quat_wxyz=quat_normalize(quat_from_euler(roll, pitch, yaw)),
         gyro_prev_b=gyro_b,
+        gyro_bias_b=state.gyro_bias_b,
     )
 
 
@@ -594,13 +607,15 @@ class EstimatorState:
 
 
 def estimator_init(
-    sens: SensorsConfig, cfg: EstimationConfig, readings: Readings, pos_w, vel_w=None, dtype=None
+    sens: SensorsConfig, cfg: EstimationConfig, readings: Readings, pos_w, vel_w=None, dtype=None, gyro_bias_b=None
 ) -> EstimatorState:
-    """Estimator at a known start position (e.g. home) aligned from one tick's readings."""
+    """Estimator at a known start position (e.g. home) aligned from one tick's readings
+    (or their mean over an at-rest alignment, with that mean's fused gyro as ``gyro_bias_b (3,)``)."""
     gyro, accel = fuse_imus(sens, readings.gyro_b, readings.accel_b)
     ins = ins_init(cfg, pos_w, vel_w, dtype)
     dtype = ins.x.dtype
-    cf = cf_init(cfg.cf, accel.astype(dtype), readings.mag_b.astype(dtype), gyro.astype(dtype))
+    bias = None if gyro_bias_b is None else jnp.asarray(gyro_bias_b, dtype)
+    cf = cf_init(cfg.cf, accel.astype(dtype), readings.mag_b.astype(dtype), gyro.astype(dtype), bias)
     return EstimatorState(
         cf=cf,
         ins=ins,

@@ -129,14 +129,26 @@ def _true_state(d, acc_mean) -> sensors.TrueState:
     )
 
 
-def _init_estimator(params, scene: Scene, d, key) -> EstBundle:
+def _init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> EstBundle:
+    """Sensor and estimator state at the start; ``cfg_align_s`` (static) of at-rest alignment first."""
     k_bias, k_meas, k_run = jax.random.split(key, 3)
     geom = sensors.building_geom(scene)
     sstate = sensors.init_sensor_state(k_bias, params.sensors)
     truth = _true_state(d, jnp.zeros(6))
     dt_c = 1.0 / params.sim.ctrl_hz
-    _, readings = sensors.sensors_step(k_meas, params.sensors, sstate, truth, geom, 0, dt_c)
-    est = estimation.estimator_init(params.sensors, params.estimation, readings, d.qpos[0:3])
+    n_align = max(1, round(cfg_align_s * params.sim.ctrl_hz))
+
+    def tick(ss, k):  # the drone at rest on the ground before the mission clock starts
+        return sensors.sensors_step(jax.random.fold_in(k_meas, k), params.sensors, ss, truth, geom, k, dt_c)
+
+    sstate, rds = jax.lax.scan(tick, sstate, jnp.arange(n_align))
+    readings = jax.tree_util.tree_map(lambda a: jnp.mean(a.astype(jnp.float32), axis=0), rds)
+    gyro_bias = None
+    if n_align > 1:  # at rest the true rate is zero: the mean fused gyro is its bias
+        gyro_bias, _ = sensors.fuse_imus(params.sensors, readings.gyro_b, readings.accel_b)
+    est = estimation.estimator_init(
+        params.sensors, params.estimation, readings, d.qpos[0:3], gyro_bias_b=gyro_bias
+    )
     z = jnp.zeros(())
     return EstBundle(
         sens=sstate,
@@ -314,7 +326,9 @@ def _prepare(cfg, params, scenes: Scene, keys, routes, movers, mx_single):
     """The rest state at home with its estimator (aligned there), capture buffer and scanner state."""
     _, nt = _centers(cfg)
     state0 = jax.vmap(sim.init_state, in_axes=(None, 0))(mx_single, scenes.home_w)
-    ests = jax.vmap(_init_estimator)(params, scenes, state0.data, keys)
+    ests = jax.vmap(partial(_init_estimator, cfg_align_s=cfg.estimation.align_s))(
+        params, scenes, state0.data, keys
+    )
     caps = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
     state0 = state0.replace(est=ests, aux=caps)
     if cfg.avoid.law != "off":
