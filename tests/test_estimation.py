@@ -508,3 +508,88 @@ def test_bad_estimation_config_raises_naming_the_field():
         batched.check()
     ok = C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.5, 0.0, 1.0, 0.0, 4.0], "use_baro": 1.0})
     assert ok.use_baro == 1.0
+
+
+# --------------------------------------------------------------------------- safeguards of the in-flight filter
+
+
+def test_gps_reset_recovers_a_filter_that_lost_the_drone():
+    """A filter 50 m off with a small covariance gates every fix out; after ``gps_reset_after`` of them
+    the position is reset to the fix (and never without the reset)."""
+    cfg = E.EstimationConfig(use_gps=1.0, gps_multipath_m=0.0)
+    truth = jnp.array([-8.0, 15.0, 5.0])
+    ins0 = E.ins_init(cfg, truth + jnp.array([50.0, 0.0, 0.0]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 15)
+
+    def run(c):
+        ins = before = ins0
+        for i, k in enumerate(keys):
+            ins = E.ins_update_gps(c, ins, truth + jax.random.normal(k, (3,)) * jnp.array([1.0, 1.0, 2.0]))
+            if i == int(c.gps_reset_after) - 2:
+                before = ins
+        return before, ins
+
+    before, after = run(cfg)
+    assert int(before.n_resets) == 0 and int(before.n_rejected[2]) == cfg.gps_reset_after - 1
+    assert int(after.n_resets) == 1
+    assert float(jnp.linalg.norm(after.pos_w - truth)) < 5.0
+    np.testing.assert_allclose(np.diag(np.asarray(after.P))[3:6], cfg.reset_vel_sigma_mps**2, rtol=0.5)
+    _, never = run(cfg.replace(gps_reset_after=0.0))
+    assert int(never.n_resets) == 0 and int(never.n_rejected[2]) == len(keys)
+    assert float(jnp.linalg.norm(never.pos_w - truth)) > 45.0
+
+
+def test_gps_covariance_grows_near_the_building_and_matches_the_sensor():
+    sens = S.SensorsConfig()
+    cfg = E.matched_estimation_config(sens)
+    assert cfg.gps_multipath_m == pytest.approx(np.hypot(sens.gps.multipath_bias_m, sens.gps.multipath_noise_m))
+    base = np.asarray(E.gps_cov_matrix(cfg.gps_cov_m2))
+    at_wall = np.asarray(E.gps_cov_near(cfg, 0.0))
+    np.testing.assert_allclose(at_wall - base, cfg.gps_multipath_m**2 * np.eye(3), rtol=1e-5)
+    d = 7.0
+    np.testing.assert_allclose(
+        np.asarray(E.gps_cov_near(cfg, d)) - base,
+        (cfg.gps_multipath_m * np.exp(-d / cfg.gps_multipath_scale_m)) ** 2 * np.eye(3), rtol=1e-5,
+    )
+    np.testing.assert_allclose(np.asarray(E.gps_cov_near(cfg, 1e6)), base, atol=1e-6)
+    clean = E.matched_estimation_config(S.SensorsConfig(gps=S.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0)))
+    assert clean.gps_multipath_m == 0.0
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 30.0, 60.0])
+def test_range_variance_carries_the_beam_pointing_error(yaw_deg):
+    """The innovation variance of a range update is P-part + r^2 + (sigma * range * tan(incidence))^2."""
+    with jax.enable_x64(True):
+        geom = box_geom()
+        cfg = E.EstimationConfig(use_range=1.0, range_pointing_sigma_rad=0.03)
+        ins = E.ins_init(cfg, jnp.array([-5.0, 15.0, 5.0], jnp.float64))
+        q = S.quat_from_euler(0.0, 0.0, np.deg2rad(yaw_deg))  # beam along body +x towards the wall x = 0
+        rng = 5.0 / np.cos(np.deg2rad(yaw_deg))
+        out = E.ins_update_range(cfg, ins, rng + 0.5, True, q, geom)  # 0.5 m innovation
+        h = np.array([-1.0 / np.cos(np.deg2rad(yaw_deg)), 0.0, 0.0])  # d range / d pos on the wall x = 0
+        s_pos = h @ np.asarray(ins.P)[:3, :3] @ h
+        var = s_pos + cfg.r_range_m**2 + (0.03 * rng * np.tan(np.deg2rad(yaw_deg))) ** 2
+        assert float(out.nis[1]) == pytest.approx(0.5**2 / var, rel=1e-6)
+
+
+def test_at_rest_alignment_estimates_the_gyro_bias():
+    from uavjax import mission, quad, settings, sim
+    from uavjax.scene import sample_scene
+
+    cfg = settings.from_mapping({})
+    scene = sample_scene(jax.random.key(1), cfg.scene)
+    _, mx = quad.build_model(0, 0, cfg.sim.dt_s)
+    d = sim.init_state(mx, scene.home_w).data
+    _, wg = S.imu_weights(cfg.sensors)
+    errs, biases = [], []
+    for seed in range(8):
+        b = mission._init_estimator(cfg, scene, d, jax.random.key(seed), cfg_align_s=cfg.estimation.align_s)
+        true_bias = np.asarray(wg @ b.sens.gyro_bias_b)
+        errs.append(np.linalg.norm(np.asarray(b.est.cf.gyro_bias_b) - true_bias))
+        biases.append(np.linalg.norm(true_bias))
+    n = round(cfg.estimation.align_s * cfg.sim.ctrl_hz)
+    sigma_mean = cfg.sensors.imu1.gyro_noise_rps_rthz * np.sqrt(cfg.sim.ctrl_hz) / np.sqrt(2 * n)  # 2 IMUs fused
+    assert max(errs) < 6 * sigma_mean * np.sqrt(3) + 1e-5
+    assert np.median(biases) > 10 * max(errs)  # the bias it removes is far larger than what it leaves
+    b0 = mission._init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
+    assert float(jnp.abs(b0.est.cf.gyro_bias_b).max()) == 0.0
