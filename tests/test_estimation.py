@@ -361,7 +361,8 @@ def test_complementary_filter_time_constants_are_rate_independent(dt):
 
     def run(e0, tau):
         e = truth + e0
-        cf = E.CFState(euler_rad=jnp.asarray(e), quat_wxyz=S.quat_from_euler(*e), gyro_prev_b=jnp.zeros(3))
+        z = jnp.zeros(3)
+        cf = E.CFState(euler_rad=jnp.asarray(e), quat_wxyz=S.quat_from_euler(*e), gyro_prev_b=z, gyro_bias_b=z)
         for _ in range(int(round(tau / dt))):
             cf = step(cf)
         return np.asarray(cf.euler_rad) - truth
