@@ -8,7 +8,7 @@ Stages:
                    reported with its ratio to ``closed_loop`` (only if installed)
   ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
                    default sweep), its first ``n_worlds`` worlds in the sweep's own
-                   chunks, exactly as ``uavjax sweep`` flies them (no file output)
+                   chunks, exactly as ``uavjax sweep`` flies them (columns to ``--save``)
 """
 
 from __future__ import annotations
@@ -71,7 +71,8 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
     """Worlds/s of the first ``n_worlds`` worlds of sweep ``path``, flown chunk by chunk as the sweep runner does.
 
     ``compile_s`` is the extra time of the first chunk (it compiles); ``worlds_per_s`` counts every
-    chunk, ``worlds_per_s_steady`` only the chunks after the first (None with one chunk).
+    chunk, ``worlds_per_s_steady`` only the chunks after the first (None with one chunk);
+    ``finished_frac`` is over all ``n_worlds``.
     With ``save``, the chunks' result columns go to that ``.npz`` file (the sweep's chunk format).
     """
     from uavjax import sweep
@@ -90,8 +91,9 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
         cols = sweep.run_chunk(plan, worlds, size, devices, sp)
         walls.append((len(worlds), time.perf_counter() - t0))
         parts.append(cols)
+    cols = {k: np.concatenate([c[k] for c in parts]) for k in parts[0]}
     if save:
-        np.savez(save, **{k: np.concatenate([c[k] for c in parts]) for k in parts[0]})
+        np.savez(save, **cols)
     sc = plan.cfg.sim
     steady = walls[1:]
     total_s = sum(w for _, w in walls)
