@@ -30,6 +30,7 @@ def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> S.BuildingGeom:
         box_center_w=jnp.array([[(x0 + x1) / 2, (y0 + y1) / 2, h / 2], [0, 0, -1000], [0, 0, -1000]]),
         box_half_m=jnp.array([[(x1 - x0) / 2, (y1 - y0) / 2, h / 2], [0.01] * 3, [0.01] * 3]),
         box_mask=jnp.array([True, False, False]),
+        pad_w=jnp.array([x0 - 8.0, y0 - 8.0, 0.0]),
     )
 
 
@@ -429,7 +430,7 @@ def test_estimator_step_sweeps_suites_in_one_vmap():
     print("min eig / max eig by suite", (eig[..., 0] / eig[..., -1]).reshape(len(names), -1).min(1))
     assert eig[..., 0].min() > 0
     final = np.asarray(perr[:, -1]).reshape(len(names), per)
-    acc = np.asarray(st.ins.n_accepted).reshape(len(names), per, 3)
+    acc = np.asarray(st.ins.n_accepted).reshape(len(names), per, len(E.AIDING_SENSORS))
     P = np.asarray(st.ins.P)
     assert np.all(np.isfinite(P)) and np.linalg.eigvalsh(P).min() > 0
     table = {s: float(final[i].mean()) for i, s in enumerate(names)}
@@ -465,8 +466,8 @@ def test_metrics_against_scipy_and_hand_values():
 
 
 def test_matched_defaults_and_suites():
-    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0}
-    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0}
+    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, "use_pad": 0.0}
+    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, "use_pad": 0.0}
     assert set(E.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
     d = E.EstimationConfig()
     assert d.use_baro == d.use_range == d.use_gps == 0.0  # the paper's IMU-only baseline
@@ -540,6 +541,35 @@ def test_gps_reset_recovers_a_filter_that_lost_the_drone():
     assert float(jnp.linalg.norm(never.pos_w - truth)) > 45.0
 
 
+def test_baro_reset_recovers_a_filter_that_lost_the_altitude():
+    """A filter 6 m low with a small covariance gates every baro sample out; after
+    ``baro_reset_after`` of them the altitude is reset to baro minus the bias estimate, the
+    covariance stays symmetric positive definite, and the filter then accepts samples again."""
+    cfg = E.EstimationConfig(use_baro=1.0)
+    z_true, bias = 7.0, 0.3
+    ins0 = E.ins_init(cfg, jnp.array([0.0, 0.0, z_true - 6.0]))
+    ins0 = ins0.replace(x=ins0.x.at[E.IDX_BARO_BIAS].set(bias), P=ins0.P.at[2, 2].set(0.01).at[9, 9].set(0.01))
+    keys = jax.random.split(jax.random.PRNGKey(1), 30)
+
+    def run(c):
+        ins = ins0
+        for k in keys:
+            ins = E.ins_update_baro(c, ins, z_true + bias + 0.1 * jax.random.normal(k, ()))
+        return ins
+
+    after = run(cfg)
+    assert int(after.n_resets) == 1
+    assert int(after.n_rejected[0]) == cfg.baro_reset_after
+    assert int(after.n_accepted[0]) == len(keys) - cfg.baro_reset_after  # every sample after the reset
+    assert abs(float(after.pos_w[2]) - z_true) < 0.2
+    P = np.asarray(after.P)
+    np.testing.assert_allclose(P, P.T, atol=1e-7)
+    assert np.linalg.eigvalsh(P).min() > 0
+    never = run(cfg.replace(baro_reset_after=0.0))
+    assert int(never.n_resets) == 0 and int(never.n_rejected[0]) == len(keys)
+    assert abs(float(never.pos_w[2]) - z_true) > 5.0
+
+
 def test_gps_covariance_grows_near_the_building_and_matches_the_sensor():
     sens = S.SensorsConfig()
     cfg = E.matched_estimation_config(sens)
@@ -594,3 +624,35 @@ def test_at_rest_alignment_estimates_the_gyro_bias():
     assert np.median(biases) > 10 * max(errs)  # the bias it removes is far larger than what it leaves
     b0 = mission._init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
     assert float(jnp.abs(b0.est.cf.gyro_bias_b).max()) == 0.0
+
+
+def test_pad_marker_is_seen_only_inside_the_downward_cone_and_fixes_the_position():
+    """The landing-pad marker: seen below the drone, not 3 m off at 2 m height (56 deg > the 34 deg
+    half FOV) nor when the drone is tilted 60 deg; its update pulls a 1 m off estimate to
+    within a few centimetres, with the variance the sensor's noise (matched config) predicts."""
+    sens = S.SensorsConfig()
+    pad = jnp.array([-8.0, -8.0, 0.0])
+    level = jnp.array([1.0, 0.0, 0.0, 0.0])
+    tilted = S.quat_from_euler(0.0, 1.05, 0.0)
+    key = jax.random.PRNGKey(3)
+    rel, seen = S._pad(jax.random.normal(key, (3,)), sens.pad, pad, pad + jnp.array([0.2, -0.1, 2.0]), level)
+    assert bool(seen)
+    np.testing.assert_allclose(rel, [-0.2, 0.1, -2.0], atol=6 * S.pad_sigma_m(sens.pad, 2.0))
+    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([3.0, 0.0, 2.0]), level)[1])
+    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 2.0]), tilted)[1])
+    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 9.0]), level)[1])
+
+    cfg = E.matched_estimation_config(sens).replace(use_pad=1.0)
+    truth = pad + jnp.array([0.3, 0.2, 1.5])
+    ins = E.ins_init(cfg.replace(p0_pos_m=1.0), truth + jnp.array([1.0, -1.0, 0.5]))
+    errs = []
+    for k in jax.random.split(key, 20):
+        r, s = S._pad(jax.random.normal(k, (3,)), sens.pad, pad, truth, level)
+        ins = E.ins_update_pad(cfg, ins, r, level, pad, s)
+        errs.append(float(jnp.linalg.norm(ins.pos_w - truth)))
+    assert int(ins.n_accepted[3]) == 20 and errs[-1] < 0.03
+    sigma = float(S.pad_sigma_m(sens.pad, float(jnp.linalg.norm(truth - pad))))
+    var = sigma**2 + (cfg.att_sigma_rad * float(jnp.linalg.norm(truth - pad))) ** 2
+    np.testing.assert_allclose(np.diag(np.asarray(ins.P))[:3], var / 20, rtol=0.2)
+    off = E.ins_update_pad(cfg.replace(use_pad=0.0), E.ins_init(cfg, truth + 1.0), r, level, pad, True)
+    assert int(off.n_accepted[3]) == 0

@@ -59,6 +59,7 @@ def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> S.BuildingGeom:
         box_center_w=c,
         box_half_m=half,
         box_mask=jnp.array([True, False, False]),
+        pad_w=jnp.array([x0 - 8.0, y0 - 8.0, 0.0]),
     )
 
 

@@ -14,7 +14,7 @@ Per tick the simulation calls :func:`estimator_step` with the tick's
 :class:`uavjax.sensors.Readings`; it runs, in this order, the Kalman prediction
 from the previous tick (with the previous tick's fused specific force and
 attitude), the complementary filter, and the aiding updates switched on by
-``use_baro``/``use_range``/``use_gps`` (0/1 floats) and due this tick.
+``use_baro``/``use_range``/``use_gps``/``use_pad`` (0/1 floats) and due this tick.
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ IDX_VEL = slice(3, 6)
 IDX_ACCEL_BIAS = slice(6, 9)
 IDX_BARO_BIAS = 9
 
-AIDING_SENSORS = ("baro", "range", "gps")
+AIDING_SENSORS = ("baro", "range", "gps", "pad")
 SUITES: dict[str, tuple[str, ...]] = {
     "imu_only": (),
     "baro": ("baro",),
@@ -93,6 +93,7 @@ class EstimationConfig:
     use_baro: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse barometric altitude, 0: ignore")
     use_range: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse laser range to the known building, 0: ignore")
     use_gps: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse GPS fixes, 0: ignore")
+    use_pad: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse the landing-pad marker (camera at home), 0: ignore")
     q_accel_mps2_rthz: float = param(
         0.004 / math.sqrt(2), lo=0.0, doc="specific-force noise density of the fused IMU, m/s^2/sqrt(Hz)"
     )
@@ -105,6 +106,8 @@ class EstimationConfig:
     )
     r_baro_m: float = param(0.1, lo=0.0, lo_open=True, doc="barometer noise sigma, m")
     r_range_m: float = param(0.02, lo=0.0, lo_open=True, doc="laser range noise sigma, m")
+    r_pad_m: float = param(0.01, lo=0.0, lo_open=True, doc="pad-marker noise sigma per axis at zero range, m")
+    r_pad_per_m: float = param(0.01, lo=0.0, doc="pad-marker noise sigma per metre of range, m/m")
     range_pointing_sigma_rad: float = param(
         0.03, lo=0.0,
         doc="beam pointing error of the attitude estimate, rad: adds (sigma * range * tan(incidence))^2 to the"
@@ -129,6 +132,10 @@ class EstimationConfig:
     )
     reset_vel_sigma_mps: float = param(
         2.0, lo=0.0, doc="velocity sigma after a GPS reset (cross-covariances cleared), m/s"
+    )
+    baro_reset_after: float = param(
+        20.0, lo=0.0,
+        doc="reset the altitude to the barometer after this many consecutive gated-out samples (0: never)",
     )
     align_s: float = param(
         2.0, lo=0.0, static=True,
@@ -183,7 +190,7 @@ def gps_cov_matrix(upper) -> jax.Array:
 
 
 def suite_flags(name: str) -> dict[str, float]:
-    """``{'use_baro', 'use_range', 'use_gps'}`` 0/1 floats of a named suite in :data:`SUITES`."""
+    """``{'use_baro', 'use_range', 'use_gps', 'use_pad'}`` 0/1 floats of a named suite in :data:`SUITES`."""
     if name not in SUITES:
         raise ConfigError(f"estimation.suite: unknown suite {name!r} (known: {', '.join(SUITES)})")
     return sensor_flags(SUITES[name])
@@ -219,6 +226,8 @@ def matched_estimation_config(sens: SensorsConfig, base: EstimationConfig | None
         q_baro_bias_m_rthz=sens.baro.bias_rw_m_rthz,
         r_baro_m=sens.baro.noise_m,
         r_range_m=sens.range.noise_m,
+        r_pad_m=sens.pad.noise_m,
+        r_pad_per_m=sens.pad.noise_per_m,
         gps_cov_m2=(sh2, 0.0 * sh2, 0.0 * sh2, sh2, 0.0 * sh2, sv2),
         gps_multipath_m=(sens.gps.multipath_bias_m**2 + sens.gps.multipath_noise_m**2) ** 0.5,
         gps_multipath_scale_m=sens.gps.multipath_scale_m,
@@ -378,11 +387,11 @@ class INSState:
 
     x: jax.Array  # (10,) pos_w m, vel_w m/s, accel_bias_b m/s^2, baro_bias m
     P: jax.Array  # (10, 10) covariance
-    nis: jax.Array  # (3,) NIS of the last attempted baro, range, GPS update
-    n_accepted: jax.Array  # (3,) int32, updates applied per aiding sensor
-    n_rejected: jax.Array  # (3,) int32, updates rejected by the NIS gate
-    reject_run: jax.Array  # (3,) int32, consecutive rejections per aiding sensor (0 after an accepted update)
-    n_resets: jax.Array  # () int32, position resets to a GPS fix (see EstimationConfig.gps_reset_after)
+    nis: jax.Array  # (4,) NIS of the last attempted update per AIDING_SENSORS (baro, range, GPS, pad)
+    n_accepted: jax.Array  # (4,) int32, updates applied per aiding sensor
+    n_rejected: jax.Array  # (4,) int32, updates rejected by the NIS gate
+    reject_run: jax.Array  # (4,) int32, consecutive rejections per aiding sensor (0 after an accepted update)
+    n_resets: jax.Array  # () int32, resets to a GPS fix or the barometer (EstimationConfig.*_reset_after)
 
     @property
     def pos_w(self):
@@ -409,10 +418,10 @@ def ins_init(cfg: EstimationConfig, pos_w, vel_w=None, dtype=None) -> INSState:
     return INSState(
         x=jnp.concatenate([pos_w, vel_w, jnp.zeros(4, dtype)]),
         P=jnp.diag(sig**2),
-        nis=jnp.zeros(3, dtype),
-        n_accepted=jnp.zeros(3, jnp.int32),
-        n_rejected=jnp.zeros(3, jnp.int32),
-        reject_run=jnp.zeros(3, jnp.int32),
+        nis=jnp.zeros(len(AIDING_SENSORS), dtype),
+        n_accepted=jnp.zeros(len(AIDING_SENSORS), jnp.int32),
+        n_rejected=jnp.zeros(len(AIDING_SENSORS), jnp.int32),
+        reject_run=jnp.zeros(len(AIDING_SENSORS), jnp.int32),
         n_resets=jnp.zeros((), jnp.int32),
     )
 
@@ -464,7 +473,7 @@ def ins_predict(cfg: EstimationConfig, state: INSState, accel_b, quat_wxyz, dt) 
 
 
 def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
-    """Update for aiding sensor ``i`` (0 baro, 1 range, 2 GPS) behind the NIS gate."""
+    """Update for aiding sensor ``i`` (index in AIDING_SENSORS: 0 baro, 1 range, 2 GPS, 3 pad) behind the NIS gate."""
     x_new, P_new, value = _update(state.x, state.P, z, H, R, True)
     active = jnp.asarray(active).astype(bool)
     ok = active & (value <= cfg.gate_nis)
@@ -490,7 +499,29 @@ def ins_update_baro(cfg: EstimationConfig, state: INSState, alt_m, active=True) 
     H = jnp.zeros((1, N_STATES), dtype).at[0, 2].set(1.0).at[0, IDX_BARO_BIAS].set(1.0)
     R = jnp.reshape(jnp.asarray(cfg.r_baro_m, dtype) ** 2, (1, 1))
     z = jnp.reshape(jnp.asarray(alt_m, dtype), (1,))
-    return _gated(cfg, state, 0, z, H, R, jnp.asarray(active).astype(bool) & _on(cfg.use_baro))
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_baro)
+    state = _gated(cfg, state, 0, z, H, R, on)
+    reset = on & (cfg.baro_reset_after > 0) & (state.reject_run[0] >= cfg.baro_reset_after)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(reset, a, b), _baro_reset(state, z[0], R[0, 0]), state)
+
+
+def _baro_reset(state: INSState, alt_m, r_m2) -> INSState:
+    """Altitude reset to the barometer, ``z := alt_m - baro_bias`` (the filter lost the altitude).
+
+    Variance ``r_m2 + P_bb``, covariance ``-P_bb`` with the bias; the altitude's other
+    cross-covariances and the vertical velocity's are cleared (its variance kept).
+    """
+    P, b = state.P, IDX_BARO_BIAS
+    pbb = P[b, b]
+    keep = jnp.ones(N_STATES, bool).at[2].set(False).at[5].set(False)
+    P = jnp.where(keep[:, None] & keep[None, :], P, 0.0)
+    P = P.at[2, 2].set(r_m2 + pbb).at[2, b].set(-pbb).at[b, 2].set(-pbb).at[5, 5].set(state.P[5, 5])
+    return state.replace(
+        x=state.x.at[2].set(alt_m - state.x[b]),
+        P=P,
+        reject_run=state.reject_run.at[0].set(0),
+        n_resets=state.n_resets + 1,
+    )
 
 
 def ins_update_range(
@@ -565,11 +596,30 @@ def _gps_reset(cfg: EstimationConfig, state: INSState, z, R) -> INSState:
     )
 
 
+def ins_update_pad(cfg: EstimationConfig, state: INSState, rel_b, quat_wxyz, pad_w, active=True) -> INSState:
+    """Landing-pad marker update: position fix ``z = pad_w - R(quat_wxyz) rel_b`` (3,).
+
+    Per-axis variance ``(r_pad_m + r_pad_per_m * r)^2 + (att_sigma_rad * r)^2`` at marker range
+    ``r``: the detector's noise plus the attitude estimate's tilt error rotating the vector.
+    """
+    dtype = state.x.dtype
+    rel_b = jnp.asarray(rel_b, dtype)
+    r = jnp.linalg.norm(rel_b)
+    var = (cfg.r_pad_m + cfg.r_pad_per_m * r) ** 2 + (cfg.att_sigma_rad * r) ** 2
+    H = jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
+    R = jnp.asarray(var, dtype) * jnp.eye(3, dtype=dtype)
+    z = jnp.asarray(pad_w, dtype) - quat_to_rotmat(quat_wxyz).astype(dtype) @ rel_b
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_pad)
+    return _gated(cfg, state, 3, z, H, R, on)
+
+
 def ins_update(cfg: EstimationConfig, state: INSState, readings: Readings, quat_wxyz, geom: BuildingGeom) -> INSState:
-    """All aiding updates of one tick: baro, range, GPS, each where due and switched on."""
+    """All aiding updates of one tick: baro, range, GPS, pad marker, each where due and switched on."""
     state = ins_update_baro(cfg, state, readings.baro_alt_m, readings.baro_due)
     state = ins_update_range(cfg, state, readings.range_m, readings.range_hit, quat_wxyz, geom, readings.range_due)
-    return ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due, geom)
+    state = ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due, geom)
+    seen = readings.pad_due & readings.pad_seen
+    return ins_update_pad(cfg, state, readings.pad_rel_b, quat_wxyz, geom.pad_w, seen)
 
 
 # --------------------------------------------------------------------------- full estimator (sim-facing)

@@ -531,7 +531,7 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     cols["est_pos_max_m"] = _np(b.err_max_m)
     cols["nees_mean"] = _np(b.nees_sum) / n
     cols["att_err_max_deg"] = np.rad2deg(_np(b.att_err_max_rad))
-    cols["est_gps_resets"] = _np(b.est.ins.n_resets)
+    cols["est_resets"] = _np(b.est.ins.n_resets)
     s1_err = np.linalg.norm(_np(s1.est.est.pos_w) - _np(s1.data.qpos[:, :3]), axis=-1)
     cols["est_pos_err_end_inspection_m"] = s1_err
     cols["diverged"] = _np(final.diverged)

@@ -206,6 +206,22 @@ class RangeConfig:
 
 
 @struct.dataclass
+class PadConfig:
+    """Landing-pad marker seen by a downward camera (precision landing at home).
+
+    Reports the marker's position relative to the drone in the body frame,
+    with per-axis noise ``noise_m + noise_per_m * range``, while the marker is
+    inside the camera's cone (``half_fov_rad`` about body -z) and within ``max_range_m``.
+    """
+
+    noise_m: float = param(0.01, lo=0.0, doc="white noise sigma per axis at zero range, m")
+    noise_per_m: float = param(0.01, lo=0.0, doc="extra noise sigma per metre of range to the marker, m/m")
+    half_fov_rad: float = param(0.6, lo=0.0, lo_open=True, hi=1.5, doc="half field of view about body -z, rad")
+    max_range_m: float = param(8.0, lo=0.0, lo_open=True, doc="farthest detection, m")
+    rate_hz: float = param(10.0, lo=0.0, lo_open=True, static=True, doc="detection rate, Hz")
+
+
+@struct.dataclass
 class SensorsConfig:
     """All sensors of one world (per-world floats; rates static)."""
 
@@ -215,12 +231,13 @@ class SensorsConfig:
     baro: BaroConfig = param(BaroConfig())
     gps: GpsConfig = param(GpsConfig())
     range: RangeConfig = param(RangeConfig())
+    pad: PadConfig = param(PadConfig())
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
         for name in ("imu1", "imu2"):
             getattr(self, name).check(p + name)
-        for name in ("mag", "baro", "gps", "range"):
+        for name in ("mag", "baro", "gps", "range", "pad"):
             sub = getattr(self, name)
             _check_nonneg(f"{p}{name}.", sub, [n for n in sub.__dataclass_fields__ if n.endswith(("_m", "_uT"))])
 
@@ -253,6 +270,7 @@ class BuildingGeom:
     box_center_w: jax.Array  # (K, 3) m, footprint boxes (span z in [0, height])
     box_half_m: jax.Array  # (K, 3) m
     box_mask: jax.Array  # (K,) bool
+    pad_w: jax.Array  # (3,) m, landing-pad marker at home, world frame
 
 
 def building_geom(scene: Scene) -> BuildingGeom:
@@ -268,6 +286,7 @@ def building_geom(scene: Scene) -> BuildingGeom:
         box_center_w=scene.box_center_w,
         box_half_m=scene.box_half_m,
         box_mask=scene.box_mask,
+        pad_w=jnp.asarray(scene.home_w),
     )
 
 
@@ -450,6 +469,19 @@ def _baro(n: jax.Array, cfg: BaroConfig, bias_m, pos_w) -> jax.Array:
     return pos_w[2] + bias_m + cfg.noise_m * n
 
 
+def pad_sigma_m(cfg: PadConfig, range_m) -> jax.Array:
+    """Per-axis noise sigma ``()`` m of a pad-marker detection at ``range_m``."""
+    return cfg.noise_m + cfg.noise_per_m * range_m
+
+
+def _pad(n: jax.Array, cfg: PadConfig, pad_w, pos_w, quat_wxyz):
+    """Marker position relative to the drone ``(3,)`` m, body frame, with noise, and whether it is seen."""
+    rel_b = quat_to_rotmat(quat_wxyz).T @ (pad_w - pos_w)
+    r = jnp.linalg.norm(rel_b)
+    seen = (r < cfg.max_range_m) & (-rel_b[2] > r * jnp.cos(cfg.half_fov_rad))
+    return rel_b + pad_sigma_m(cfg, r) * n, seen
+
+
 def gps_sigma_m(cfg: GpsConfig, dist_m) -> jax.Array:
     """Per-axis GPS noise sigma ``(3,)`` m at distance ``dist_m`` from the building."""
     mp = cfg.multipath_noise_m * jnp.exp(-jnp.maximum(dist_m, 0.0) / cfg.multipath_scale_m)
@@ -503,10 +535,13 @@ class Readings:
     gps_pos_w: jax.Array  # (3,) m, world frame
     range_m: jax.Array  # () m, laser range along body +x
     range_hit: jax.Array  # () bool, the beam hit a surface within max range
+    pad_rel_b: jax.Array  # (3,) m, landing-pad marker relative to the drone, body frame
+    pad_seen: jax.Array  # () bool, the marker is in the downward camera's view
     mag_due: jax.Array  # () bool
     baro_due: jax.Array  # () bool
     gps_due: jax.Array  # () bool
     range_due: jax.Array  # () bool
+    pad_due: jax.Array  # () bool
 
 
 def sensors_step(
@@ -540,6 +575,8 @@ def sensors_step(
     else:
         r0, hit = true_range
     rng, hit = _range_noise(n[19], cfg.range, r0, hit)
+    n_pad = jax.random.normal(jax.random.fold_in(key, 1), (3,))  # own draw: the others' streams are unchanged
+    pad_rel, pad_seen = _pad(n_pad, cfg.pad, geom.pad_w, truth.pos_w, truth.quat_wxyz)
     readings = Readings(
         accel_b=jnp.stack([a1, a2]),
         gyro_b=jnp.stack([g1, g2]),
@@ -548,10 +585,13 @@ def sensors_step(
         gps_pos_w=gps,
         range_m=rng,
         range_hit=hit,
+        pad_rel_b=pad_rel,
+        pad_seen=pad_seen,
         mag_due=is_due(step, cfg.mag.rate_hz, dt),
         baro_due=is_due(step, cfg.baro.rate_hz, dt),
         gps_due=is_due(step, cfg.gps.rate_hz, dt),
         range_due=is_due(step, cfg.range.rate_hz, dt),
+        pad_due=is_due(step, cfg.pad.rate_hz, dt),
     )
     return _propagate(n[20:33], cfg, state, dt), readings
 

@@ -27,6 +27,8 @@ from mujoco import mjx
 from uavjax import control, quad
 from uavjax.config import ConfigError, param
 
+PHASE_LAND = 4  # waypoint phase label of a landing (planning.PHASE_NAMES[4] == "land")
+
 FLOOR = quad.FLOOR_GEOM
 
 
@@ -83,6 +85,13 @@ class FollowConfig:
         doc="acceptance radius at hover waypoints (fault viewpoints), m; hover time accumulates while inside",
     )
     precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
+    land_radius_m: float = param(
+        0.3, lo=0.0, lo_open=True, doc="landing: descend only within this horizontal distance of the pad, m"
+    )
+    touchdown_m: float = param(
+        0.1, lo=0.0, lo_open=True,
+        doc="landing: landed (motors off) once this close above the final waypoint's height and slow, m",
+    )
     max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
     max_range_m: float = param(2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m")
     max_angvel_rad_s: float = param(40.0, lo=0.0, lo_open=True, doc="body rate that flags divergence, rad/s")
@@ -327,7 +336,17 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         speed = jnp.linalg.norm(nav.vel_w)
         slow = speed < fc.precise_speed_m_s
         radius = jnp.where(hover, fc.hover_m, fc.precise_m)
-        reached = jnp.where(precise, (dist < radius) & slow, dist < fc.accept_m)
+        # Landing (a last waypoint labelled PHASE_LAND): hold the altitude until above the pad, then
+        # descend; landed (motors off) once low and slow vertically, wherever the drone is then. No
+        # sideways push on the ground: that tipped drones over when the estimate jittered by more
+        # than the precise radius.
+        landing = is_last & (wps.phase[i] == PHASE_LAND)
+        touchdown = (nav.pos_w[2] - target[2] < fc.touchdown_m) & (jnp.abs(nav.vel_w[2]) < fc.precise_speed_m_s)
+        off_pad = jnp.linalg.norm(nav.pos_w[:2] - target[:2]) >= fc.land_radius_m
+        target = jnp.where(landing & off_pad, target.at[2].set(jnp.maximum(target[2], nav.pos_w[2])), target)
+        reached = jnp.where(
+            landing, touchdown, jnp.where(precise, (dist < radius) & slow, dist < fc.accept_m)
+        )
         # At a hover waypoint the time inside accumulates (an estimate that jitters by a few
         # decimetres near a wall leaves the radius now and then); elsewhere it must be unbroken.
         hold = jnp.where(reached, s.hold_s + dt_c, jnp.where(hover, s.hold_s, 0.0))
