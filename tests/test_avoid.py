@@ -199,6 +199,29 @@ def test_thresholds_gains_and_sectors_are_per_world():
     np.testing.assert_array_equal(np.asarray(st.case), [avoid.CLEAR, avoid.RIGHT, avoid.RIGHT, avoid.FRONT])
 
 
+@pytest.mark.parametrize("yaw", [0.0, 1.1, -2.5])
+def test_safety_stop_never_closes_in_on_a_near_return(yaw):
+    """Inside ``stop_m`` of the nearest return the velocity towards it is removed and a push away
+    added; the velocity along it and the vertical are kept; outside ``stop_m`` nothing changes."""
+    angles = jnp.linspace(-jnp.pi, jnp.pi, 360, endpoint=False)
+    beam = 90  # the return is at body angle angles[beam]
+    ranges = jnp.full(360, 20.0).at[beam].set(0.8)
+    u = np.array([np.cos(angles[beam] + yaw), np.sin(angles[beam] + yaw)])
+    t = np.array([-u[1], u[0]])
+    vel = jnp.asarray(np.r_[2.0 * u + 0.7 * t, 0.3], jnp.float32)
+    out, on = avoid.safety_stop(vel, ranges, angles, yaw, 1.5, 1.0)
+    assert bool(on)
+    np.testing.assert_allclose(np.asarray(out[:2]) @ u, -1.0 * (1.5 - 0.8), atol=1e-5)  # pushed away
+    np.testing.assert_allclose(np.asarray(out[:2]) @ t, 0.7, atol=1e-5)
+    assert float(out[2]) == pytest.approx(0.3)
+    away = jnp.asarray(np.r_[-2.0 * u, 0.0], jnp.float32)  # already leaving: only the push is added
+    out_away = np.asarray(avoid.safety_stop(away, ranges, angles, yaw, 1.5, 1.0)[0][:2])
+    np.testing.assert_allclose(out_away @ u, -2.7, atol=1e-5)
+    far, on_far = avoid.safety_stop(vel, ranges.at[beam].set(1.6), angles, yaw, 1.5, 1.0)
+    assert not bool(on_far)
+    np.testing.assert_array_equal(np.asarray(far), np.asarray(vel))
+
+
 def test_config_errors_name_the_field():
     with pytest.raises(ConfigError, match="avoid.law"):
         from_dict(avoid.AvoidConfig, {"law": "potential"}, "avoid")

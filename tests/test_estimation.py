@@ -466,8 +466,8 @@ def test_metrics_against_scipy_and_hand_values():
 
 
 def test_matched_defaults_and_suites():
-    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, "use_pad": 0.0}
-    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, "use_pad": 0.0}
+    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, "use_pad": 0.0, "use_scan": 0.0}
+    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, "use_pad": 0.0, "use_scan": 0.0}
     assert set(E.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
     d = E.EstimationConfig()
     assert d.use_baro == d.use_range == d.use_gps == 0.0  # the paper's IMU-only baseline
@@ -656,3 +656,61 @@ def test_pad_marker_is_seen_only_inside_the_downward_cone_and_fixes_the_position
     np.testing.assert_allclose(np.diag(np.asarray(ins.P))[:3], var / 20, rtol=0.2)
     off = E.ins_update_pad(cfg.replace(use_pad=0.0), E.ins_init(cfg, truth + 1.0), r, level, pad, True)
     assert int(off.n_accepted[3]) == 0
+
+
+
+def _true_scan(pos, quat, geom, sens, key):
+    dirs = S.scan_dirs(quat, sens.scan.n_beams)
+    r, _, hit = jax.vmap(lambda d: S.beam_range(pos, d, geom, sens.scan.max_range_m))(dirs)
+    return jnp.where(hit, r + sens.scan.noise_m * jax.random.normal(key, r.shape), sens.scan.max_range_m), hit
+
+
+@pytest.mark.parametrize(
+    "where, err, tol_x, tol_y",
+    [
+        ("beside the east wall", (0.5, 0.8), 0.05, None),  # one wall: fixes its normal (x) only
+        ("off the north-east corner", (0.5, 0.8), 0.05, 0.05),  # two walls: both axes
+        ("off the north-east corner", (-2.0, 2.5), 0.1, 0.1),  # metres off: re-association converges
+    ],
+)
+def test_scan_matching_fixes_the_observable_axes(where, err, tol_x, tol_y):
+    """Scan matching against the known walls (box x 0..20, y 0..30): beside one wall only its
+    normal is observable and the along-wall error is left alone; off a corner both axes are fixed,
+    also from metres off (re-association with shrinking radii)."""
+    geom = box_geom()
+    sens = S.SensorsConfig()
+    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    truth = jnp.array([24.0, 15.0, 5.0]) if where == "beside the east wall" else jnp.array([23.0, 33.0, 5.0])
+    q = S.quat_from_euler(0.02, -0.01, 2.3)
+    ins = E.ins_init(cfg.replace(p0_pos_m=3.0), truth + jnp.array([*err, 0.0]))
+    for k in jax.random.split(jax.random.PRNGKey(5), 3):
+        r, hit = _true_scan(truth, q, geom, sens, k)
+        ins = E.ins_update_scan(cfg, ins, r, hit, q, geom)
+    assert int(ins.n_accepted[4]) == 3
+    dx, dy = np.asarray(ins.pos_w - truth)[:2]
+    assert abs(dx) < tol_x
+    if tol_y is None:
+        assert abs(dy - err[1]) < 0.05  # unobservable along the wall: unchanged
+        assert float(ins.P[1, 1]) > 8.0 and float(ins.P[0, 0]) < 0.01
+    else:
+        assert abs(dy) < tol_y
+    P = np.asarray(ins.P)
+    np.testing.assert_allclose(P, P.T, atol=1e-9)
+    assert np.linalg.eigvalsh(P).min() > 0
+
+
+def test_scan_matching_ignores_returns_from_no_wall_and_the_off_switch():
+    """A scan of ground / far returns (no wall near) does not update; use_scan = 0 never does."""
+    geom = box_geom()
+    sens = S.SensorsConfig()
+    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    truth = jnp.array([-30.0, -30.0, 5.0])  # 30+ m from the building: no return within range
+    q = S.quat_from_euler(0.0, 0.0, 0.4)
+    r, hit = _true_scan(truth, q, geom, sens, jax.random.PRNGKey(0))
+    ins = E.ins_update_scan(cfg, E.ins_init(cfg, truth), r, hit, q, geom)
+    assert int(ins.n_accepted[4]) == 0 and int(ins.n_rejected[4]) == 0
+    near = jnp.array([23.0, 33.0, 5.0])
+    r, hit = _true_scan(near, q, geom, sens, jax.random.PRNGKey(1))
+    off = E.ins_update_scan(cfg.replace(use_scan=0.0), E.ins_init(cfg, near + 0.5), r, hit, q, geom)
+    assert int(off.n_accepted[4]) == 0
+    np.testing.assert_allclose(off.pos_w, near + 0.5)

@@ -114,6 +114,12 @@ class AvoidConfig:
     track_beta: float = param(0.2, lo=0.0, hi=2.0, doc="field law: tracker velocity gain (alpha-beta), -")
     track_min_scans: float = param(5.0, lo=1.0, doc="field law: consecutive scans before a track may be a mover")
     memory_s: float = param(4.0, lo=0.0, doc="field law: how long a lost track (blind spot) is predicted, s")
+    stop_m: float = param(
+        1.5, lo=0.0,
+        doc="safety stop (paper and field laws): within this range of the nearest return, no velocity towards"
+        " it (0: off), m",
+    )
+    stop_push: float = param(1.0, lo=0.0, doc="safety stop: push-away speed per metre inside stop_m, 1/s")
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
@@ -467,6 +473,21 @@ def command(
     return fn(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s, jnp.asarray(new_scan), vel_w)
 
 
+def safety_stop(vel_w, ranges_m, angles_rad, yaw_rad, stop_m, push) -> tuple[jax.Array, jax.Array]:
+    """Last-resort guard on the velocity setpoint ``vel_w (3,)`` from the raw scan, whatever the
+    estimate says: inside ``stop_m`` of the nearest return ``(ranges_m (B,), angles_rad (B,)
+    body)``, the horizontal velocity towards it is removed and a push of ``push * (stop_m - d)``
+    away from it added. Returns ``(vel_w (3,), active ())``."""
+    j = jnp.argmin(ranges_m)
+    d = ranges_m[j]
+    a = angles_rad[j] + yaw_rad
+    u = jnp.stack([jnp.cos(a), jnp.sin(a)])
+    on = d < stop_m
+    toward = jnp.maximum(vel_w[:2] @ u, 0.0)
+    v_xy = vel_w[:2] - (toward + push * jnp.maximum(stop_m - d, 0.0)) * u
+    return jnp.where(on, jnp.concatenate([v_xy, vel_w[2:]]), vel_w), on
+
+
 def target_blocked(ranges_m, angles_rad, pos_w, yaw_rad, target_w, clearance_m, max_range_m) -> jax.Array:
     """Whether a waypoint ``target_w`` (3,) lies within ``clearance_m`` of a scan return (xy); () bool.
 
@@ -572,6 +593,8 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
         )
         # A pass-through waypoint within the threshold of a return can't be reached while the law
         # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
+        if params.avoid.law != "off":  # "off" stays the no-avoidance baseline
+            vel, _ = safety_stop(vel, st.ranges_m, angles, yaw, params.avoid.stop_m, params.avoid.stop_push)
         clear_m = params.avoid.threshold_m
         skip = active & target_blocked(st.ranges_m, angles, nav.pos_w, yaw, target_w, clear_m, params.lidar.max_range_m)
         t = st.t_s + dt_s

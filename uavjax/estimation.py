@@ -14,7 +14,7 @@ Per tick the simulation calls :func:`estimator_step` with the tick's
 :class:`uavjax.sensors.Readings`; it runs, in this order, the Kalman prediction
 from the previous tick (with the previous tick's fused specific force and
 attitude), the complementary filter, and the aiding updates switched on by
-``use_baro``/``use_range``/``use_gps``/``use_pad`` (0/1 floats) and due this tick.
+``use_baro``/``use_range``/``use_gps``/``use_pad``/``use_scan`` (0/1 floats) and due this tick.
 """
 
 from __future__ import annotations
@@ -46,6 +46,7 @@ from uavjax.sensors import (
     quat_mul,
     quat_normalize,
     quat_to_rotmat,
+    scan_dirs,
     wrap_angle,
 )
 
@@ -55,7 +56,7 @@ IDX_VEL = slice(3, 6)
 IDX_ACCEL_BIAS = slice(6, 9)
 IDX_BARO_BIAS = 9
 
-AIDING_SENSORS = ("baro", "range", "gps", "pad")
+AIDING_SENSORS = ("baro", "range", "gps", "pad", "scan")
 SUITES: dict[str, tuple[str, ...]] = {
     "imu_only": (),
     "baro": ("baro",),
@@ -94,6 +95,7 @@ class EstimationConfig:
     use_range: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse laser range to the known building, 0: ignore")
     use_gps: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse GPS fixes, 0: ignore")
     use_pad: float = param(0.0, lo=0.0, hi=1.0, doc="1: fuse the landing-pad marker (camera at home), 0: ignore")
+    use_scan: float = param(0.0, lo=0.0, hi=1.0, doc="1: match the laser scan to the known walls, 0: ignore")
     q_accel_mps2_rthz: float = param(
         0.004 / math.sqrt(2), lo=0.0, doc="specific-force noise density of the fused IMU, m/s^2/sqrt(Hz)"
     )
@@ -108,6 +110,12 @@ class EstimationConfig:
     r_range_m: float = param(0.02, lo=0.0, lo_open=True, doc="laser range noise sigma, m")
     r_pad_m: float = param(0.01, lo=0.0, lo_open=True, doc="pad-marker noise sigma per axis at zero range, m")
     r_pad_per_m: float = param(0.01, lo=0.0, doc="pad-marker noise sigma per metre of range, m/m")
+    r_scan_m: float = param(0.02, lo=0.0, lo_open=True, doc="scan return noise sigma, m")
+    scan_assoc_m: tuple = param(
+        (3.0, 3.0, 2.0, 1.0, 0.75), static=True,
+        doc="scan matching: association radius of each iteration (nearest wall within it), m",
+    )
+    scan_min_points: float = param(4.0, lo=1.0, doc="scan matching: fewest associated returns for an update")
     range_pointing_sigma_rad: float = param(
         0.03, lo=0.0,
         doc="beam pointing error of the attitude estimate, rad: adds (sigma * range * tan(incidence))^2 to the"
@@ -190,7 +198,7 @@ def gps_cov_matrix(upper) -> jax.Array:
 
 
 def suite_flags(name: str) -> dict[str, float]:
-    """``{'use_baro', 'use_range', 'use_gps', 'use_pad'}`` 0/1 floats of a named suite in :data:`SUITES`."""
+    """``{'use_<sensor>'}`` 0/1 floats (every AIDING_SENSORS entry) of a named suite in :data:`SUITES`."""
     if name not in SUITES:
         raise ConfigError(f"estimation.suite: unknown suite {name!r} (known: {', '.join(SUITES)})")
     return sensor_flags(SUITES[name])
@@ -226,6 +234,7 @@ def matched_estimation_config(sens: SensorsConfig, base: EstimationConfig | None
         q_baro_bias_m_rthz=sens.baro.bias_rw_m_rthz,
         r_baro_m=sens.baro.noise_m,
         r_range_m=sens.range.noise_m,
+        r_scan_m=sens.scan.noise_m,
         r_pad_m=sens.pad.noise_m,
         r_pad_per_m=sens.pad.noise_per_m,
         gps_cov_m2=(sh2, 0.0 * sh2, 0.0 * sh2, sh2, 0.0 * sh2, sv2),
@@ -387,10 +396,10 @@ class INSState:
 
     x: jax.Array  # (10,) pos_w m, vel_w m/s, accel_bias_b m/s^2, baro_bias m
     P: jax.Array  # (10, 10) covariance
-    nis: jax.Array  # (4,) NIS of the last attempted update per AIDING_SENSORS (baro, range, GPS, pad)
-    n_accepted: jax.Array  # (4,) int32, updates applied per aiding sensor
-    n_rejected: jax.Array  # (4,) int32, updates rejected by the NIS gate
-    reject_run: jax.Array  # (4,) int32, consecutive rejections per aiding sensor (0 after an accepted update)
+    nis: jax.Array  # (5,) NIS of the last attempted update per AIDING_SENSORS (baro, range, GPS, pad, scan)
+    n_accepted: jax.Array  # (5,) int32, updates applied per aiding sensor
+    n_rejected: jax.Array  # (5,) int32, updates rejected by the NIS gate
+    reject_run: jax.Array  # (5,) int32, consecutive rejections per aiding sensor (0 after an accepted update)
     n_resets: jax.Array  # () int32, resets to a GPS fix or the barometer (EstimationConfig.*_reset_after)
 
     @property
@@ -473,7 +482,7 @@ def ins_predict(cfg: EstimationConfig, state: INSState, accel_b, quat_wxyz, dt) 
 
 
 def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
-    """Update for aiding sensor ``i`` (index in AIDING_SENSORS: 0 baro, 1 range, 2 GPS, 3 pad) behind the NIS gate."""
+    """Update for aiding sensor ``i`` (index in AIDING_SENSORS: 0 baro, 1 range, 2 GPS, 3 pad, 4 scan), NIS-gated."""
     x_new, P_new, value = _update(state.x, state.P, z, H, R, True)
     active = jnp.asarray(active).astype(bool)
     ok = active & (value <= cfg.gate_nis)
@@ -613,11 +622,83 @@ def ins_update_pad(cfg: EstimationConfig, state: INSState, rel_b, quat_wxyz, pad
     return _gated(cfg, state, 3, z, H, R, on)
 
 
+def _associate(pts_w, dirs_w, ok, geom: BuildingGeom, assoc_m):
+    """Nearest wall of each scan point ``pts_w (K, 3)`` (beam ``dirs_w (K, 3)``) within ``assoc_m``.
+
+    A wall qualifies when the beam hits its front face at an incidence under 78 deg, the point
+    projects onto it (0.3 m margin) and lies between 0.2 m and the roof line. Returns the signed
+    distance ``e (K,)`` m (> 0 outside), the wall normal ``n (K, 2)``, the incidence cosine
+    ``c (K,)`` and ``ok (K,)``.
+    """
+    rel = pts_w[:, None, :2] - geom.wall_p0_xy[None]  # (K, V, 2)
+    e = jnp.sum(rel * geom.wall_normal_xy[None], -1)
+    s = jnp.sum(rel * geom.wall_tangent_xy[None], -1)
+    c = -(dirs_w[:, :2] @ geom.wall_normal_xy.T)  # (K, V) > 0: front face
+    z = pts_w[:, 2:3]
+    cand = geom.wall_mask[None] & (c > 0.2) & (s > -0.3) & (s < geom.wall_len_m[None] + 0.3)
+    cand = cand & (z > 0.2) & (z < geom.height_m) & (jnp.abs(e) < assoc_m) & ok[:, None]
+    j = jnp.argmin(jnp.where(cand, jnp.abs(e), jnp.inf), axis=1)
+    pick = lambda a: jnp.take_along_axis(a, j[:, None], axis=1)[:, 0]  # noqa: E731
+    return pick(e), geom.wall_normal_xy[j], pick(c), jnp.any(cand, axis=1)
+
+
+def _scan_normal_eq(cfg: EstimationConfig, e, n, c, r, ok, dtype):
+    """Weighted point-to-wall normal equations ``J (2, 2)``, ``g (2,)`` and the point count."""
+    tan_inc = jnp.sqrt(jnp.maximum(1.0 - c**2, 0.0)) / jnp.maximum(c, 1e-3)
+    var = jnp.asarray(cfg.r_scan_m, dtype) ** 2 + (jnp.asarray(cfg.range_pointing_sigma_rad, dtype) * r * tan_inc) ** 2
+    w = jnp.where(ok, 1.0 / var, 0.0)
+    J = jnp.einsum("k,ki,kj->ij", w, n, n)
+    g = jnp.einsum("k,ki,k->i", w, n, e)
+    return J, g, jnp.sum(ok)
+
+
+def ins_update_scan(
+    cfg: EstimationConfig, state: INSState, scan_m, scan_hit, quat_wxyz, geom: BuildingGeom, active=True
+) -> INSState:
+    """Scan matching against the known walls: a 2D position fix from the scan's returns.
+
+    The returns are placed in the world at the estimated pose (beams rotated by
+    ``quat_wxyz``), associated to the nearest wall front face, and the horizontal
+    translation aligning them is found by Gauss-Newton with re-association
+    (``scan_assoc_m`` per iteration, shrinking). At the final association the
+    point-to-wall information ``J = sum n n^T / var`` becomes a fix along its
+    eigenvectors (variance ``1 / eigenvalue``): a straight wall fixes only its
+    normal; two walls (corners, courts) fix both axes. Per-return variance:
+    ``r_scan_m^2`` plus the pointing error ``range_pointing_sigma_rad`` at the
+    incidence. Applied (NIS-gated) where ``active``, ``use_scan`` and at least
+    ``scan_min_points`` returns associate.
+    """
+    dtype = state.x.dtype
+    k = scan_m.shape[0]
+    dirs = scan_dirs(quat_wxyz, k).astype(dtype)
+    r = jnp.asarray(scan_m, dtype)
+    pts = state.x[IDX_POS][None] + r[:, None] * dirs
+    ok0 = jnp.asarray(scan_hit)
+    delta = jnp.zeros(2, dtype)
+    eye = jnp.eye(2, dtype=dtype)
+    for assoc in cfg.scan_assoc_m:
+        e, n, c, ok = _associate(pts.at[:, :2].add(delta), dirs, ok0, geom, assoc)
+        J, g, _ = _scan_normal_eq(cfg, e, n, c, r, ok, dtype)
+        delta = delta - jnp.linalg.solve(J + 1e-6 * jnp.trace(J) * eye + 1e-9 * eye, g)
+    e, n, c, ok = _associate(pts.at[:, :2].add(delta), dirs, ok0, geom, cfg.scan_assoc_m[-1])
+    e = e - n @ delta  # residuals at the estimate itself, with the converged association
+    J, g, count = _scan_normal_eq(cfg, e, n, c, r, ok, dtype)
+    lam, vec = jnp.linalg.eigh(J)  # (2,), columns
+    good = lam > 1.0  # information of at least 1 / m^2 along the axis
+    lam_s = jnp.where(good, lam, 1.0)
+    H = jnp.zeros((2, N_STATES), dtype).at[:, 0:2].set(vec.T)
+    z = vec.T @ state.x[0:2] - (vec.T @ g) / lam_s
+    R = jnp.diag(jnp.where(good, 1.0 / lam_s, 1e8))
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_scan) & (count >= cfg.scan_min_points) & jnp.any(good)
+    return _gated(cfg, state, 4, z, H, R, on)
+
+
 def ins_update(cfg: EstimationConfig, state: INSState, readings: Readings, quat_wxyz, geom: BuildingGeom) -> INSState:
     """All aiding updates of one tick: baro, range, GPS, pad marker, each where due and switched on."""
     state = ins_update_baro(cfg, state, readings.baro_alt_m, readings.baro_due)
     state = ins_update_range(cfg, state, readings.range_m, readings.range_hit, quat_wxyz, geom, readings.range_due)
     state = ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due, geom)
+    state = ins_update_scan(cfg, state, readings.scan_m, readings.scan_hit, quat_wxyz, geom, readings.scan_due)
     seen = readings.pad_due & readings.pad_seen
     return ins_update_pad(cfg, state, readings.pad_rel_b, quat_wxyz, geom.pad_w, seen)
 

@@ -206,6 +206,33 @@ class RangeConfig:
 
 
 @struct.dataclass
+class ScanConfig:
+    """Horizontal laser scan against the known building (the estimator's scan matching).
+
+    ``n_beams`` beams at body-frame angles ``2 pi k / n_beams`` about body +z, cast from the
+    true pose with :func:`beam_range` (walls, roof, ground): the laserscan's returns from the
+    building, thinned to what the estimator uses.
+    """
+
+    n_beams: int = param(32, lo=0, hi=1024, static=True, doc="beams per scan (0: no scan)")
+    noise_m: float = param(0.02, lo=0.0, doc="white noise sigma per return, m")
+    max_range_m: float = param(30.0, lo=0.0, lo_open=True, doc="maximum range; no return beyond, m")
+    rate_hz: float = param(10.0, lo=0.0, lo_open=True, static=True, doc="scan rate, Hz")
+
+
+def scan_angles(n_beams: int) -> jax.Array:
+    """Body-frame beam angles ``(n_beams,)`` rad of the scan, CCW from body +x."""
+    return 2.0 * jnp.pi * jnp.arange(n_beams) / max(n_beams, 1)
+
+
+def scan_dirs(quat_wxyz: jax.Array, n_beams: int) -> jax.Array:
+    """World directions ``(n_beams, 3)`` of the scan's beams at attitude ``quat_wxyz``."""
+    a = scan_angles(n_beams)
+    b = jnp.stack([jnp.cos(a), jnp.sin(a), jnp.zeros_like(a)], axis=-1)
+    return b @ quat_to_rotmat(quat_wxyz).T
+
+
+@struct.dataclass
 class PadConfig:
     """Landing-pad marker seen by a downward camera (precision landing at home).
 
@@ -231,13 +258,14 @@ class SensorsConfig:
     baro: BaroConfig = param(BaroConfig())
     gps: GpsConfig = param(GpsConfig())
     range: RangeConfig = param(RangeConfig())
+    scan: ScanConfig = param(ScanConfig())
     pad: PadConfig = param(PadConfig())
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
         for name in ("imu1", "imu2"):
             getattr(self, name).check(p + name)
-        for name in ("mag", "baro", "gps", "range", "pad"):
+        for name in ("mag", "baro", "gps", "range", "scan", "pad"):
             sub = getattr(self, name)
             _check_nonneg(f"{p}{name}.", sub, [n for n in sub.__dataclass_fields__ if n.endswith(("_m", "_uT"))])
 
@@ -535,12 +563,15 @@ class Readings:
     gps_pos_w: jax.Array  # (3,) m, world frame
     range_m: jax.Array  # () m, laser range along body +x
     range_hit: jax.Array  # () bool, the beam hit a surface within max range
+    scan_m: jax.Array  # (K,) m, scan ranges at scan_angles (max range where no return)
+    scan_hit: jax.Array  # (K,) bool, the beam returned
     pad_rel_b: jax.Array  # (3,) m, landing-pad marker relative to the drone, body frame
     pad_seen: jax.Array  # () bool, the marker is in the downward camera's view
     mag_due: jax.Array  # () bool
     baro_due: jax.Array  # () bool
     gps_due: jax.Array  # () bool
     range_due: jax.Array  # () bool
+    scan_due: jax.Array  # () bool
     pad_due: jax.Array  # () bool
 
 
@@ -575,7 +606,13 @@ def sensors_step(
     else:
         r0, hit = true_range
     rng, hit = _range_noise(n[19], cfg.range, r0, hit)
-    n_pad = jax.random.normal(jax.random.fold_in(key, 1), (3,))  # own draw: the others' streams are unchanged
+    n_pad = jax.random.normal(jax.random.fold_in(key, 1), (3,))  # own draws: the others' streams are unchanged
+    sc = cfg.scan
+    r_scan, _, hit_scan = jax.vmap(lambda d: beam_range(truth.pos_w, d, geom, sc.max_range_m))(
+        scan_dirs(truth.quat_wxyz, sc.n_beams)
+    )
+    n_scan = jax.random.normal(jax.random.fold_in(key, 2), (sc.n_beams,))
+    r_scan = jnp.where(hit_scan, r_scan + sc.noise_m * n_scan, sc.max_range_m)
     pad_rel, pad_seen = _pad(n_pad, cfg.pad, geom.pad_w, truth.pos_w, truth.quat_wxyz)
     readings = Readings(
         accel_b=jnp.stack([a1, a2]),
@@ -585,12 +622,15 @@ def sensors_step(
         gps_pos_w=gps,
         range_m=rng,
         range_hit=hit,
+        scan_m=r_scan,
+        scan_hit=hit_scan,
         pad_rel_b=pad_rel,
         pad_seen=pad_seen,
         mag_due=is_due(step, cfg.mag.rate_hz, dt),
         baro_due=is_due(step, cfg.baro.rate_hz, dt),
         gps_due=is_due(step, cfg.gps.rate_hz, dt),
         range_due=is_due(step, cfg.range.rate_hz, dt),
+        scan_due=is_due(step, cfg.scan.rate_hz, dt),
         pad_due=is_due(step, cfg.pad.rate_hz, dt),
     )
     return _propagate(n[20:33], cfg, state, dt), readings
