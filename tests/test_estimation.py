@@ -466,8 +466,9 @@ def test_metrics_against_scipy_and_hand_values():
 
 
 def test_matched_defaults_and_suites():
-    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, "use_pad": 0.0, "use_scan": 0.0}
-    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, "use_pad": 0.0, "use_scan": 0.0}
+    off = {"use_pad": 0.0, "use_scan": 0.0}
+    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, **off}
+    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, **off}
     assert set(E.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
     d = E.EstimationConfig()
     assert d.use_baro == d.use_range == d.use_gps == 0.0  # the paper's IMU-only baseline
