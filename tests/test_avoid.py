@@ -703,11 +703,16 @@ def test_closed_loop_movers_crossing_the_route():
     )
     lc = lidar.LidarConfig(rate_hz=5.0, resolution_deg=2.0, fov_min_deg=-180.0, fov_max_deg=180.0)
     off = _fly(scenes, routes, movers, avoid.AvoidConfig(law="off"), lc)
-    paper = _fly(scenes, routes, movers, PAPER_CL, lc)
-    field = _fly(scenes, routes, movers, avoid.AvoidConfig(law="field"), lc)
-    for name, r in (("off", off), ("paper (goal frame)", paper), ("field", field)):
+    # The laws themselves, without the safety stop (avoid.stop_m) both would share ...
+    paper = _fly(scenes, routes, movers, PAPER_CL.replace(stop_m=0.0), lc)
+    field = _fly(scenes, routes, movers, avoid.AvoidConfig(law="field", stop_m=0.0), lc)
+    # ... and the default paper law with it: the stop never adds collisions.
+    paper_stop = _fly(scenes, routes, movers, PAPER_CL, lc)
+    for name, r in (("off", off), ("paper (goal frame)", paper), ("field", field), ("paper + stop", paper_stop)):
         _report(name, r)
     hit = {k: r["mover_hit"] | r["static_hit"] for k, r in (("off", off), ("paper", paper), ("field", field))}
+    hit_stop = paper_stop["mover_hit"] | paper_stop["static_hit"]
+    assert hit_stop.mean() <= hit["paper"].mean() and paper_stop["done"].mean() > 0.97
     only_paper = int(np.sum(hit["paper"] & ~hit["field"]))
     only_field = int(np.sum(hit["field"] & ~hit["paper"]))
     p = stats.binomtest(only_paper, only_paper + only_field, 0.5, alternative="greater").pvalue
