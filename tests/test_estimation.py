@@ -498,6 +498,10 @@ def test_bad_estimation_config_raises_naming_the_field():
         C.from_dict(E.EstimationConfig, {"cf": {"tau_tilt_s": -1.0}})
     with pytest.raises(ConfigError, match="use_gps"):
         C.from_dict(E.EstimationConfig, {"use_gps": 2.0})
+    with pytest.raises(ConfigError, match="scan_assoc_m"):
+        C.from_dict(E.EstimationConfig, {"scan_assoc_m": [3.0, 3.0, 2.0, 1.0, -1.0]})
+    with pytest.raises(ConfigError, match="scan_assoc_m"):
+        C.from_dict(E.EstimationConfig, {"scan_assoc_m": []})
     with pytest.raises(ConfigError, match="p0_pos_m"):
         E.EstimationConfig(p0_pos_m=-1.0).check()
     with pytest.raises(ConfigError, match="suite"):

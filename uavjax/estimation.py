@@ -113,7 +113,7 @@ class EstimationConfig:
     r_scan_m: float = param(0.02, lo=0.0, lo_open=True, doc="scan return noise sigma, m")
     scan_assoc_m: tuple = param(
         (3.0, 3.0, 2.0, 1.0, 0.75), static=True,
-        doc="scan matching: association radius of each iteration (nearest wall within it), m",
+        doc="scan matching: association radius of each of the 5 iterations (nearest wall within it), m",
     )
     scan_min_points: float = param(4.0, lo=1.0, doc="scan matching: fewest associated returns for an update")
     range_pointing_sigma_rad: float = param(
@@ -158,6 +158,9 @@ class EstimationConfig:
             v = getattr(self, f.name)
             if f.name.startswith(("q_", "r_", "p0_")) and isinstance(v, (int, float)) and not v >= 0:
                 raise ConfigError(f"{p}{f.name}: must be >= 0 (a standard deviation), got {v!r}")
+        radii = tuple(self.scan_assoc_m)
+        if not radii or not all(isinstance(r, (int, float)) and r > 0 for r in radii):
+            raise ConfigError(f"{p}scan_assoc_m: a non-empty list of radii > 0 (m), got {list(radii)!r}")
         try:
             upper = np.asarray(self.gps_cov_m2, dtype=np.float64)  # (6,) or (6, W) per-world
         except jax.errors.TracerArrayConversionError:
