@@ -665,9 +665,7 @@ def test_pad_marker_is_seen_only_inside_the_downward_cone_and_fixes_the_position
 
 
 def _true_scan(pos, quat, geom, sens, key):
-    dirs = S.scan_dirs(quat, sens.scan.n_beams)
-    r, _, hit = jax.vmap(lambda d: S.beam_range(pos, d, geom, sens.scan.max_range_m))(dirs)
-    return jnp.where(hit, r + sens.scan.noise_m * jax.random.normal(key, r.shape), sens.scan.max_range_m), hit
+    return S.scan_measure(jax.random.normal(key, (sens.scan.n_beams,)), sens.scan, geom, pos, quat)
 
 
 @pytest.mark.parametrize(

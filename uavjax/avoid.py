@@ -591,10 +591,10 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
         vel, a_st, active = command(
             params.avoid, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
         )
-        # A pass-through waypoint within the threshold of a return can't be reached while the law
-        # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
         if params.avoid.law != "off":  # "off" stays the no-avoidance baseline
             vel, _ = safety_stop(vel, st.ranges_m, angles, yaw, params.avoid.stop_m, params.avoid.stop_push)
+        # A pass-through waypoint within the threshold of a return can't be reached while the law
+        # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
         clear_m = params.avoid.threshold_m
         skip = active & target_blocked(st.ranges_m, angles, nav.pos_w, yaw, target_w, clear_m, params.lidar.max_range_m)
         t = st.t_s + dt_s

@@ -501,6 +501,11 @@ def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
     )
 
 
+def _pos_rows(dtype) -> jax.Array:
+    """Measurement matrix ``(3, N_STATES)`` of a direct position fix."""
+    return jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
+
+
 def _on(flag) -> jax.Array:
     return jnp.asarray(flag) > 0.5
 
@@ -577,7 +582,7 @@ def ins_update_gps(
     ``geom`` (open sky, ``gps_cov_m2`` alone, without ``geom``).
     """
     dtype = state.x.dtype
-    H = jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
+    H = _pos_rows(dtype)
     dist = jnp.inf if geom is None else building_distance(state.x[IDX_POS], geom)
     R = gps_cov_near(cfg, dist, dtype)
     z = jnp.asarray(pos_w, dtype)
@@ -618,7 +623,7 @@ def ins_update_pad(cfg: EstimationConfig, state: INSState, rel_b, quat_wxyz, pad
     rel_b = jnp.asarray(rel_b, dtype)
     r = jnp.linalg.norm(rel_b)
     var = (cfg.r_pad_m + cfg.r_pad_per_m * r) ** 2 + (cfg.att_sigma_rad * r) ** 2
-    H = jnp.zeros((3, N_STATES), dtype).at[:, IDX_POS].set(jnp.eye(3, dtype=dtype))
+    H = _pos_rows(dtype)
     R = jnp.asarray(var, dtype) * jnp.eye(3, dtype=dtype)
     z = jnp.asarray(pad_w, dtype) - quat_to_rotmat(quat_wxyz).astype(dtype) @ rel_b
     on = jnp.asarray(active).astype(bool) & _on(cfg.use_pad)

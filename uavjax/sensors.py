@@ -538,9 +538,17 @@ def range_measure(key: jax.Array, cfg: RangeConfig, pos_w, quat_wxyz, geom: Buil
     return _range_noise(jax.random.normal(key, ()), cfg, r, hit)
 
 
-def _range_noise(n: jax.Array, cfg: RangeConfig, true_range_m, hit):
+def _range_noise(n: jax.Array, cfg: RangeConfig | ScanConfig, true_range_m, hit):
+    """Noisy range(s) and hit flag(s): max range where the beam found nothing within it (any shape)."""
     hit = hit & (true_range_m <= cfg.max_range_m)
     return jnp.where(hit, true_range_m + cfg.noise_m * n, cfg.max_range_m), hit
+
+
+def scan_measure(n: jax.Array, cfg: ScanConfig, geom: BuildingGeom, pos_w, quat_wxyz):
+    """Scan ``(ranges_m (K,), hit (K,))`` from pose ``pos_w, quat_wxyz`` against ``geom``, with
+    standard-normal draws ``n (K,)`` scaled by ``cfg.noise_m``."""
+    r, _, hit = jax.vmap(lambda d: beam_range(pos_w, d, geom, cfg.max_range_m))(scan_dirs(quat_wxyz, cfg.n_beams))
+    return _range_noise(n, cfg, r, hit)
 
 
 def is_due(step, rate_hz: float, dt) -> jax.Array:
@@ -607,12 +615,8 @@ def sensors_step(
         r0, hit = true_range
     rng, hit = _range_noise(n[19], cfg.range, r0, hit)
     n_pad = jax.random.normal(jax.random.fold_in(key, 1), (3,))  # own draws: the others' streams are unchanged
-    sc = cfg.scan
-    r_scan, _, hit_scan = jax.vmap(lambda d: beam_range(truth.pos_w, d, geom, sc.max_range_m))(
-        scan_dirs(truth.quat_wxyz, sc.n_beams)
-    )
-    n_scan = jax.random.normal(jax.random.fold_in(key, 2), (sc.n_beams,))
-    r_scan = jnp.where(hit_scan, r_scan + sc.noise_m * n_scan, sc.max_range_m)
+    n_scan = jax.random.normal(jax.random.fold_in(key, 2), (cfg.scan.n_beams,))
+    r_scan, hit_scan = scan_measure(n_scan, cfg.scan, geom, truth.pos_w, truth.quat_wxyz)
     pad_rel, pad_seen = _pad(n_pad, cfg.pad, geom.pad_w, truth.pos_w, truth.quat_wxyz)
     readings = Readings(
         accel_b=jnp.stack([a1, a2]),

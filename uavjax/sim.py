@@ -26,8 +26,7 @@ from mujoco import mjx
 
 from uavjax import control, quad
 from uavjax.config import ConfigError, param
-
-PHASE_LAND = 4  # waypoint phase label of a landing (planning.PHASE_NAMES[4] == "land")
+from uavjax.planning import LAND
 
 FLOOR = quad.FLOOR_GEOM
 
@@ -336,11 +335,11 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
         speed = jnp.linalg.norm(nav.vel_w)
         slow = speed < fc.precise_speed_m_s
         radius = jnp.where(hover, fc.hover_m, fc.precise_m)
-        # Landing (a last waypoint labelled PHASE_LAND): hold the altitude until above the pad, then
+        # Landing (a last waypoint labelled planning.LAND): hold the altitude until above the pad, then
         # descend; landed (motors off) once low and slow vertically, wherever the drone is then. No
         # sideways push on the ground: that tipped drones over when the estimate jittered by more
         # than the precise radius.
-        landing = is_last & (wps.phase[i] == PHASE_LAND)
+        landing = is_last & (wps.phase[i] == LAND)
         touchdown = (nav.pos_w[2] - target[2] < fc.touchdown_m) & (jnp.abs(nav.vel_w[2]) < fc.precise_speed_m_s)
         off_pad = jnp.linalg.norm(nav.pos_w[:2] - target[:2]) >= fc.land_radius_m
         target = jnp.where(landing & off_pad, target.at[2].set(jnp.maximum(target[2], nav.pos_w[2])), target)
