@@ -168,6 +168,12 @@ def test_drone_position_error_is_about_the_standoff(truth_run):
                                  np.full(N_WORLDS, 2.0 * cfg.route.buffer_m))
     med = np.nanmedian(res["loc_err_median_m"])
     assert abs(med - cfg.route.buffer_m) < 1.5, med
+    # The mission scores the other method from the same captures beside the configured one.
+    assert cfg.localise.method == "wall_projection"
+    np.testing.assert_array_equal(m["loc_err_median_m_wall_projection"], m["loc_err_median_m"])
+    med_col = np.nanmedian(m["loc_err_median_m_drone_position"])
+    assert abs(med_col - cfg.route.buffer_m) < 1.5, med_col
+    assert np.nanmean(m["recall_drone_position"][N_EMPTY:]) > 0.75
 
 
 def test_world_without_cracks_reports_false_alarms_only(truth_run):

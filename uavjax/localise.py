@@ -37,8 +37,16 @@ class LocaliseConfig:
     threshold: float = param(0.9, lo=0.0, hi=1.0, doc="tile crack probability that counts as a detection")
     cluster_radius_m: float = param(2.0, lo=0.0, lo_open=True, doc="detections closer than this merge, m")
     gate_m: float = param(1.5, lo=0.0, lo_open=True, doc="max fault-to-crack distance of a match, m")
+    # The other method is scored too, from the same captures (columns ``<metric>_<method>``, before
+    # the revisit); drone_position reports the drone, ~route.buffer_m (4 m) off the wall.
+    other_gate_m: float = param(6.0, lo=0.0, lo_open=True, doc="gate_m of the other method's columns, m")
     min_votes: float = param(1.0, lo=1.0, doc="detections a cluster needs to become a fault")
     refine_radius_m: float = param(1.0, lo=0.0, lo_open=True, doc="revisit detections this close refine a fault, m")
+
+
+def other_method(method: str) -> str:
+    """The localisation method that is not ``method``."""
+    return next(m for m in METHODS if m != method)
 
 
 def tile_rays(cam_cfg, pos_w, quat_wxyz, centers_px):

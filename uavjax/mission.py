@@ -421,6 +421,7 @@ _STAGE_FNS = {
     "plan_visits": _plan_visits,
     "refine": _refine,
     "evaluate": _evaluate,
+    "distances": lambda cfg, scenes, faults: jax.vmap(localise.fault_crack_distances)(scenes, faults),
 }
 
 
@@ -437,7 +438,8 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
 
     Returns a dict of batched arrays: routes, traj1/state1/caps1 (inspection), faults, fault_conf,
     fault_votes, fault_mask, visits/traj2/state2/caps2/faults_refined (fault visits), final state,
-    coverage, unreachable_frac, dist_fc / dist_fc_refined (W, F, C), scenes.
+    coverage, unreachable_frac, dist_fc / dist_fc_refined (W, F, C), scenes, and the other
+    localisation method's faults scored from the same captures (fault_mask_other, dist_fc_other).
     """
     routes, scenes, movers = _stage("plan", cfg)(params, scenes, keys)
     worlds = sim.build_worlds(cfg, scenes)
@@ -446,6 +448,10 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     s1, tr1 = sim.fly(cfg, params, worlds, to_waypoints(routes), state0, hooks)
     c1: Captures = s1.aux
     faults, conf, votes, fmask = _stage("localise", cfg)(params, scenes, c1)
+    other = localise.other_method(cfg.localise.method)
+    cfg_o = cfg.replace(localise=cfg.localise.replace(method=other))
+    params_o = params.replace(localise=params.localise.replace(method=other))
+    faults_o, _, _, fmask_o = _stage("localise", cfg_o)(params_o, scenes, c1)
     out = dict(
         routes=routes,
         traj1=tr1,
@@ -456,6 +462,8 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
         fault_votes=votes,
         fault_mask=fmask,
         scenes=scenes,
+        fault_mask_other=fmask_o,
+        dist_fc_other=_stage("distances", cfg)(scenes, faults_o),
     )
     refined, final = faults, s1
     if cfg.mission.visit_faults:
@@ -512,6 +520,12 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     ):
         cols[k] = before[k]
         cols[f"{k}_revisit"] = after[k]
+    method, other = cfg.localise.method, localise.other_method(cfg.localise.method)
+    gate_o = _np(params.localise.other_gate_m)
+    by_other = localise.match_metrics(_np(out["dist_fc_other"]), _np(out["fault_mask_other"]), cmask, gate_o)
+    for k in ("recall", "precision", "false_alarms", "loc_err_median_m", "loc_err_p95_m"):
+        cols[f"{k}_{method}"] = before[k]
+        cols[f"{k}_{other}"] = by_other[k]
     cols["coverage"] = _np(out["coverage"])
     cols["unreachable_frac"] = _np(out["unreachable_frac"])
     cols["coverage_reachable"] = _np(out["coverage_reachable"])
