@@ -94,7 +94,8 @@ def cluster(points_w, weight, radius_m, n_faults: int, min_votes):
     """Greedy leader clustering of weighted points into at most ``n_faults`` faults.
 
     Returns:
-      faults_w (F, 3), confidence (F,) (max member weight), votes (F,), mask (F,).
+      faults_w (F, 3), confidence (F,) (max member weight), votes (F,), mask (F,),
+      weight (F,) (summed member weight, what :func:`refine` pools the revisit with).
     """
 
     def body(free, _):
@@ -105,25 +106,30 @@ def cluster(points_w, weight, radius_m, n_faults: int, min_votes):
         wm = jnp.where(near, weight, 0.0)
         center = jnp.sum(wm[:, None] * points_w, 0) / jnp.maximum(jnp.sum(wm), 1e-12)
         votes = jnp.sum(near)
-        return free & ~near, (center, jnp.max(wm), votes, ok & (votes >= min_votes))
+        return free & ~near, (center, jnp.max(wm), votes, ok & (votes >= min_votes), jnp.sum(wm))
 
-    _, (faults, conf, votes, mask) = jax.lax.scan(body, weight > 0, None, n_faults)
-    return faults, conf, votes, mask
+    _, (faults, conf, votes, mask, wsum) = jax.lax.scan(body, weight > 0, None, n_faults)
+    return faults, conf, votes, mask, wsum
 
 
-def refine(cfg: LocaliseConfig, faults_w, fault_mask, points_w, weight, owner):
-    """Refine each fault from its revisit detections.
+def refine(cfg: LocaliseConfig, faults_w, fault_mask, fault_weight, points_w, weight, owner):
+    """Refine each fault with its revisit detections, pooled with the inspection's.
 
-    ``owner (P,)`` is the fault index each revisit point belongs to (-1: none). A
-    fault with revisit points within ``refine_radius_m`` moves to their weighted
-    mean; otherwise it stays.
+    ``owner (P,)`` is the fault index each revisit point belongs to (-1: none);
+    ``fault_weight (F,)`` the summed weight of the inspection detections behind each
+    fault (:func:`cluster`). A fault with revisit points within ``refine_radius_m``
+    moves to the weighted mean of all its detections, inspection and revisit alike;
+    otherwise it stays. (Moving to the revisit points alone made the error worse:
+    their poses come from one hover, so their estimate errors do not average out.)
     """
     f = faults_w.shape[0]
     own = owner[None, :] == jnp.arange(f)[:, None]  # (F,P)
     near = jnp.linalg.norm(points_w[None] - faults_w[:, None], axis=-1) <= cfg.refine_radius_m
     wm = jnp.where(own & near, weight[None], 0.0)
     tot = jnp.sum(wm, 1)
-    new = jnp.sum(wm[..., None] * points_w[None], 1) / jnp.maximum(tot, 1e-12)[:, None]
+    w0 = jnp.where(fault_mask, fault_weight, 0.0)
+    pooled = w0[:, None] * faults_w + jnp.sum(wm[..., None] * points_w[None], 1)
+    new = pooled / jnp.maximum(w0 + tot, 1e-12)[:, None]
     return jnp.where(((tot > 0) & fault_mask)[:, None], new, faults_w)
 
 

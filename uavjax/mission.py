@@ -342,7 +342,7 @@ def _prepare(cfg, params, scenes: Scene, keys, routes, movers, mx_single):
 
 
 def _localise(cfg, params, scenes: Scene, c: Captures):
-    """Faults ``(W, F, 3)``, confidence, votes and mask from the inspection captures."""
+    """Faults ``(W, F, 3)``, confidence, votes, mask and summed weight from the inspection captures."""
     centers, _ = _centers(cfg)
     nf = cfg.route.max_faults
 
@@ -373,17 +373,17 @@ def _plan_visits(cfg, params, scenes, faults, fmask, s1: sim.SimState):
     return visits, s2
 
 
-def _refine(cfg, params, scenes, c2: Captures, faults, fmask):
+def _refine(cfg, params, scenes, c2: Captures, faults, fmask, fweight):
     centers, _ = _centers(cfg)
 
-    def one(p, scene, c, f, fm):
+    def one(p, scene, c, f, fm, fw):
         pts, w = localise.detection_points(
             p.localise, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
         owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
-        return localise.refine(p.localise, f, fm, pts, w, owner)
+        return localise.refine(p.localise, f, fm, fw, pts, w, owner)
 
-    return jax.vmap(one)(params, scenes, c2, faults, fmask)
+    return jax.vmap(one)(params, scenes, c2, faults, fmask, fweight)
 
 
 def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
@@ -447,11 +447,11 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     hooks = _hooks(cfg)
     s1, tr1 = sim.fly(cfg, params, worlds, to_waypoints(routes), state0, hooks)
     c1: Captures = s1.aux
-    faults, conf, votes, fmask = _stage("localise", cfg)(params, scenes, c1)
+    faults, conf, votes, fmask, fweight = _stage("localise", cfg)(params, scenes, c1)
     other = localise.other_method(cfg.localise.method)
     cfg_o = cfg.replace(localise=cfg.localise.replace(method=other))
     params_o = params.replace(localise=params.localise.replace(method=other))
-    faults_o, _, _, fmask_o = _stage("localise", cfg_o)(params_o, scenes, c1)
+    faults_o, _, _, fmask_o, _ = _stage("localise", cfg_o)(params_o, scenes, c1)
     out = dict(
         routes=routes,
         traj1=tr1,
@@ -469,7 +469,7 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     if cfg.mission.visit_faults:
         visits, s2_0 = _stage("plan_visits", cfg)(params, scenes, faults, fmask, s1)
         s2, tr2 = sim.fly(cfg, params, worlds, to_waypoints(visits), s2_0, hooks)
-        refined = _stage("refine", cfg)(params, scenes, s2.aux, faults, fmask)
+        refined = _stage("refine", cfg)(params, scenes, s2.aux, faults, fmask, fweight)
         out.update(visits=visits, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
         final = s2
     out["final"] = final
