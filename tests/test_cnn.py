@@ -142,3 +142,15 @@ def test_real_photo_eval_cli(subset, capsys):
     assert (res["n_crack"], res["n_clean"]) == (n_crack, n_clean)
     assert sum(map(sum, res["confusion"])) == n_crack + n_clean
     assert 0.0 <= res["accuracy"] <= 1.0 and res["n_images"] == n_img
+
+
+def test_bench_vision_reports_throughput():
+    """`uavjax bench --stages vision` prints frames/s and tiles/s rows for the default camera."""
+    from uavjax import bench
+
+    rows = bench.bench_vision(2)
+    cam, net = rows
+    assert cam["stage"] == "camera" and net["stage"] == "cnn"
+    assert (cam["width_px"], cam["height_px"]) == (384, 288)
+    assert net["tiles_per_frame"] == 12 * 9
+    assert cam["images_per_s"] > 0 and net["patches_per_s"] > 0

@@ -9,6 +9,8 @@ Stages:
   ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
                    default sweep), its first ``n_worlds`` worlds in the sweep's own
                    chunks, exactly as ``uavjax sweep`` flies them (columns to ``--save``)
+  ``vision``       camera frames/s (``camera.render`` at the default camera) and CNN
+                   tiles/s (``cnn.classify_tiles`` on every tile), ``--worlds`` frames
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy as np
 
 from uavjax import quad, settings, sim
 from uavjax.config import broadcast
-from uavjax.scene import sample_scenes
+from uavjax.scene import sample_scene, sample_scenes
 
 
 def _device() -> str:
@@ -107,6 +109,42 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
     )
 
 
+def bench_vision(n_frames: int) -> list[dict]:
+    """Rendered frames/s of the mission camera and classified tiles/s of the shipped CNN.
+
+    ``n_frames`` worlds, one frame each at the default camera, posed 2-6 m off a wall (as
+    ``uavjax cnn eval`` renders them); the rendering is ``camera.render`` exactly as a capture
+    calls it (noise, shading, crack coverage), the classification ``cnn.classify_tiles`` on
+    every tile of each frame, both vmapped over the frames and timed after compiling.
+    """
+    from uavjax import camera, cnn
+
+    cam = camera.CameraConfig()
+
+    def pose(k):
+        ks = jax.random.split(k, 3)
+        scene = sample_scene(ks[0], cnn.TRAIN_SCENE)
+        pos, quat, _, _ = cnn._view(ks[1], cam, scene, cnn.TILE_PX, 0.8, (2.0, 6.0), frame=True)
+        return scene, pos, quat, ks[2]
+
+    scenes, pos, quat, keys = jax.jit(jax.vmap(pose))(jax.random.split(jax.random.key(0), n_frames))
+    render = jax.vmap(lambda sc, p, q, k: camera.render(cam, sc, p, q, jnp.zeros(3), k)[0])
+    c_render, t_render = _timed(render, scenes, pos, quat, keys)
+    images = jax.jit(render)(scenes, pos, quat, keys)
+    gs = cnn.split_model(cnn.load_model())
+    classify = jax.vmap(lambda im: cnn.classify_tiles(gs, im))
+    c_cnn, t_cnn = _timed(classify, images)
+    n_tiles = int(np.prod(jax.eval_shape(classify, images).shape[1:]))
+    common = dict(n_frames=n_frames, width_px=cam.width_px, height_px=cam.height_px, device=_device())
+    return [
+        dict(stage="camera", **common, images_per_s=n_frames / t_render, compile_s=c_render, run_s=t_render),
+        dict(
+            stage="cnn", **common, tiles_per_frame=n_tiles, patches_per_s=n_frames * n_tiles / t_cnn,
+            compile_s=c_cnn, run_s=t_cnn,
+        ),
+    ]
+
+
 def bench_mjx_step(n_worlds: int, n_steps: int) -> dict:
     """World-steps/s of bare ``mjx.step`` (hover thrust, no control)."""
     m, mx = quad.build_model(0, 0, 0.002)
@@ -180,6 +218,11 @@ def run(
     for w in world_counts:
         loop = None
         for stage in stages:
+            if stage == "vision":
+                for row in bench_vision(w):
+                    rows.append(row)
+                    out(json.dumps(row))
+                continue
             if stage == "sweep":
                 row = bench_sweep(w, sweep_file, chunk, save)
             elif stage == "mjx_step":
@@ -208,7 +251,8 @@ def register_cli(sub) -> None:
     p.add_argument("--steps", type=int, default=500, help="physics steps per run")
     p.add_argument(
         "--stages", default="mjx_step,closed_loop,crazyflow",
-        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, sweep",
+        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, sweep, "
+        "vision (camera frames/s and CNN tiles/s; --worlds is the frame count)",
     )
     p.add_argument("--sweep", default=None, help="sweep TOML file of the sweep stage (default: the built-in one)")
     p.add_argument("--chunk", type=int, default=None, help="worlds per chunk of the sweep stage (default: automatic)")
