@@ -717,3 +717,25 @@ def test_scan_matching_ignores_returns_from_no_wall_and_the_off_switch():
     off = E.ins_update_scan(cfg.replace(use_scan=0.0), E.ins_init(cfg, near + 0.5), r, hit, q, geom)
     assert int(off.n_accepted[4]) == 0
     np.testing.assert_allclose(off.pos_w, near + 0.5)
+
+
+def test_scan_inlier_fraction_drops_a_scan_mostly_off_the_known_walls():
+    """``scan_inlier_frac``: a scan whose returns mostly lie off the known walls (here: half of the
+    wall returns replaced by returns 1.5 m short, as from an unmapped obstacle) is dropped when the
+    associated share falls under the fraction; at the default (0) it still updates."""
+    geom = box_geom()
+    sens = S.SensorsConfig()
+    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    truth = jnp.array([23.0, 33.0, 5.0])
+    q = S.quat_from_euler(0.0, 0.0, 0.4)
+    r, hit = _true_scan(truth, q, geom, sens, jax.random.PRNGKey(2))
+    idx = np.nonzero(np.asarray(hit))[0]
+    clutter = idx[::2][: (len(idx) * 2) // 3]
+    r = r.at[clutter].add(-1.5)
+    assert cfg.scan_inlier_frac == 0.0
+    ins0 = E.ins_init(cfg, truth)
+    assert int(E.ins_update_scan(cfg, ins0, r, hit, q, geom).n_accepted[4]) == 1
+    strict = cfg.replace(scan_inlier_frac=0.9)
+    out = E.ins_update_scan(strict, ins0, r, hit, q, geom)
+    assert int(out.n_accepted[4]) == 0 and int(out.n_rejected[4]) == 0
+    np.testing.assert_allclose(out.pos_w, truth)

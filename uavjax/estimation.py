@@ -116,6 +116,13 @@ class EstimationConfig:
         doc="scan matching: association radius of each of the 5 iterations (nearest wall within it), m",
     )
     scan_min_points: float = param(4.0, lo=1.0, doc="scan matching: fewest associated returns for an update")
+    # Off by default: 0.5 stopped two estimate run-aways near corners in 64 test worlds but let a
+    # third world's estimate jump 16 m at take-off (more scans dropped); RMSE median 0.79 -> 0.89 m.
+    scan_inlier_frac: float = param(
+        0.0, lo=0.0, hi=1.0,
+        doc="scan matching: fewest of the scan's returns that must associate at the end (a match that explains "
+        "fewer is taken for a wrong association, e.g. with the estimate metres off near a corner, and dropped)",
+    )
     range_pointing_sigma_rad: float = param(
         0.03, lo=0.0,
         doc="beam pointing error of the attitude estimate, rad: adds (sigma * range * tan(incidence))^2 to the"
@@ -673,8 +680,9 @@ def ins_update_scan(
     eigenvectors (variance ``1 / eigenvalue``): a straight wall fixes only its
     normal; two walls (corners, courts) fix both axes. Per-return variance:
     ``r_scan_m^2`` plus the pointing error ``range_pointing_sigma_rad`` at the
-    incidence. Applied (NIS-gated) where ``active``, ``use_scan`` and at least
-    ``scan_min_points`` returns associate.
+    incidence. Applied (NIS-gated) where ``active``, ``use_scan``, at least
+    ``scan_min_points`` returns associate and they are at least ``scan_inlier_frac``
+    of the scan's returns.
     """
     dtype = state.x.dtype
     k = scan_m.shape[0]
@@ -697,7 +705,9 @@ def ins_update_scan(
     H = jnp.zeros((2, N_STATES), dtype).at[:, 0:2].set(vec.T)
     z = vec.T @ state.x[0:2] - (vec.T @ g) / lam_s
     R = jnp.diag(jnp.where(good, 1.0 / lam_s, 1e8))
-    on = jnp.asarray(active).astype(bool) & _on(cfg.use_scan) & (count >= cfg.scan_min_points) & jnp.any(good)
+    inliers = count >= cfg.scan_inlier_frac * jnp.sum(ok0)
+    on = jnp.asarray(active).astype(bool) & _on(cfg.use_scan) & (count >= cfg.scan_min_points) & inliers
+    on = on & jnp.any(good)
     return _gated(cfg, state, 4, z, H, R, on)
 
 
