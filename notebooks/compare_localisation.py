@@ -127,3 +127,23 @@ if ok.sum() > 2:
     r = np.corrcoef(df.loc[ok, "est_pos_rmse_m"], df.loc[ok, METRIC])[0, 1]
     ax.set_title(f"Pearson r = {r:.2f} over {int(ok.sum())} worlds")
 print(f"worlds with no localised crack: {int((~np.isfinite(df[METRIC])).sum())} of {len(df)}")
+
+# %% [markdown]
+# ## The two localisation methods, and the revisit
+# Every world is scored with both methods from the same inspection captures
+# (`loc_err_median_m_wall_projection`, `loc_err_median_m_drone_position`); `loc_err_median_m_revisit`
+# is the configured method after the fault visits. Older tables without these columns skip this.
+
+# %%
+per_method = {
+    "wall_projection": "loc_err_median_m_wall_projection",
+    "drone_position": "loc_err_median_m_drone_position",
+    "configured, after the revisit": "loc_err_median_m_revisit",
+}
+present = {k: c for k, c in per_method.items() if c in df}
+if present:
+    rng = np.random.default_rng(0)
+    rows = [{"method": k} | results.describe(df[c].to_numpy(np.float64), rng, n_boot=1000) for k, c in present.items()]
+    display(pd.DataFrame(rows))
+else:
+    print("no per-method columns in this results table")

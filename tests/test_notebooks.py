@@ -68,6 +68,7 @@ def _small_results(out: Path) -> pd.DataFrame:
         }
         | {m: rng.uniform(0, 1, n) for m in sweep.METRICS}
         | {"loc_err_median_m": err, "loc_err_p95_m": err * 2, "est_pos_rmse_m": rmse}
+        | {"loc_err_median_m_wall_projection": err, "loc_err_median_m_drone_position": err + 4.0}
     )
     results.write_table(df, out)
     axes = [
@@ -87,6 +88,7 @@ def test_compare_localisation_runs(tmp_path, monkeypatch):
     assert "24 worlds, 6 settings" in text
     assert "PID gains: ['control.pid.kp']" in text
     assert "worlds with no localised crack: 1 of 24" in text
+    assert "drone_position" in text and "no per-method columns" not in text
     images = sum("image/png" in o.get("data", {}) for c in nb.cells for o in c.get("outputs", []))
     assert images >= 3
 
