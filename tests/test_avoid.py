@@ -625,7 +625,7 @@ def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     rad = np.asarray(scenes.obs_cyl_radius_m[:, 0])
     dd = np.where(val, np.linalg.norm(pos[..., :2] - c[:, None, :2], axis=-1) - rad[:, None], np.inf)
     on_lap = tr.valid & (tr.phase == planning.INSPECT)  # (a done world falls through the contact-free floor)
-    dev_max, _ = jax.vmap(avoid.deviation_summary)(tr.pos_w, on_lap, routes.pos_w, routes.mask)
+    dev_max, _ = avoid.deviation_summary_batch(tr.pos_w, on_lap, routes.pos_w, routes.mask)
     return dict(
         static_hit=mc < 0,
         mover_hit=np.asarray(st.avoid.mover_contacts) > 0,

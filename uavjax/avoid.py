@@ -530,6 +530,16 @@ def deviation_summary(pos_w, valid, route_pos_w, route_mask):
     return jnp.max(d), jnp.sum(d) / n
 
 
+@jax.jit
+def deviation_summary_batch(pos_w, valid, route_pos_w, route_mask):
+    """:func:`deviation_summary` of every world ``(W, ...)``: ``(max (W,), mean (W,))`` m.
+
+    A few worlds at a time (``lax.map``): the samples-by-segments distance matrix of all worlds at
+    once is W x T x N floats (28 GiB for 512 worlds of the default mission).
+    """
+    return jax.lax.map(lambda a: deviation_summary(*a), (pos_w, valid, route_pos_w, route_mask), batch_size=8)
+
+
 # ----------------------------------------------------------------------------- loop hooks
 
 

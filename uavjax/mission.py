@@ -484,16 +484,6 @@ def _np(x):
     return np.asarray(jax.device_get(x))
 
 
-@jax.jit
-def _route_deviation(pos_w, valid, route_pos_w, route_mask):
-    """Per-world ``(max, mean)`` route deviation, m, (W,) each.
-
-    A few worlds at a time (``lax.map``): the samples-by-segments distance matrix of all worlds at
-    once is W x T x N floats (28 GiB for 512 worlds of the default mission).
-    """
-    return jax.lax.map(lambda a: avoid.deviation_summary(*a), (pos_w, valid, route_pos_w, route_mask), batch_size=8)
-
-
 def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     """Per-world metric columns (W,) from :func:`simulate`'s output (host side)."""
     s1, final = out["state1"], out["final"]
@@ -540,7 +530,7 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
         cols["avoid_engagements"] = _np(av.avoid.engagements)
     tr = out["traj1"]
     r = out["routes"]
-    dev_max, dev_mean = _route_deviation(tr.pos_w, tr.valid, r.pos_w, r.mask)
+    dev_max, dev_mean = avoid.deviation_summary_batch(tr.pos_w, tr.valid, r.pos_w, r.mask)
     cols["route_dev_max_m"] = _np(dev_max)
     cols["route_dev_mean_m"] = _np(dev_mean)
     t1 = _np(s1.metrics.done_time_s)
