@@ -721,3 +721,57 @@ def test_closed_loop_movers_crossing_the_route():
     assert hit["field"].mean() < hit["paper"].mean() <= hit["off"].mean()
     assert p < 0.05
     assert field["done"].mean() > 0.97 and paper["done"].mean() > 0.97
+
+
+@struct.dataclass
+class _Drift:
+    est_pos_w: jax.Array  # (3,) the drifting estimate (the trajectory records it)
+
+
+@pytest.mark.slow
+def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
+    """The estimate run-away near a wall (issue 3): the drone believes it hovers while it drifts at
+    1.5 m/s towards the building (its estimated velocity is off by that much, its estimated position
+    drifts with it). The inner loop then regulates the wrong velocity, so removing the setpoint's
+    approach is not enough (it would settle where the push balances the drift, at the wall);
+    the scan's closing rate measures the real approach and the guard takes the excess off: no
+    contact, and the drone holds at about ``stop_m`` from the wall."""
+    n, drift = 4, 1.5
+    scenes, _, movers = _worlds(n, 3)
+    fp = np.asarray(scenes.fp_xy_w)
+    centre = np.stack([fp[w][np.asarray(scenes.fp_mask[w])].mean(0) for w in range(n)])
+    home = np.asarray(scenes.home_w)
+    to_wall = centre - home[:, :2]
+    u = to_wall / np.linalg.norm(to_wall, axis=1, keepdims=True)
+    bias = jnp.asarray(np.c_[drift * u, np.zeros(n)], jnp.float32)  # (W, 3) real minus believed velocity
+    yaw = np.arctan2(u[:, 1], u[:, 0])  # facing the wall (inside the lidar's field of view)
+    hover = np.c_[home[:, :2], np.full(n, 2.0)]
+    wps = jax.vmap(lambda p, y: sim.Waypoints.from_list(jnp.stack([p, p]), jnp.stack([y, y]), jnp.array([0.0, 40.0])))(
+        jnp.asarray(hover, jnp.float32), jnp.asarray(yaw, jnp.float32)
+    )
+    dt_c = 1.0 / SIM.ctrl_hz
+
+    def nav(params, est, d, tick, acc_mean):
+        tr = sim.truth_nav(d)
+        off = params.bias * (tick * dt_c)
+        return tr.replace(pos_w=tr.pos_w - off, vel_w=tr.vel_w - params.bias), est.replace(est_pos_w=tr.pos_w - off)
+
+    @struct.dataclass
+    class P(_Params):
+        bias: jax.Array
+
+    root = _Root(SIM.replace(max_time_s=40.0), SCENE_CL)
+    worlds = sim.build_worlds(root, scenes)
+    m, _ = quad.build_model(0, SCENE_CL.n_obstacle_cyls, SIM.dt_s, SIM.contacts)
+    mid, avoid_hook = avoid.make_hooks(LIDAR_CL, quad.quad_body_id(m))
+    base = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), LIDAR_CL, PAPER_CL), n)
+    params = P(base.control, base.follow, base.lidar, base.avoid, bias)
+    keys = jax.random.split(jax.random.key(5), n)
+    aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, LIDAR_CL.n_beams, LIDAR_CL.max_range_m, mv))(keys, movers)
+    st0 = sim.initial_states(worlds, scenes.home_w).replace(avoid=aux, est=_Drift(jnp.zeros((n, 3))))
+    st, tr = sim.fly(root, params, worlds, wps, st0, sim.Hooks(nav=nav, mid=mid, avoid=avoid_hook))
+    clear = np.asarray(st.metrics.min_clearance_m)
+    believed_drift = np.linalg.norm(np.asarray(tr.est_pos_w - tr.pos_w)[:, -1, :2], axis=-1)
+    print("min clearance", clear, "estimate off at the end", believed_drift)
+    assert (believed_drift > 20.0).all()  # the estimate ran away all along
+    assert (clear > 0.5).all() and (np.asarray(st.metrics.collisions) == 0).all()

@@ -77,6 +77,7 @@ COMPOSE = ("override", "replace")
 
 # Sector cases of the paper's law (AvoidState.case).
 CLEAR, RIGHT, LEFT, FRONT, FRONT_RIGHT, FRONT_LEFT, SIDES, ENCLOSED = range(8)
+MAX_CLOSING_MPS = 8.0  # closing rates above this between two scans are jumps between surfaces, m/s
 CASE_NAMES = ("clear", "right", "left", "front", "front_right", "front_left", "sides", "enclosed")
 
 
@@ -120,6 +121,11 @@ class AvoidConfig:
         " it (0: off), m",
     )
     stop_push: float = param(1.0, lo=0.0, doc="safety stop: push-away speed per metre inside stop_m, 1/s")
+    stop_brake_mps2: float = param(
+        2.0, lo=0.0, lo_open=True,
+        doc="safety stop: deceleration the approach to the nearest return must allow before stop_m, measured"
+        " from the scan's closing rate (not the estimate), m/s^2",
+    )
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
@@ -473,18 +479,32 @@ def command(
     return fn(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt_s, jnp.asarray(new_scan), vel_w)
 
 
-def safety_stop(vel_w, ranges_m, angles_rad, yaw_rad, stop_m, push) -> tuple[jax.Array, jax.Array]:
+def safety_stop(
+    vel_w, ranges_m, angles_rad, yaw_rad, stop_m, push, vel_est_w=None, closing_mps=0.0, brake_mps2=1e9
+) -> tuple[jax.Array, jax.Array]:
     """Last-resort guard on the velocity setpoint ``vel_w (3,)`` from the raw scan, whatever the
     estimate says: inside ``stop_m`` of the nearest return ``(ranges_m (B,), angles_rad (B,)
     body)``, the horizontal velocity towards it is removed and a push of ``push * (stop_m - d)``
-    away from it added. Returns ``(vel_w (3,), active ())``."""
+    away from it added.
+
+    The inner loop regulates the ESTIMATED velocity ``vel_est_w (3,)``; when the scan's measured
+    ``closing_mps`` (rate of approach of the nearest return) exceeds the estimate's approach speed,
+    the real drone moves that much faster than its setpoint, so the excess is taken off the
+    setpoint. Outside ``stop_m`` the approach (setpoint plus excess) is capped at
+    ``sqrt(2 brake_mps2 (d - stop_m))``, the speed that can still be braked before ``stop_m``.
+    Returns ``(vel_w (3,), active ())``.
+    """
     j = jnp.argmin(ranges_m)
     d = ranges_m[j]
     a = angles_rad[j] + yaw_rad
     u = jnp.stack([jnp.cos(a), jnp.sin(a)])
-    on = d < stop_m
-    toward = jnp.maximum(vel_w[:2] @ u, 0.0)
-    v_xy = vel_w[:2] - (toward + push * jnp.maximum(stop_m - d, 0.0)) * u
+    toward = vel_w[:2] @ u
+    excess = 0.0 if vel_est_w is None else jnp.clip(closing_mps - vel_est_w[:2] @ u, 0.0, MAX_CLOSING_MPS)
+    inside = d < stop_m
+    allowed = jnp.sqrt(2.0 * brake_mps2 * jnp.maximum(d - stop_m, 0.0)) - excess
+    new = jnp.where(inside, jnp.minimum(toward, 0.0) - push * (stop_m - d) - excess, jnp.minimum(toward, allowed))
+    on = inside | (toward > allowed)
+    v_xy = vel_w[:2] + (new - toward) * u
     return jnp.where(on, jnp.concatenate([v_xy, vel_w[2:]]), vel_w), on
 
 
@@ -556,12 +576,18 @@ class ScanAvoidState:
     mover_contacts: jax.Array  # () int32, onsets of hull contact with a mover
     mover_in_contact: jax.Array  # () bool
     mover_clearance_m: jax.Array  # () m, min hull-surface distance to a mover
+    near_m: jax.Array  # () m, nearest return of the latest scan (inf before the first)
+    scan_t_s: jax.Array  # () s, time of the latest scan
+    closing_mps: jax.Array  # () m/s, smoothed rate of approach of the nearest return (> 0 closing in)
 
     @classmethod
     def init(cls, key, n_beams: int, max_range_m, movers: Movers | None = None) -> ScanAvoidState:
         return cls(
             key=key,
             ranges_m=jnp.full((n_beams,), max_range_m, jnp.float32),
+            near_m=jnp.array(jnp.inf),
+            scan_t_s=jnp.array(0.0),
+            closing_mps=jnp.array(0.0),
             fresh=jnp.array(True),
             avoid=AvoidState.init(),
             t_s=jnp.array(0.0),
@@ -570,6 +596,19 @@ class ScanAvoidState:
             mover_in_contact=jnp.array(False),
             mover_clearance_m=jnp.array(jnp.inf),
         )
+
+
+def closing_rate(st: ScanAvoidState, ranges_m) -> dict:
+    """Nearest-return fields of ``st`` after a new scan ``ranges_m (B,)``: the rate at which the
+    nearest return closes in, from this scan and the last (the envelope of a surface's range moves
+    at the drone's velocity along it), smoothed over two scans; 0 after a jump (another surface
+    became the nearest) and before the second scan."""
+    near = jnp.min(ranges_m)
+    dt = st.t_s - st.scan_t_s
+    rate = (st.near_m - near) / jnp.maximum(dt, 1e-3)
+    ok = jnp.isfinite(st.near_m) & (dt > 0) & (jnp.abs(rate) < MAX_CLOSING_MPS)
+    closing = jnp.where(ok, 0.5 * (st.closing_mps + rate), 0.0)
+    return dict(near_m=near, scan_t_s=st.t_s, closing_mps=closing)
 
 
 def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float = quad.COLLISION_RADIUS_M):
@@ -593,7 +632,7 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
             extra = mover_ray_m(st.movers, st.t_s, pos, beam_dirs_w(angles, yaw))
         key = jax.random.fold_in(st.key, tick)
         ranges = scan(params.lidar, mx, d, pos, yaw, key, body_exclude, extra)
-        return st.replace(ranges_m=ranges, fresh=jnp.array(True))
+        return st.replace(ranges_m=ranges, fresh=jnp.array(True), **closing_rate(st, ranges))
 
     def avoid(params, st: ScanAvoidState, nav, vel_sp_w, target_w, dt_s):
         yaw = yaw_of(nav.quat_wxyz)
@@ -602,7 +641,11 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
             params.avoid, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
         )
         if params.avoid.law != "off":  # "off" stays the no-avoidance baseline
-            vel, _ = safety_stop(vel, st.ranges_m, angles, yaw, params.avoid.stop_m, params.avoid.stop_push)
+            a_cfg = params.avoid
+            vel, _ = safety_stop(
+                vel, st.ranges_m, angles, yaw, a_cfg.stop_m, a_cfg.stop_push, nav.vel_w, st.closing_mps,
+                a_cfg.stop_brake_mps2,
+            )
         # A pass-through waypoint within the threshold of a return can't be reached while the law
         # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
         clear_m = params.avoid.threshold_m
