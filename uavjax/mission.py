@@ -19,6 +19,9 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import os
+import sys
+import time
 from functools import lru_cache, partial
 from pathlib import Path
 
@@ -425,6 +428,16 @@ _STAGE_FNS = {
 }
 
 
+def _timed(name: str, fn, *args):
+    """``fn(*args)``; with ``UAVJAX_TIMING=1`` waits for the result and prints its wall time to stderr."""
+    if os.environ.get("UAVJAX_TIMING") != "1":
+        return fn(*args)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    print(f"[uavjax timing] {name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return out
+
+
 def _stage(name, cfg):
     """Stage ``name`` jitted once per static config."""
     key = (name, jax.tree_util.tree_structure(cfg))
@@ -441,13 +454,13 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     coverage, unreachable_frac, dist_fc / dist_fc_refined (W, F, C), scenes, and the other
     localisation method's faults scored from the same captures (fault_mask_other, dist_fc_other).
     """
-    routes, scenes, movers = _stage("plan", cfg)(params, scenes, keys)
+    routes, scenes, movers = _timed("plan", _stage("plan", cfg), params, scenes, keys)
     worlds = sim.build_worlds(cfg, scenes)
-    state0 = _stage("prepare", cfg)(params, scenes, keys, routes, movers, worlds.mx_single)
+    state0 = _timed("prepare", _stage("prepare", cfg), params, scenes, keys, routes, movers, worlds.mx_single)
     hooks = _hooks(cfg)
-    s1, tr1 = sim.fly(cfg, params, worlds, to_waypoints(routes), state0, hooks)
+    s1, tr1 = _timed("fly inspection", sim.fly, cfg, params, worlds, to_waypoints(routes), state0, hooks)
     c1: Captures = s1.aux
-    faults, conf, votes, fmask, fweight = _stage("localise", cfg)(params, scenes, c1)
+    faults, conf, votes, fmask, fweight = _timed("localise", _stage("localise", cfg), params, scenes, c1)
     other = localise.other_method(cfg.localise.method)
     cfg_o = cfg.replace(localise=cfg.localise.replace(method=other))
     params_o = params.replace(localise=params.localise.replace(method=other))
@@ -468,12 +481,12 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     refined, final = faults, s1
     if cfg.mission.visit_faults:
         visits, s2_0 = _stage("plan_visits", cfg)(params, scenes, faults, fmask, s1)
-        s2, tr2 = sim.fly(cfg, params, worlds, to_waypoints(visits), s2_0, hooks)
+        s2, tr2 = _timed("fly visits", sim.fly, cfg, params, worlds, to_waypoints(visits), s2_0, hooks)
         refined = _stage("refine", cfg)(params, scenes, s2.aux, faults, fmask, fweight)
         out.update(visits=visits, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
         final = s2
     out["final"] = final
-    cov, unreach, cov_reach, d0, d1 = _stage("evaluate", cfg)(params, scenes, c1, faults, refined)
+    cov, unreach, cov_reach, d0, d1 = _timed("evaluate", _stage("evaluate", cfg), params, scenes, c1, faults, refined)
     out.update(coverage=cov, unreachable_frac=unreach, coverage_reachable=cov_reach, dist_fc=d0)
     if cfg.mission.visit_faults:
         out["dist_fc_refined"] = d1
@@ -569,7 +582,7 @@ def run_batch_with_traces(cfg, params, scenes: Scene, key: jax.Array):
     out = simulate(cfg, params, scenes, keys)
     planning.assert_fits(out["routes"], "route.max_waypoints")
     out = jax.device_get(out)
-    return metrics_table(cfg, params, out), out
+    return _timed("metrics", metrics_table, cfg, params, out), out
 
 
 def run_batch(cfg, params, scenes: Scene, key: jax.Array) -> dict[str, np.ndarray]:
