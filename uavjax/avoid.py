@@ -492,6 +492,8 @@ def safety_stop(
     the real drone moves that much faster than its setpoint, so the excess is taken off the
     setpoint. Outside ``stop_m`` the approach (setpoint plus excess) is capped at
     ``sqrt(2 brake_mps2 (d - stop_m))``, the speed that can still be braked before ``stop_m``.
+    A push never closes in faster than that brakeable speed on the nearest return behind. ``stop_m`` 0
+    switches the guard off.
     Returns ``(vel_w (3,), active ())``.
     """
     j = jnp.argmin(ranges_m)
@@ -503,8 +505,17 @@ def safety_stop(
     inside = d < stop_m
     allowed = jnp.sqrt(2.0 * brake_mps2 * jnp.maximum(d - stop_m, 0.0)) - excess
     new = jnp.where(inside, jnp.minimum(toward, 0.0) - push * (stop_m - d) - excess, jnp.minimum(toward, allowed))
-    on = inside | (toward > allowed)
+    on = (stop_m > 0) & (inside | (toward > allowed))  # stop_m 0: the whole guard off
     v_xy = vel_w[:2] + (new - toward) * u
+    # Never push into what lies behind (a mover closing in from the open side would otherwise push
+    # the drone into the wall): the approach to the nearest return on the far side stays brakeable.
+    ang_w = angles_rad + yaw_rad
+    behind = jnp.cos(ang_w) * u[0] + jnp.sin(ang_w) * u[1] < -0.2
+    r2 = jnp.where(behind, ranges_m, jnp.inf)
+    k = jnp.argmin(r2)
+    u2 = jnp.stack([jnp.cos(ang_w[k]), jnp.sin(ang_w[k])])
+    allowed2 = jnp.sqrt(2.0 * brake_mps2 * jnp.maximum(r2[k] - stop_m, 0.0))
+    v_xy = v_xy - jnp.maximum(v_xy @ u2 - jnp.where(jnp.isfinite(r2[k]), allowed2, jnp.inf), 0.0) * u2
     return jnp.where(on, jnp.concatenate([v_xy, vel_w[2:]]), vel_w), on
 
 
