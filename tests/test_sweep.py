@@ -354,8 +354,12 @@ def test_resume_after_kill_gives_the_same_table(tiny):
         ran.append(1)
         return mission.run_batch(cfg, params, scenes, keys)
 
+    flown = sweep.run_sweep(f, out, resume=True, progress=False, fn=counting, fly_only=True)
+    assert flown is None and len(ran) == 1  # only the unfinished chunk ran again
+    assert sweep.chunk_path(out, 1).exists() and not (out / "results.parquet").exists()
+    assert sweep.read_manifest(out)["status"] == "flown"
     resumed = sweep.run_sweep(f, out, resume=True, progress=False, fn=counting, recording=False)
-    assert len(ran) == 1  # only the unfinished chunk ran again
+    assert len(ran) == 1  # every chunk was finished: the tables come from the files
     pd.testing.assert_frame_equal(resumed, table)
     with pytest.raises(ConfigError, match="--chunk 4"):
         sweep.run_sweep(f, out, resume=True, chunk=4, progress=False, recording=False)

@@ -776,6 +776,7 @@ def run_sweep(
     traces_fn: Callable | None = None,
     make_plots: bool = True,
     recording: bool = True,
+    fly_only: bool = False,
 ):
     """Run a sweep file (``None``: the built-in default) into ``out_dir``.
 
@@ -793,13 +794,14 @@ def run_sweep(
       traces_fn: ``run_batch_with_traces`` replacement (default from ``uavjax.mission``).
       make_plots: write the plots.
       recording: write ``recording.rrd`` (re-flies the picked worlds with traces).
+      fly_only: fly and write the chunks, then stop (no tables, plots or recording, so no
+        pandas/pyarrow/rerun needed: for a GPU machine without them; a later ``resume`` run
+        elsewhere finds every chunk finished and writes the outputs).
 
     Returns:
-      The results table (``pandas.DataFrame``, one row per world).
+      The results table (``pandas.DataFrame``, one row per world); ``None`` with ``fly_only``.
     """
     from tqdm.auto import tqdm
-
-    from uavjax import results
 
     t_start = time.perf_counter()
     plan = load_sweep(path)
@@ -881,6 +883,12 @@ def run_sweep(
         multihost_utils.sync_global_devices("uavjax-sweep-chunks")
         if pid != 0:
             return None
+    if fly_only:
+        manifest.update(status="flown")
+        _write_json(out / "manifest.json", manifest)
+        return None
+
+    from uavjax import results
 
     cols = [
         _load_chunk(chunk_path(out, k), np.arange(k * chunk, min((k + 1) * chunk, plan.n_worlds)))
@@ -992,9 +1000,12 @@ def cmd_sweep(args) -> int:
         chunk=args.chunk,
         record=_parse_record(args.record or ""),
         progress=not args.no_progress,
+        fly_only=args.fly_only,
     )
     if table is not None:
         print(f"{len(table)} worlds -> {out}/results.parquet, summary.csv, plots/, recording.rrd")
+    elif args.fly_only:
+        print(f"chunks -> {out}/chunks; `uavjax sweep FILE --out {out} --resume` writes the tables")
     return 0
 
 
@@ -1016,6 +1027,10 @@ def register_cli(subparsers) -> None:
     p.add_argument("--chunk", type=int, default=None, help="worlds per chunk (default: from a memory estimate)")
     p.add_argument("--record", default=None, metavar="W,...", help="extra world indices to record with rerun")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--fly-only", action="store_true",
+        help="fly and write the chunks only (no tables, plots, recording: pandas/pyarrow/rerun not needed)",
+    )
     p.set_defaults(func=cmd_sweep)
     r = subparsers.add_parser("report", help="re-make summary.csv and plots from a sweep directory")
     r.add_argument("dir", help="sweep output directory")
