@@ -603,22 +603,35 @@ def _worlds(n, seed, **ocfg):
     return _sample_placed(SCENE_CL, rc, obstacles.ObstacleConfig(**ocfg), seed, n)
 
 
-def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
-    """One batched flight; returns per-world numpy metrics."""
+def _flight(scenes, wps, movers, acfg, lc=LIDAR_CL, sim_cfg=SIM, key=99, params=None, nav=None, est=None):
+    """One batched flight over waypoints ``wps`` -> (final state, trace).
+
+    ``params`` (default: the default control and follow configs with ``lc``, ``acfg``), ``nav``
+    (a navigation hook; default the truth) and ``est`` (the initial estimator state) replace the defaults."""
     n = scenes.home_w.shape[0]
-    root = _Root(SIM, SCENE_CL)
+    root = _Root(sim_cfg, SCENE_CL)
     worlds = sim.build_worlds(root, scenes)
-    m, _ = quad.build_model(0, SCENE_CL.n_obstacle_cyls, SIM.dt_s, SIM.contacts)
+    m, _ = quad.build_model(0, SCENE_CL.n_obstacle_cyls, sim_cfg.dt_s, sim_cfg.contacts)
     mid, avoid_hook = avoid.make_hooks(lc, quad.quad_body_id(m))
     hooks = sim.Hooks(avoid=avoid_hook) if acfg.law == "off" else sim.Hooks(mid=mid, avoid=avoid_hook)
-    params = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), lc, acfg), n)
+    if nav is not None:
+        hooks = hooks.replace(nav=nav)
+    if params is None:
+        params = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), lc, acfg), n)
+    st0 = sim.initial_states(worlds, scenes.home_w)
+    keys = jax.random.split(jax.random.key(key), n)
+    aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, lc.n_beams, lc.max_range_m, mv))(keys, movers)
+    st0 = st0.replace(avoid=aux) if est is None else st0.replace(avoid=aux, est=est)
+    return sim.fly(root, params, worlds, wps, st0, hooks)
+
+
+def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
+    """One batched flight along the routes; returns per-world numpy metrics."""
+    n = scenes.home_w.shape[0]
     wps = sim.Waypoints(
         pos_w=routes.pos_w, yaw_rad=routes.yaw_rad, hover_s=routes.hover_s, phase=routes.phase, mask=routes.mask
     )
-    st0 = sim.initial_states(worlds, scenes.home_w)
-    keys = jax.random.split(jax.random.key(99), n)
-    aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, lc.n_beams, lc.max_range_m, mv))(keys, movers)
-    st, tr = sim.fly(root, params, worlds, wps, st0.replace(avoid=aux), hooks)
+    st, tr = _flight(scenes, wps, movers, acfg, lc)
     mc = np.asarray(st.metrics.min_clearance_m)
     pos, val, ph = np.asarray(tr.pos_w), np.asarray(tr.valid), np.asarray(tr.phase)
     c = np.asarray(scenes.obs_cyl_center_w[:, 0])
@@ -735,7 +748,8 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     drifts with it). The inner loop then regulates the wrong velocity, so removing the setpoint's
     approach is not enough (it would settle where the push balances the drift, at the wall);
     the scan's closing rate measures the real approach and the guard takes the excess off: no
-    contact, and the drone holds at about ``stop_m`` from the wall."""
+    contact, and the drone stays over 0.5 m off the wall (0.60-0.92 m measured; the guard without
+    the closing rate let it come within 0.07-0.20 m)."""
     n, drift = 4, 1.5
     scenes, _, movers = _worlds(n, 3)
     fp = np.asarray(scenes.fp_xy_w)
@@ -760,16 +774,12 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     class P(_Params):
         bias: jax.Array
 
-    root = _Root(SIM.replace(max_time_s=40.0), SCENE_CL)
-    worlds = sim.build_worlds(root, scenes)
-    m, _ = quad.build_model(0, SCENE_CL.n_obstacle_cyls, SIM.dt_s, SIM.contacts)
-    mid, avoid_hook = avoid.make_hooks(LIDAR_CL, quad.quad_body_id(m))
     base = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), LIDAR_CL, PAPER_CL), n)
     params = P(base.control, base.follow, base.lidar, base.avoid, bias)
-    keys = jax.random.split(jax.random.key(5), n)
-    aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, LIDAR_CL.n_beams, LIDAR_CL.max_range_m, mv))(keys, movers)
-    st0 = sim.initial_states(worlds, scenes.home_w).replace(avoid=aux, est=_Drift(jnp.zeros((n, 3))))
-    st, tr = sim.fly(root, params, worlds, wps, st0, sim.Hooks(nav=nav, mid=mid, avoid=avoid_hook))
+    st, tr = _flight(
+        scenes, wps, movers, PAPER_CL, sim_cfg=SIM.replace(max_time_s=40.0), key=5,
+        params=params, nav=nav, est=_Drift(jnp.zeros((n, 3))),
+    )
     clear = np.asarray(st.metrics.min_clearance_m)
     believed_drift = np.linalg.norm(np.asarray(tr.est_pos_w - tr.pos_w)[:, -1, :2], axis=-1)
     print("min clearance", clear, "estimate off at the end", believed_drift)
