@@ -389,6 +389,44 @@ def test_four_host_devices_give_the_same_table(tiny):
             np.testing.assert_array_equal(b, a, err_msg=c)
 
 
+def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
+    """Multi-host runs (``--distributed``): two processes on this machine, coordinated through
+    ``jax.distributed``, fly alternate chunks into one directory; process 0 assembles the table, which
+    equals the one-process table. The missions are stand-ins (tests/fake_mission.py)."""
+    import socket
+
+    import fake_mission
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY_SWEEP)
+    kw = dict(chunk=1, progress=False, fn=fake_mission.run_batch, recording=False, make_plots=False)
+    ref = sweep.run_sweep(f, tmp_path / "one", **kw)
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "two"
+    code = (
+        f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission; from uavjax import sweep;"
+        f"sweep.init_distributed('localhost:{port},2,' + sys.argv[1]);"
+        f"sweep.run_sweep({str(f)!r}, {str(out)!r}, chunk=1, progress=False, fn=fake_mission.run_batch,"
+        " recording=False, make_plots=False)"
+    )
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [
+        subprocess.Popen([sys.executable, "-c", code, str(i)], env=env, stderr=subprocess.PIPE, text=True)
+        for i in (0, 1)
+    ]
+    errs = [p.communicate(timeout=300)[1] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], errs[0][-2000:] + errs[1][-2000:]
+    m = sweep.read_manifest(out)
+    assert m["process_count"] == 2 and m["status"] == "done" and m["n_chunks"] == 4
+    assert [c["chunk"] for c in m["timings"]["chunks"]] == [0, 2]  # process 0's share
+    pd.testing.assert_frame_equal(results.read_table(out), ref)
+    assert ref["recall"].nunique() == 4  # the stand-in tells the worlds apart
+    with pytest.raises(ConfigError, match="--distributed"):
+        sweep.init_distributed("localhost:1,2")
+
+
 def test_report_remakes_summary_and_plots(tiny):
     _, out, _ = tiny
     before = pd.read_csv(out / "summary.csv")

@@ -17,13 +17,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from uavjax import quad
 from uavjax.config import param
 from uavjax.sensors import quat_to_rotmat as quat_to_rot  # noqa: F401 - used by sim.py
 
-INERTIA_B = jnp.array([0.00672, 0.00804, 0.01428])  # kg m^2, from quad.build_model (MuJoCo's)
+INERTIA_B = np.array([0.00672, 0.00804, 0.01428], np.float32)  # kg m^2, from quad.build_model (MuJoCo's)
 
 
 @struct.dataclass

@@ -48,9 +48,12 @@ count, so one compiled program serves every chunk), its world axis sharded
 over a 1-D mesh of the local devices with ``NamedSharding``, and the padding
 dropped after.
 
-Multi-host: call ``jax.distributed.initialize()`` (coordinator address,
-process count and id from the cluster environment, e.g. SLURM) in every
-process before :func:`run_sweep`, with ``DIR`` on a shared file system. Each
+Multi-host: ``uavjax sweep FILE --out DIR --distributed [HOST:PORT,N,I]`` in
+every process (:func:`init_distributed`: ``jax.distributed.initialize()``
+with the coordinator address, process count and this process's id given, or
+without them from the cluster environment, e.g. SLURM), with ``DIR`` on a
+shared file system; from Python, call :func:`init_distributed` before
+:func:`run_sweep`. Each
 process then runs chunks ``k`` with ``k % process_count == process_index`` on
 its own local devices (the chunks are independent; no collective crosses
 hosts), a barrier waits for all, and process 0 assembles the results,
@@ -537,6 +540,27 @@ def world_inputs(plan: Plan, worlds: np.ndarray, setting_params=None):
 # Chunks
 
 
+def init_distributed(spec: str = "auto") -> None:
+    """``jax.distributed.initialize`` for a multi-process sweep.
+
+    ``spec``: ``"auto"`` (coordinator, process count and id from the cluster
+    environment) or ``"HOST:PORT,N,I"`` (coordinator address, N processes,
+    this one's id I). CPU processes synchronise through gloo.
+    """
+    kw = {}
+    if spec != "auto":
+        parts = spec.split(",")
+        try:
+            addr, n, i = parts[0], int(parts[1]), int(parts[2])
+        except (IndexError, ValueError):
+            raise ConfigError(f"--distributed: expected HOST:PORT,N,I got {spec!r}") from None
+        if len(parts) != 3 or ":" not in addr or n < 1 or not 0 <= i < n:
+            raise ConfigError(f"--distributed: expected HOST:PORT,N,I with 0 <= I < N, got {spec!r}")
+        kw = dict(coordinator_address=addr, num_processes=n, process_id=i)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kw)
+
+
 def _local_devices() -> list:
     return list(jax.local_devices())
 
@@ -993,6 +1017,8 @@ def _parse_record(text: str) -> list[int]:
 def cmd_sweep(args) -> int:
     """``uavjax sweep [FILE] --out DIR [--resume] [--chunk N] [--record W,...]``."""
     out = args.out or str(Path("runs") / (Path(args.file).stem if args.file else "default"))
+    if args.distributed:
+        init_distributed(args.distributed)
     table = run_sweep(
         args.file,
         out,
@@ -1030,6 +1056,11 @@ def register_cli(subparsers) -> None:
     p.add_argument(
         "--fly-only", action="store_true",
         help="fly and write the chunks only (no tables, plots, recording: pandas/pyarrow/rerun not needed)",
+    )
+    p.add_argument(
+        "--distributed", nargs="?", const="auto", default=None, metavar="HOST:PORT,N,I",
+        help="one of N processes of a multi-host sweep (jax.distributed; without a value, from the cluster "
+        "environment, e.g. SLURM); DIR must be on a shared file system",
     )
     p.set_defaults(func=cmd_sweep)
     r = subparsers.add_parser("report", help="re-make summary.csv and plots from a sweep directory")
