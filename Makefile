@@ -21,7 +21,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 test: $(STAMP) lint
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra
+	# Two workers, whole files each: XLA:CPU compiles a mission on about one core for minutes.
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra -n 2 --dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500

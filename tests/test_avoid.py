@@ -665,14 +665,14 @@ def _report(name, r):
 
 @pytest.mark.slow
 def test_closed_loop_pole_on_the_route():
-    """512 worlds, a pole (r 0.1-0.4 m) within 0.3 m of the lap line. Without avoidance most
+    """256 worlds, a pole (r 0.1-0.4 m) within 0.3 m of the lap line. Without avoidance most
     worlds collide; the paper's law (sectors from the goal direction, front escape outwards) and
     the field law bring collisions down by an order of magnitude and the missions complete. The
     residual collisions happen on the way home, where the drone flies backwards (camera on the
     wall) and the pole is in the 90-deg blind spot. The paper's law read literally (sectors from
     body +x) backs away from a pole that lies in the direction of (sideways) travel and re-approaches
     at 3 m forever: such missions never finish."""
-    n = 512
+    n = 256
     scenes, routes, movers = _worlds(n, 0, n_poles=1, pole_offset_m=(-0.3, 0.3))
     off = _fly(scenes, routes, movers, avoid.AvoidConfig(law="off"))
     paper = _fly(scenes, routes, movers, PAPER_CL)

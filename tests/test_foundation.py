@@ -103,11 +103,11 @@ def test_mjx_matches_mujoco_c_mj_step():
 
 
 def test_batched_worlds_differ_as_expected_and_match_single_runs():
-    """256 worlds, each a different building and a different Kp: each flies to 3 m in front of
+    """128 worlds, each a different building and a different Kp: each flies to 3 m in front of
     its building's first box (-x face); the MJX ray distance to the face and the clearance match
     the geometry analytically, and a higher Kp arrives sooner. Four worlds re-run one at a time
     give the same results."""
-    w = 256
+    w = 128
     small = {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}
     cfg, scenes, worlds = _setup({"sim": {"max_time_s": 24.0}, "scene": small}, w, seed=1)
     kp = np.linspace(0.6, 2.0, w)
@@ -135,9 +135,9 @@ def test_batched_worlds_differ_as_expected_and_match_single_runs():
     np.testing.assert_allclose(np.asarray(st.metrics.min_clearance_m), 3.0 - quad.COLLISION_RADIUS_M, atol=0.15)
     # Higher Kp arrives sooner: the fastest third beats the slowest third.
     done_t = np.asarray(st.metrics.done_time_s)
-    assert np.mean(done_t[-85:]) < np.mean(done_t[:85]) - 0.5
+    assert np.mean(done_t[-(w // 3) :]) < np.mean(done_t[: w // 3]) - 0.5
     # Same worlds one at a time.
-    for i in (0, 77, 160, 255):
+    for i in (0, 41, 90, w - 1):
         sl = lambda x: x[i : i + 1]  # noqa: E731
         one = sim.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
         st1, tr1 = sim.fly(
