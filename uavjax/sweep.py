@@ -553,7 +553,7 @@ def init_distributed(spec: str = "auto") -> None:
         try:
             addr, n, i = parts[0], int(parts[1]), int(parts[2])
         except (IndexError, ValueError):
-            raise ConfigError(f"--distributed: expected HOST:PORT,N,I got {spec!r}") from None
+            raise ConfigError(f"--distributed: expected HOST:PORT,N,I, got {spec!r}") from None
         if len(parts) != 3 or ":" not in addr or n < 1 or not 0 <= i < n:
             raise ConfigError(f"--distributed: expected HOST:PORT,N,I with 0 <= I < N, got {spec!r}")
         kw = dict(coordinator_address=addr, num_processes=n, process_id=i)
@@ -1015,7 +1015,7 @@ def _parse_record(text: str) -> list[int]:
 
 
 def cmd_sweep(args) -> int:
-    """``uavjax sweep [FILE] --out DIR [--resume] [--chunk N] [--record W,...]``."""
+    """``uavjax sweep [FILE] --out DIR [--resume] [--chunk N] [--record W,...] [--fly-only] [--distributed ...]``."""
     out = args.out or str(Path("runs") / (Path(args.file).stem if args.file else "default"))
     if args.distributed:
         init_distributed(args.distributed)
