@@ -11,5 +11,5 @@ from uavjax.sweep import METRICS
 def run_batch(cfg, params, scenes, keys):
     """``{metric: (W,)}`` for ``params`` (per-world Config), ``scenes`` (W worlds), ``keys`` (W,)."""
     u = jax.vmap(lambda k: jax.random.uniform(k, (len(METRICS),)))(keys)  # (W, n_metrics)
-    u = u * params.control.pid.kp[:, None] + scenes.home_w[:, :1] * 0.0
+    u = u * params.control.pid.kp[:, None]
     return {m: u[:, i] for i, m in enumerate(METRICS)} | {"collisions": jnp.zeros(keys.shape[0], jnp.int32)}
