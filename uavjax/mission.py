@@ -447,7 +447,7 @@ def _stage(name, cfg):
 
 
 def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
-    """The batched mission up to the matching: every stage jitted, the flight loop compiled once.
+    """The batched mission up to the matching: every stage jitted, one flight loop for both flights.
 
     Returns a dict of batched arrays: routes, traj1/state1/caps1 (inspection), faults, fault_conf,
     fault_votes, fault_mask, visits/traj2/state2/caps2/faults_refined (fault visits), final state,

@@ -495,6 +495,22 @@ def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
 _JIT_CACHE: dict = {}
 
 
+def _like_batch(tree, like: jax.Array):
+    """``tree`` with strong dtypes, placed as ``like`` (a batched array) is.
+
+    Whatever made a state (``initial_states``, a jitted preparation, an earlier flight), it then
+    reaches the rollout with the same avals and shardings, so the rollout compiles once for the
+    inspection and the fault-visit flights (weak types or a replicated placement retrace it).
+    """
+
+    def strong(a):
+        return jax.lax.convert_element_type(a, a.dtype) if getattr(jax.typeof(a), "weak_type", False) else a
+
+    tree = jax.tree_util.tree_map(strong, tree)
+    sharding = getattr(like, "sharding", None)
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
 def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks | None = None):
     """Batched rollout, compiled once per static config. Returns ``(SimState, Trajectory)``."""
     hooks = Hooks() if hooks is None else hooks
@@ -502,4 +518,4 @@ def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hoo
     if key not in _JIT_CACHE:
         rollout = make_rollout(cfg, *worlds.ids, hooks=hooks)
         _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0)))
-    return _JIT_CACHE[key](worlds.mx, params, wps, state)
+    return _JIT_CACHE[key](worlds.mx, params, wps, _like_batch(state, wps.mask))
