@@ -21,8 +21,8 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 test: $(STAMP) lint
-	# Two workers, whole files each: XLA:CPU compiles a mission on about one core for minutes.
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra -n 2 --dist loadfile
+	# Two workers: XLA:CPU compiles a mission on about one core for minutes; tests/conftest.py says which tests start first.
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra -n 2 --dist loadgroup --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500

@@ -21,3 +21,30 @@ def _drop_compiled_programs():
 
     jax.clear_caches()
     gc.collect()
+
+
+# The longest tests on the 2-core CI (minutes each: a mission or closed-loop compile and flight),
+# longest first. With `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (make test) each entry
+# is one unit of work and they start first; every other test goes with its file, which keeps each
+# module-scoped fixture in one worker.
+HEAVY = (
+    "test_sweep.py::test_default_sweep_end_to_end_via_the_cli",
+    "test_mission.py",
+    "test_avoid.py::test_closed_loop_pole_on_the_route",
+    "test_foundation.py::test_batched_worlds_differ_as_expected_and_match_single_runs",
+    "test_avoid.py::test_closed_loop_movers_crossing_the_route",
+    "test_sweep.py",
+    "test_foundation.py::test_absurd_gains_diverge_without_poisoning_neighbours",
+    "test_notebooks.py::test_one_mission_runs",
+)
+
+
+def xdist_group(item) -> str:
+    test = f"{item.path.name}::{getattr(item, 'originalname', item.name)}"
+    return test if test in HEAVY else item.path.name
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(xdist_group(item)))
+    items.sort(key=lambda it: HEAVY.index(g) if (g := xdist_group(it)) in HEAVY else len(HEAVY))
