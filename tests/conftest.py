@@ -26,7 +26,8 @@ def _drop_compiled_programs():
 # The longest tests on the 2-core CI (minutes each: a mission or closed-loop compile and flight),
 # longest first. With `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (make test) each entry
 # is one unit of work and they start first; every other test goes with its file, which keeps each
-# module-scoped fixture in one worker.
+# module-scoped fixture in one worker (test_notebooks' one_mission stays late: it reuses the
+# program test_sweep's tiny runs leave in the persistent cache).
 HEAVY = (
     "test_sweep.py::test_default_sweep_end_to_end_via_the_cli",
     "test_mission.py",
@@ -35,7 +36,6 @@ HEAVY = (
     "test_avoid.py::test_closed_loop_movers_crossing_the_route",
     "test_sweep.py",
     "test_foundation.py::test_absurd_gains_diverge_without_poisoning_neighbours",
-    "test_notebooks.py::test_one_mission_runs",
 )
 
 
