@@ -1,15 +1,18 @@
 """A stand-in for ``mission.run_batch`` that flies nothing: each world's metrics are drawn from its
 noise key and scaled by its swept Kp, so a table built from them tells apart worlds, seeds and
-settings at no compile cost (for the runner's multi-process test)."""
+settings at no compile cost (for the runner's multi-process test). It builds the worlds' MJX models
+as a mission does, so device placement under ``jax.distributed`` is exercised."""
 
 import jax
 import jax.numpy as jnp
 
+from uavjax import sim
 from uavjax.sweep import METRICS
 
 
 def run_batch(cfg, params, scenes, keys):
     """``{metric: (W,)}`` for ``params`` (per-world Config), ``scenes`` (W worlds), ``keys`` (W,)."""
+    sim.build_worlds(cfg, scenes)  # as a mission does: its device placement must work in every process
     u = jax.vmap(lambda k: jax.random.uniform(k, (len(METRICS),)))(keys)  # (W, n_metrics)
     u = u * params.control.pid.kp[:, None]
     return {m: u[:, i] for i, m in enumerate(METRICS)} | {"collisions": jnp.zeros(keys.shape[0], jnp.int32)}

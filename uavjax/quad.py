@@ -115,10 +115,12 @@ def build_model(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool =
     """The C ``MjModel`` and its ``mjx.Model`` (shared by all worlds before per-world fields).
 
     The ``mjx.Model`` arrays are left uncommitted (not pinned to device 0, as
-    ``mjx.put_model`` does), so jitted code can combine them with world-sharded inputs.
+    ``mjx.put_model`` does), so jitted code can combine them with world-sharded inputs. They are
+    made on this process's first device: under ``jax.distributed`` the global device 0 belongs to
+    process 0 only.
     """
     m = mujoco.MjModel.from_xml_string(world_xml(n_obs_boxes, n_obs_cyls, dt_s, contacts))
-    mx = mjx.put_model(m)
+    mx = mjx.put_model(m, device=jax.local_devices()[0])
     mx = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, mx)
     return m, mx
 
