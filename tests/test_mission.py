@@ -7,7 +7,7 @@ import pytest
 from shapely.geometry import Polygon
 from wall_reference import wall_yaw_errors
 
-from uavjax import camera, control, localise, mission, planning, quad, settings
+from uavjax import camera, control, localise, mission, planning, quad, settings, sim
 from uavjax.config import broadcast
 from uavjax.scene import SHAPES, sample_scenes
 
@@ -56,6 +56,15 @@ def test_both_phases_complete_without_collisions(truth_run):
     # No obstacles here: the building alone never engages the (default, paper's) avoidance law in
     # flight, inspection laps and fault visits alike (the buffer exceeds its 3 m threshold).
     assert cfg.avoid.law == "paper" and m["avoid_engagements"].sum() == 0, np.nonzero(m["avoid_engagements"])
+
+
+def test_both_flights_share_one_compiled_rollout(truth_run):
+    """The fault-visit flight reuses the inspection flight's compiled rollout: one jitted rollout
+    for this config, compiled for one signature (a weak-typed, replicated prepared state made it
+    compile twice, about 100 s more per mission program on a 2-core CPU)."""
+    cfg = truth_run[0]
+    sizes = [f._cache_size() for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim and f._cache_size()]
+    assert sizes == [1]
 
 
 def test_coverage_reported(truth_run):
