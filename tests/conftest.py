@@ -45,6 +45,9 @@ def xdist_group(item) -> str:
 
 
 def pytest_collection_modifyitems(config, items):
+    rank = {}
     for item in items:
-        item.add_marker(pytest.mark.xdist_group(xdist_group(item)))
-    items.sort(key=lambda it: HEAVY.index(g) if (g := xdist_group(it)) in HEAVY else len(HEAVY))
+        group = xdist_group(item)
+        item.add_marker(pytest.mark.xdist_group(group))
+        rank[item.nodeid] = HEAVY.index(group) if group in HEAVY else len(HEAVY)
+    items.sort(key=lambda it: rank[it.nodeid])

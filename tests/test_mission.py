@@ -63,7 +63,7 @@ def test_both_flights_share_one_compiled_rollout(truth_run):
     for this config, compiled for one signature (a weak-typed, replicated prepared state made it
     compile twice, about 100 s more per mission program on a 2-core CPU)."""
     cfg = truth_run[0]
-    sizes = [f._cache_size() for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim and f._cache_size()]
+    sizes = [n for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim and (n := f._cache_size())]
     assert sizes == [1]
 
 
