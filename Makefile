@@ -22,7 +22,7 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	# Two workers: XLA:CPU compiles a mission on about one core for minutes; tests/conftest.py says which tests start first.
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra -n 2 --dist loadgroup --no-loadscope-reorder
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500

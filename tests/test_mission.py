@@ -36,8 +36,19 @@ def truth_run():
     # The first 8 worlds have no cracks at all.
     scenes = scenes.replace(crack_mask=scenes.crack_mask.at[:N_EMPTY].set(False))
     params = broadcast(cfg, N_WORLDS)
+    before = _rollout_signatures(cfg)
     metrics, out = mission.run_batch_with_traces(cfg, params, scenes, jax.random.key(4))
+    _SIGNATURES_ADDED["truth_run"] = _rollout_signatures(cfg) - before
     return cfg, scenes, metrics, out
+
+
+_SIGNATURES_ADDED: dict[str, int] = {}
+
+
+def _rollout_signatures(cfg) -> int:
+    """How many argument signatures the jitted rollouts of ``cfg.sim`` hold in this process (other
+    tests in the same pytest worker may have compiled some for their own world counts)."""
+    return sum(f._cache_size() for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim)
 
 
 def test_both_phases_complete_without_collisions(truth_run):
@@ -59,12 +70,12 @@ def test_both_phases_complete_without_collisions(truth_run):
 
 
 def test_both_flights_share_one_compiled_rollout(truth_run):
-    """The fault-visit flight reuses the inspection flight's compiled rollout: one jitted rollout
-    for this config, compiled for one signature (a weak-typed, replicated prepared state made it
-    compile twice, about 100 s more per mission program on a 2-core CPU)."""
-    cfg = truth_run[0]
-    sizes = [n for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim and (n := f._cache_size())]
-    assert sizes == [1]
+    """The fault-visit flight reuses the inspection flight's compiled rollout: the truth run adds one
+    signature to the jitted rollouts of its config (a weak-typed, replicated prepared state made it
+    compile twice, about 100 s more per mission program on a 2-core CPU; so did uncommitted route
+    arrays beside committed visit arrays)."""
+    assert truth_run[2]["time_visit_s"].max() > 0  # the second flight flew
+    assert _SIGNATURES_ADDED["truth_run"] == 1
 
 
 def test_coverage_reported(truth_run):

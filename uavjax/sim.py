@@ -496,11 +496,12 @@ _JIT_CACHE: dict = {}
 
 
 def _like_batch(tree, like: jax.Array):
-    """``tree`` with strong dtypes, placed as ``like`` (a batched array) is.
+    """``tree`` with strong dtypes, committed to ``like``'s (a batched array's) placement.
 
-    Whatever made a state (``initial_states``, a jitted preparation, an earlier flight), it then
-    reaches the rollout with the same avals and shardings, so the rollout compiles once for the
-    inspection and the fault-visit flights (weak types or a replicated placement retrace it).
+    Whatever made the waypoints and the state (``initial_states``, a jitted preparation, an earlier
+    flight), they then reach the rollout with the same avals, shardings and commitment, so the
+    rollout compiles once for the inspection and the fault-visit flights (weak types, a replicated
+    placement, or uncommitted route arrays beside committed visit arrays each add a signature).
     """
 
     def strong(a):
@@ -518,4 +519,5 @@ def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hoo
     if key not in _JIT_CACHE:
         rollout = make_rollout(cfg, *worlds.ids, hooks=hooks)
         _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0)))
-    return _JIT_CACHE[key](worlds.mx, params, wps, _like_batch(state, wps.mask))
+    wps, state = _like_batch((wps, state), wps.mask)
+    return _JIT_CACHE[key](worlds.mx, params, wps, state)
