@@ -547,11 +547,11 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     cols["route_dev_max_m"] = _np(dev_max)
     cols["route_dev_mean_m"] = _np(dev_mean)
     t1 = _np(s1.metrics.done_time_s)
-    t2 = _np(m.done_time_s) if "state2" in out else np.zeros_like(t1)
+    # The fault-visit flight's clock goes on from the inspection flight's end (which ran idle up to one
+    # slow tick after its done time): its flown time is its done time minus that start.
+    t2 = _np(m.done_time_s) - _np(s1.t_s) if "state2" in out else np.zeros_like(t1)
     cols["inspection_time_s"] = t1
-    # The fault-visit flight's clock goes on from the inspection flight's (which ran idle up to one slow
-    # tick after its done time): the mission time is both flights' flown time.
-    cols["mission_time_s"] = t1 + t2 - _np(s1.t_s) if "state2" in out else t1
+    cols["mission_time_s"] = t1 + t2
     cols["finished"] = np.isfinite(t1 + t2)
     cols["path_length_m"] = _np(m.path_length_m)
     cols["energy_j"] = _np(m.energy_j)
