@@ -221,7 +221,7 @@ def make_hooks(cfg) -> sim.Hooks:
         frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
         return (frac > params.mission.mask_tile_frac).astype(jnp.float32)
 
-    def slow(params, mx, s: sim.SimState, wps: sim.Waypoints):
+    def slow(params, mx, s: sim.SimState, wps: sim.Waypoints, axis=None):
         c: Captures = s.aux
         d = s.data
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
@@ -238,7 +238,14 @@ def make_hooks(cfg) -> sim.Hooks:
         fault = jnp.where(c.revisit, vp, -1).astype(jnp.int32)
         due = due & ~s.done & ~s.diverged
         key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
-        probs = detect(params, c.scene, pos, d.qpos[3:7], d.qvel[0:3], key)
+        # Render and classify only at ticks where some world captures: batched, every world renders
+        # then (vmap), but the fault-visit transits and the ticks after all are done cost nothing.
+        any_due = due if axis is None else jax.lax.psum(due.astype(jnp.int32), axis) > 0
+        probs = jax.lax.cond(
+            any_due,
+            lambda: detect(params, c.scene, pos, d.qpos[3:7], d.qvel[0:3], key),
+            lambda: jnp.zeros_like(c.probs[0]),
+        )
         # The pose the drone believes (the estimate; the truth under the truth switch).
         est_pos = s.est.nav_pos_w if s.est is not None else pos
         est_q = s.est.nav_quat if s.est is not None else d.qpos[3:7]

@@ -269,7 +269,9 @@ class Hooks:
                                                              skip () bool: the pass-through target is blocked,
                                                              go on to the next waypoint
     mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
-    slow(params, mx, s: SimState, wps) -> aux                at every slow tick (e.g. camera capture)
+    slow(params, mx, s: SimState, wps, axis) -> SimState     at every slow tick (e.g. camera capture); axis: the
+                                                             vmapped worlds' axis name (None unbatched), for
+                                                             skipping work no world needs this tick
     """
 
     nav: Any = struct.field(pytree_node=False, default=None)
@@ -304,12 +306,14 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
     return control.wrap_pi(ya + t[j] * control.wrap_pi(yb - ya))
 
 
-def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None):
+def make_rollout(
+    cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None, axis=None
+):
     """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
 
     ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the
     per-world config tree with ``control`` and ``follow`` sections (and what the
-    hooks read).
+    hooks read). ``axis``: the name of the ``vmap`` axis over worlds, if any (given to the slow hook).
     """
     hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
@@ -458,7 +462,7 @@ def make_rollout(cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cy
             k, s, tr = c
             s, rows = jax.lax.scan(rec_tick, s, None, n_rec)
             if hooks.slow is not None:
-                s = hooks.slow(params, mx, s, wps)
+                s = hooks.slow(params, mx, s, wps, axis)
             tr = jax.tree_util.tree_map(lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 0), tr, rows)
             return k + 1, s, tr
 
@@ -493,6 +497,7 @@ def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
 
 
 _JIT_CACHE: dict = {}
+WORLD_AXIS = "worlds"  # the name of fly's vmap axis over worlds
 
 
 def _like_batch(tree, like: jax.Array):
@@ -517,7 +522,7 @@ def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hoo
     hooks = Hooks() if hooks is None else hooks
     key = (cfg.sim, jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(state), worlds.ids, hooks)
     if key not in _JIT_CACHE:
-        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks)
-        _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0)))
+        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, axis=WORLD_AXIS)
+        _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0), axis_name=WORLD_AXIS))
     wps, state = _like_batch((wps, state), wps.mask)
     return _JIT_CACHE[key](worlds.mx, params, wps, state)
