@@ -35,7 +35,6 @@ HEAVY = (
     "test_foundation.py::test_batched_worlds_differ_as_expected_and_match_single_runs",
     "test_avoid.py::test_closed_loop_movers_crossing_the_route",
     "test_sweep.py",
-    "test_foundation.py::test_absurd_gains_diverge_without_poisoning_neighbours",
 )
 
 

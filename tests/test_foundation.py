@@ -102,14 +102,18 @@ def test_mjx_matches_mujoco_c_mj_step():
     np.testing.assert_allclose(qs[:, 3:], ref[:, 3:], atol=1e-4)  # quaternion
 
 
+# The two batched flights below share one config (the scene's sampling ranges are static, part of
+# the program's signature), so whichever runs second finds the 4-world rollout in the compile cache.
+FLIGHT = {"sim": {"max_time_s": 24.0}, "scene": {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}}
+
+
 def test_batched_worlds_differ_as_expected_and_match_single_runs():
     """128 worlds, each a different building and a different Kp: each flies to 3 m in front of
     its building's first box (-x face); the MJX ray distance to the face and the clearance match
-    the geometry analytically, and a higher Kp arrives sooner. Four worlds re-run one at a time
-    give the same results."""
+    the geometry analytically, and a higher Kp arrives sooner. Four of the worlds re-run as a batch
+    of their own give the same results (a world does not depend on its neighbours)."""
     w = 128
-    small = {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}
-    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 24.0}, "scene": small}, w, seed=1)
+    cfg, scenes, worlds = _setup(FLIGHT, w, seed=1)
     kp = np.linspace(0.6, 2.0, w)
     per_world = [cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=float(k)))) for k in kp]
     params = stack(per_world)
@@ -136,24 +140,19 @@ def test_batched_worlds_differ_as_expected_and_match_single_runs():
     # Higher Kp arrives sooner: the fastest third beats the slowest third.
     done_t = np.asarray(st.metrics.done_time_s)
     assert np.mean(done_t[-(w // 3) :]) < np.mean(done_t[: w // 3]) - 0.5
-    # Same worlds one at a time.
-    for i in (0, 41, 90, w - 1):
-        sl = lambda x: x[i : i + 1]  # noqa: E731
-        one = sim.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
-        st1, tr1 = sim.fly(
-            cfg,
-            jax.tree_util.tree_map(sl, params),
-            one,
-            jax.tree_util.tree_map(sl, wps),
-            sim.initial_states(one, home[i : i + 1]),
-        )
-        np.testing.assert_allclose(np.asarray(st1.data.qpos[0]), np.asarray(st.data.qpos[i]), atol=1e-4)
-        np.testing.assert_allclose(float(st1.metrics.done_time_s[0]), done_t[i], atol=1e-6)
+    # The same worlds in a batch of their own (of four: the program test_absurd_gains... flies too).
+    idx = jnp.array([0, 41, 90, w - 1])
+    sl = lambda x: x[idx]  # noqa: E731
+    four = sim.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
+    st4, _ = sim.fly(cfg, jax.tree_util.tree_map(sl, params), four,
+                     jax.tree_util.tree_map(sl, wps), sim.initial_states(four, home[idx]))
+    np.testing.assert_allclose(np.asarray(st4.data.qpos), np.asarray(st.data.qpos[idx]), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(st4.metrics.done_time_s), done_t[np.asarray(idx)], atol=1e-6)
 
 
 def test_absurd_gains_diverge_without_poisoning_neighbours():
     w = 4
-    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 8.0}}, w)
+    cfg, scenes, worlds = _setup(FLIGHT, w)
     # A position gain so large that Kp * error overflows float32: the controller's output
     # turns NaN and with it the MJX state. The world must be frozen and flagged.
     bad = cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=3e38)))
