@@ -107,7 +107,7 @@ def test_mjx_matches_mujoco_c_mj_step():
 FLIGHT = {"sim": {"max_time_s": 24.0}, "scene": {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}}
 
 
-def test_batched_worlds_differ_as_expected_and_match_single_runs():
+def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
     """128 worlds, each a different building and a different Kp: each flies to 3 m in front of
     its building's first box (-x face); the MJX ray distance to the face and the clearance match
     the geometry analytically, and a higher Kp arrives sooner. Four of the worlds re-run as a batch
