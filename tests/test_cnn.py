@@ -81,6 +81,24 @@ def test_save_load_roundtrip(model, tmp_path):
         cnn.load_model(tmp_path / "missing.npz")
 
 
+def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
+    """A few CPU-mode steps through the CLI: the weights file holds the requested layer sizes
+    and loads back; a malformed --widths is refused naming the option."""
+    out = tmp_path / "small.npz"
+    args = ["cnn", "train", "--steps", "2", "--chunk", "1", "--batch", "8", "--data-tiles", "32"]
+    args += ["--test-tiles", "32", "--widths", "4,4,8,8", "--hidden", "8", "--out", str(out), "--json"]
+    assert cnn.main(args) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["steps"] == 2 and 0.0 <= res["test"]["accuracy"] <= 1.0
+    m = cnn.load_model(out)
+    assert m.widths == (4, 4, 8, 8) and m.fc.out_features == 8
+    assert cnn.n_params(m) < cnn.n_params(cnn.load_model())
+    for bad in ("8,16,32", "8,16,x,48", "8,0,32,48"):
+        with pytest.raises(SystemExit):
+            cnn.main(["cnn", "train", "--widths", bad])
+        assert "--widths" in capsys.readouterr().err
+
+
 def test_binary_metrics_hand_computed():
     y = np.array([1, 1, 1, 0, 0, 0, 0, 1])
     p = np.array([0.9, 0.6, 0.2, 0.1, 0.7, 0.3, 0.0, 0.5])

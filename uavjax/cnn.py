@@ -515,6 +515,8 @@ def train(
     data_cache: str | Path | None = None,
     dump_test: str | Path | None = None,
     init: str | Path | None = None,
+    widths: tuple[int, int, int, int] = (8, 16, 32, 48),
+    hidden: int = 32,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -528,7 +530,8 @@ def train(
     With ``data_tiles > 0`` (for CPUs, where rendering dominates) a fixed set of that
     many tiles is rendered first (no motion blur; ambiguous tiles dropped) and the steps
     draw augmented minibatches from it (:func:`augment_tiles`) instead of rendering
-    every batch afresh (the GPU mode, with motion blur).
+    every batch afresh (the GPU mode, with motion blur). ``widths`` (conv channels) and
+    ``hidden`` size a new model; with ``init`` the loaded model's own sizes are kept.
     """
     from tqdm import tqdm
 
@@ -553,7 +556,7 @@ def train(
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
-    model = CrackCNN(tile_px, rngs=nnx.Rngs(seed)) if init is None else load_model(init)
+    model = CrackCNN(tile_px, widths, hidden, rngs=nnx.Rngs(seed)) if init is None else load_model(init)
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
@@ -746,6 +749,23 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
 # ----------------------------------------------------------------------------- CLI
 
 
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    try:
+        ws = tuple(_positive_int(t) for t in text.split(","))
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"4 positive comma-separated ints, got {text!r}") from e
+    if len(ws) != 4:
+        raise argparse.ArgumentTypeError(f"4 positive comma-separated ints, got {text!r}")
+    return ws
+
+
 def _cmd_train(args) -> int:
     res = train(
         steps=args.steps,
@@ -760,6 +780,8 @@ def _cmd_train(args) -> int:
         data_cache=args.data_cache,
         dump_test=args.dump_test,
         init=args.init,
+        widths=tuple(args.widths),
+        hidden=args.hidden,
     )
     print(json.dumps(res, indent=None if args.json else 2, default=float))
     return 0
@@ -808,6 +830,10 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random")
     t.add_argument("--dump-test", default=None, help="npz file for the held-out tiles' stats and probabilities")
     t.add_argument("--time-budget-s", type=float, default=None, help="cut the steps to end training within this")
+    t.add_argument(
+        "--widths", type=_widths, default=(8, 16, 32, 48), help="conv channels of a new model, 4 comma-separated ints"
+    )
+    t.add_argument("--hidden", type=_positive_int, default=32, help="dense layer size of a new model")
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
     e = sp.add_parser(
