@@ -831,9 +831,14 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument("--dump-test", default=None, help="npz file for the held-out tiles' stats and probabilities")
     t.add_argument("--time-budget-s", type=float, default=None, help="cut the steps to end training within this")
     t.add_argument(
-        "--widths", type=_widths, default=(8, 16, 32, 48), help="conv channels of a new model, 4 comma-separated ints"
+        "--widths",
+        type=_widths,
+        default=(8, 16, 32, 48),
+        help="conv channels of a new model, 4 comma-separated ints (--init keeps its own)",
     )
-    t.add_argument("--hidden", type=_positive_int, default=32, help="dense layer size of a new model")
+    t.add_argument(
+        "--hidden", type=_positive_int, default=32, help="dense layer size of a new model (--init keeps its own)"
+    )
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
     e = sp.add_parser(
