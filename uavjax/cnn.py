@@ -757,13 +757,10 @@ def _positive_int(text: str) -> int:
 
 
 def _widths(text: str) -> tuple[int, ...]:
-    try:
-        ws = tuple(_positive_int(t) for t in text.split(","))
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(f"4 positive comma-separated ints, got {text!r}") from e
-    if len(ws) != 4:
+    parts = [t.strip() for t in text.split(",")]
+    if len(parts) != 4 or not all(t.isdigit() and int(t) > 0 for t in parts):
         raise argparse.ArgumentTypeError(f"4 positive comma-separated ints, got {text!r}")
-    return ws
+    return tuple(map(int, parts))
 
 
 def _cmd_train(args) -> int:
@@ -780,7 +777,7 @@ def _cmd_train(args) -> int:
         data_cache=args.data_cache,
         dump_test=args.dump_test,
         init=args.init,
-        widths=tuple(args.widths),
+        widths=args.widths,
         hidden=args.hidden,
     )
     print(json.dumps(res, indent=None if args.json else 2, default=float))
