@@ -577,12 +577,29 @@ def train(
         return (params, opt_state), (loss, acc, jnp.sum(y * w) / jnp.maximum(jnp.sum(w), 1.0))
 
     @jax.jit
-    def run_chunk(params, opt_state, key, lr_now, data):
+    def scan_chunk(params, opt_state, key, lr_now, data):
         opt_state.hyperparams["learning_rate"] = lr_now
         (params, opt_state), (loss, acc, pos) = jax.lax.scan(
             lambda c, k: one_step(c, k, data), (params, opt_state), jax.random.split(key, chunk)
         )
         return params, opt_state, jnp.mean(loss), jnp.mean(acc), jnp.mean(pos)
+
+    @jax.jit
+    def jit_step(params, opt_state, k, lr_now, data):
+        opt_state.hyperparams["learning_rate"] = lr_now
+        return one_step((params, opt_state), k, data)
+
+    def loop_chunk(params, opt_state, key, lr_now, data):
+        stats = []
+        for k in jax.random.split(key, chunk):
+            (params, opt_state), s = jit_step(params, opt_state, k, lr_now, data)
+            stats.append(s)
+        loss, acc, pos = (jnp.mean(jnp.stack(x)) for x in zip(*stats, strict=True))
+        return params, opt_state, loss, acc, pos
+
+    # XLA:CPU runs these convolutions 6-8x slower inside a scan's loop body than as one jitted
+    # step (2-core box, session 12), so the CPU steps one call at a time; the same keys either way.
+    run_chunk = loop_chunk if jax.default_backend() == "cpu" else scan_chunk
 
     n_chunks = max(1, steps // chunk)
     t0 = time.time()
