@@ -521,8 +521,9 @@ def train(
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
 
-    Each jitted call runs ``chunk`` optimiser steps (render + augment + update) in a
-    ``lax.scan``; a tqdm bar shows the running loss. With ``time_budget_s`` the number
+    Each chunk runs ``chunk`` optimiser steps (render + augment + update): one jitted
+    ``lax.scan`` on an accelerator, one jitted call per step on the CPU (where XLA runs the
+    step several times slower inside a scan); a tqdm bar shows the running loss. With ``time_budget_s`` the number
     of steps is cut (after timing the first chunks) so training ends within the budget;
     the learning-rate schedule follows the revised length. The held-out test set is
     rendered from keys that training never draws.
