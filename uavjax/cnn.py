@@ -1,8 +1,9 @@
 """Crack / no-crack CNN on grey image tiles (flax nnx), trained on rendered tiles only.
 
-Model: 4 conv layers (3x3; 8, 16, 32, 48 channels, ReLU, 2x2 max-pool after
-the first three), global mean + max pooling, a 32-unit hidden layer and one
-logit; ~23 k parameters, ~1.8 MFLOP per 32 px tile. Each tile is standardised
+Model: 4 conv layers (3x3; 16, 32, 64, 96 channels by default, ReLU, 2x2 max-pool
+after the first three), global mean + max pooling, a 64-unit hidden layer and one
+logit; ~91 k parameters, ~6.8 MFLOP per 32 px tile (the sizes are saved with the
+weights; ``cnn train --widths/--hidden`` choose others). Each tile is standardised
 inside the model (``(x - mean) / (std + 0.05)``), so the input is raw grey in
 [0, 1] and brightness / contrast differences between cameras drop out.
 
@@ -62,7 +63,7 @@ TEST_SEED_OFFSET = 1_000_003  # held-out sets use keys that training never draws
 class CrackCNN(nnx.Module):
     """Small conv net: grey tiles ``(N, t, t)`` in [0, 1] -> crack logits ``(N,)``."""
 
-    def __init__(self, tile_px: int = TILE_PX, widths=(8, 16, 32, 48), hidden: int = 32, *, rngs: nnx.Rngs):
+    def __init__(self, tile_px: int = TILE_PX, widths=(16, 32, 64, 96), hidden: int = 64, *, rngs: nnx.Rngs):
         self.tile_px = tile_px
         self.widths = tuple(widths)
         w1, w2, w3, w4 = self.widths
@@ -515,8 +516,8 @@ def train(
     data_cache: str | Path | None = None,
     dump_test: str | Path | None = None,
     init: str | Path | None = None,
-    widths: tuple[int, int, int, int] = (8, 16, 32, 48),
-    hidden: int = 32,
+    widths: tuple[int, int, int, int] = (16, 32, 64, 96),
+    hidden: int = 64,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -848,11 +849,11 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument(
         "--widths",
         type=_widths,
-        default=(8, 16, 32, 48),
+        default=(16, 32, 64, 96),
         help="conv channels of a new model, 4 comma-separated ints (--init keeps its own)",
     )
     t.add_argument(
-        "--hidden", type=_positive_int, default=32, help="dense layer size of a new model (--init keeps its own)"
+        "--hidden", type=_positive_int, default=64, help="dense layer size of a new model (--init keeps its own)"
     )
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
