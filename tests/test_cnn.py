@@ -15,7 +15,7 @@ from uavjax import cnn
 
 # Held-out accuracy the shipped weights must reach on fresh rendered tiles (no motion blur, so the
 # test compiles quickly). models/MODEL_CARD.md gives the full-size figure (96.3% on 2612 labelled
-# tiles; the project's target of 99% is NOT reached by the CPU-trained model); this bound sits ~4
+# tiles; the project's target of 99% is NOT reached by the CPU-trained model); this bound sits ~5
 # standard errors below it for the ~300 labelled tiles drawn here.
 MIN_HELDOUT_ACCURACY = 0.90
 

@@ -524,8 +524,9 @@ def train(
 
     Each chunk runs ``chunk`` optimiser steps (render + augment + update): one jitted
     ``lax.scan`` on an accelerator, one jitted call per step on the CPU (where XLA runs the
-    step several times slower inside a scan); a tqdm bar shows the running loss. With ``time_budget_s`` the number
-    of steps is cut (after timing the first chunks) so training ends within the budget;
+    step several times slower inside a scan); a tqdm bar shows the running loss. With
+    ``time_budget_s`` the number of steps is cut (after timing the first chunks) so training
+    ends within the budget;
     the learning-rate schedule follows the revised length. The held-out test set is
     rendered from keys that training never draws.
 
@@ -599,8 +600,8 @@ def train(
         loss, acc, pos = (jnp.mean(jnp.stack(x)) for x in zip(*stats, strict=True))
         return params, opt_state, loss, acc, pos
 
-    # XLA:CPU runs these convolutions 6-8x slower inside a scan's loop body than as one jitted
-    # step (2-core box, session 12), so the CPU steps one call at a time; the same keys either way.
+    # XLA:CPU runs this training step 6-8x slower inside a scan's loop body than as one jitted
+    # call (2-core box, session 12), so the CPU steps one call at a time; the same keys either way.
     run_chunk = loop_chunk if jax.default_backend() == "cpu" else scan_chunk
 
     n_chunks = max(1, steps // chunk)
