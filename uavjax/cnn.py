@@ -55,6 +55,8 @@ REAL_MIN_PX_AT_64 = 20  # real masks: crack pixels for "crack" at 64 px tiles (s
 TRAIN_SCENE = SceneConfig(n_cracks=2, crack_len_m=(0.15, 3.0))
 WIDTH_RANGE_M = (0.3e-3, 50e-3)
 TEST_SEED_OFFSET = 1_000_003  # held-out sets use keys that training never draws
+WIDTHS = (16, 32, 64, 96)  # conv channels of a new model (the shipped weights' sizes)
+HIDDEN = 64  # dense units of a new model
 
 
 # ----------------------------------------------------------------------------- model
@@ -63,7 +65,7 @@ TEST_SEED_OFFSET = 1_000_003  # held-out sets use keys that training never draws
 class CrackCNN(nnx.Module):
     """Small conv net: grey tiles ``(N, t, t)`` in [0, 1] -> crack logits ``(N,)``."""
 
-    def __init__(self, tile_px: int = TILE_PX, widths=(16, 32, 64, 96), hidden: int = 64, *, rngs: nnx.Rngs):
+    def __init__(self, tile_px: int = TILE_PX, widths=WIDTHS, hidden: int = HIDDEN, *, rngs: nnx.Rngs):
         self.tile_px = tile_px
         self.widths = tuple(widths)
         w1, w2, w3, w4 = self.widths
@@ -516,8 +518,8 @@ def train(
     data_cache: str | Path | None = None,
     dump_test: str | Path | None = None,
     init: str | Path | None = None,
-    widths: tuple[int, int, int, int] = (16, 32, 64, 96),
-    hidden: int = 64,
+    widths: tuple[int, int, int, int] = WIDTHS,
+    hidden: int = HIDDEN,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -526,9 +528,8 @@ def train(
     ``lax.scan`` on an accelerator, one jitted call per step on the CPU (where XLA runs the
     step several times slower inside a scan); a tqdm bar shows the running loss. With
     ``time_budget_s`` the number of steps is cut (after timing the first chunks) so training
-    ends within the budget;
-    the learning-rate schedule follows the revised length. The held-out test set is
-    rendered from keys that training never draws.
+    ends within the budget; the learning-rate schedule follows the revised length. The
+    held-out test set is rendered from keys that training never draws.
 
     With ``data_tiles > 0`` (for CPUs, where rendering dominates) a fixed set of that
     many tiles is rendered first (no motion blur; ambiguous tiles dropped) and the steps
@@ -850,11 +851,11 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument(
         "--widths",
         type=_widths,
-        default=(16, 32, 64, 96),
+        default=WIDTHS,
         help="conv channels of a new model, 4 comma-separated ints (--init keeps its own)",
     )
     t.add_argument(
-        "--hidden", type=_positive_int, default=64, help="dense layer size of a new model (--init keeps its own)"
+        "--hidden", type=_positive_int, default=HIDDEN, help="dense layer size of a new model (--init keeps its own)"
     )
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
