@@ -99,6 +99,16 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
         assert "--widths" in capsys.readouterr().err
 
 
+def test_eval_help_states_the_tile_rules(capsys):
+    """`cnn eval --help` prints both labelling rules as written (argparse does not %-format a
+    description, so a doubled '%%' would be printed as it is)."""
+    with pytest.raises(SystemExit):
+        cnn.main(["cnn", "eval", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "a pixel >= 30% covered" in text and "%%" not in text
+    assert "ceil(20 * tile / 64)" in text and "ambiguous and left out" in text
+
+
 def test_binary_metrics_hand_computed():
     y = np.array([1, 1, 1, 0, 0, 0, 0, 1])
     p = np.array([0.9, 0.6, 0.2, 0.1, 0.7, 0.3, 0.0, 0.5])

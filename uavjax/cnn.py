@@ -865,7 +865,7 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         description=(
             "Without --images: render fresh frames (default camera, 2-6 m stand-off), cut the centred 32 px "
             "tile grid and label tiles from the rendered crack coverage (crack: >= 5 px covered and a "
-            "pixel >= 30%% covered; clean: < 0.5 px; else ambiguous, left out). With --images DIR --masks "
+            "pixel >= 30% covered; clean: < 0.5 px; else ambiguous, left out). With --images DIR --masks "
             "DIR: real photographs (any format opencv reads, converted to grey with BGR2GRAY), masks are "
             "same-stem PNGs (non-zero = crack); tiles of --tile px are cut on the centred grid and resized "
             "to the model's tile size; a tile is 'crack' when its mask has >= ceil(20 * tile / 64) crack "
