@@ -863,14 +863,15 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         "eval",
         help="accuracy on rendered frames or on real photographs",
         description=(
-            "Without --images: render fresh frames (default camera, 2-6 m stand-off), cut the centred 32 px "
-            "tile grid and label tiles from the rendered crack coverage (crack: >= 5 px covered and a "
-            "pixel >= 30% covered; clean: < 0.5 px; else ambiguous, left out). With --images DIR --masks "
-            "DIR: real photographs (any format opencv reads, converted to grey with BGR2GRAY), masks are "
-            "same-stem PNGs (non-zero = crack); tiles of --tile px are cut on the centred grid and resized "
-            "to the model's tile size; a tile is 'crack' when its mask has >= ceil(20 * tile / 64) crack "
-            "pixels (20 at 64 px, 10 at 32 px), 'clean' when it has none; tiles in between are ambiguous "
-            "and left out."
+            f"Without --images: render fresh frames (default camera, 2-6 m stand-off), cut the centred "
+            f"{TILE_PX} px tile grid and label tiles from the rendered crack coverage (crack: >= "
+            f"{LABEL_MIN_COV:g} px covered and a pixel >= {LABEL_MIN_PEAK:.0%} covered; clean: < "
+            f"{LABEL_CLEAN_COV:g} px; else ambiguous, left out). With --images DIR --masks DIR: real "
+            "photographs (any format opencv reads, converted to grey with BGR2GRAY), masks are same-stem "
+            "PNGs (non-zero = crack); tiles of --tile px are cut on the centred grid and resized to the "
+            f"model's tile size; a tile is 'crack' when its mask has >= ceil({REAL_MIN_PX_AT_64} * tile / 64) "
+            f"crack pixels ({real_min_crack_px(64)} at 64 px, {real_min_crack_px(32)} at 32 px), 'clean' "
+            "when it has none; tiles in between are ambiguous and left out."
         ),
     )
     e.add_argument("--images", help="folder of real photographs")
