@@ -155,8 +155,16 @@ def test_crack_mask_lands_where_the_polyline_projects():
     assert mask[dmin < 0.5].mean() > 0.3
 
 
+def _rect_scene_of_kind(brick: bool, seed=7, **kw):
+    """The first ``_rect_scene`` from ``seed`` on whose look is (or is not) brick."""
+    while (int(walls.wall_look(_rect_scene(seed, **kw).texture_seed).kind) == 3) != brick:
+        seed += 1
+    return _rect_scene(seed, **kw)
+
+
 def test_crack_polyline_matches_scene_parameters():
-    s = _rect_scene(seed=7, n_cracks=3, len_m=1.5)
+    s = _rect_scene_of_kind(False, n_cracks=3, len_m=1.5)  # random-walk cracks (brick ones may follow joints)
+    assert not np.any(np.asarray(walls.crack_geometry(s).stepped))
     uv, valid = walls.crack_polyline_uv(s)
     stem = np.asarray(uv[:, : walls.STEM_PTS])
     ends = stem[:, -1] - stem[:, 0]
@@ -187,6 +195,69 @@ def test_crack_polyline_matches_scene_parameters():
     _, v3 = walls.crack_polyline_w(s3)
     assert not np.any(np.asarray(v3[1]))
     assert np.isinf(float(walls.distance_to_cracks(s3, pts[1, 3])[1]))
+
+
+def test_cracks_on_brick_follow_the_mortar_joints():
+    s = _rect_scene_of_kind(True, n_cracks=8, len_m=1.3)
+    s = s.replace(crack_angle_rad=jnp.linspace(-1.5, 1.5, 8))
+    look = walls.wall_look(s.texture_seed)
+    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
+    g = walls.crack_geometry(s)
+    stepped = np.asarray(g.stepped)
+    assert 0 < stepped.sum() < 8  # step_p = 0.65 per crack
+    for c in np.nonzero(stepped)[0]:
+        p = np.asarray(g.uv_m[c])[np.asarray(g.valid[c])]
+        d = np.diff(p, axis=0)
+        assert np.all(np.min(np.abs(d), axis=1) < 1e-5)  # only horizontal and vertical runs
+        # every vertex lies on a bed joint's centre line (v = k pv) ...
+        np.testing.assert_allclose(p[:, 1] / pv, np.round(p[:, 1] / pv), atol=1e-4)
+        # ... and every vertical run goes up a head joint of its course (u = m pu - (k odd) pu / 2)
+        for a, b in zip(p[:-1], p[1:], strict=True):
+            if abs(b[1] - a[1]) > 1e-6:
+                row = int(round(min(a[1], b[1]) / pv))
+                x = (a[0] + 0.5 * pu * (row % 2)) / pu
+                assert abs(x - round(x)) < 1e-4
+        # it spans the scene's length and angle, centred on the scene's crack centre
+        ang, ln = float(s.crack_angle_rad[c]), float(s.crack_len_m[c])
+        ext = p.max(0) - p.min(0)
+        np.testing.assert_allclose(ext[0], abs(ln * math.cos(ang)), atol=pu)
+        np.testing.assert_allclose(ext[1], abs(ln * math.sin(ang)), atol=pv)
+        np.testing.assert_allclose(0.5 * (p.min(0) + p.max(0)), np.asarray(s.crack_uv_m[c]), atol=max(pu, pv))
+        np.testing.assert_allclose(float(np.max(g.width_m[c])), float(s.crack_width_m[c]), rtol=1e-5)
+    # never on other materials
+    assert not np.any(np.asarray(walls.crack_geometry(_rect_scene_of_kind(False, n_cracks=8)).stepped))
+
+
+def test_brick_relief_lights_top_arrises_and_chips_edges():
+    look = walls.wall_look(_rect_scene_of_kind(True).texture_seed)
+    look = look.replace(win_on=False, stain_amp=0.0, streak_amp=0.0, spall_p=0.0, joint_shadow=0.0, mottle_amp=0.0)
+    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
+    m, aw = float(look.mortar_m), 0.006
+    rng = np.random.default_rng(0)
+    k = rng.integers(5, 40, 3000)
+    u = rng.uniform(1.0, 9.0, 3000)
+    xs = u + 0.5 * pu * (k % 2)  # the course above bed joint k; stay off its head joints
+    off_head = np.abs(xs - np.round(xs / pu) * pu) > m + 0.03
+    u, k = u[off_head], k[off_head]
+
+    def alb(lk, dv):
+        v = jnp.asarray(k * pv + dv, jnp.float32)
+        e, uu, sg = jnp.zeros(len(u), jnp.int32), jnp.asarray(u, jnp.float32), jnp.full(len(u), 2e-4)
+        return np.asarray(walls.wall_albedo(lk, e, uu, v, sg, 20.0, 10.0)[0])
+
+    flat = look.replace(arris_c=0.0, chip_m=0.0)
+    lit = flat.replace(arris_c=0.4, arris_w_m=aw)
+    at = 0.5 * m + 0.5 * aw
+    # the top arris of the course below a joint is lighter than the bottom arris of the course above
+    top, bottom = alb(lit, -at) / alb(flat, -at), alb(lit, at) / alb(flat, at)
+    np.testing.assert_allclose(np.median(top), 1.4, atol=0.05)
+    np.testing.assert_allclose(np.median(bottom), 0.6, atol=0.05)
+    # chipping darkens part of the band beside the joint (chip_shade 0.5), not the brick face beyond it
+    chipped = flat.replace(chip_m=0.008, chip_freq=80.0, chip_shade=0.5)
+    near = alb(chipped, 0.5 * m + 0.004) / alb(flat, 0.5 * m + 0.004)
+    far = alb(chipped, 0.5 * m + 0.03) / alb(flat, 0.5 * m + 0.03)
+    assert 0.15 < np.mean(near < 0.75) < 0.85
+    np.testing.assert_allclose(far, 1.0, atol=1e-3)
 
 
 def test_line_coverage_conserves_area():

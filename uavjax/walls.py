@@ -19,7 +19,9 @@ its mid-point sits at ``crack_uv_m``) and up to ``N_BRANCHES`` branches of
 ``BRANCH_PTS`` points leaving the stem at random points. The polylines are
 packed into ``N_PTS`` points per crack; a point-validity mask separates them:
 a segment joins points ``i`` and ``i+1`` exactly when both are valid. Widths
-taper to zero at the tips; ``crack_width_m`` is the maximum.
+taper to zero at the tips; ``crack_width_m`` is the maximum. On brick walls a crack
+follows the mortar joints instead (with the look's ``step_p``): a stair-stepped or toothed
+polyline through the head and bed joints, using all ``N_PTS`` points.
 """
 
 from __future__ import annotations
@@ -221,6 +223,14 @@ class WallLook:
     sun_ratio: jax.Array  # () direct sun irradiance / sky irradiance (0: overcast)
     ground_base: jax.Array  # () ground albedo
     ground_amp: jax.Array  # () ground texture amplitude
+    chip_m: jax.Array  # () m, depth of the chipping of brick edges (irregular arrises)
+    chip_freq: jax.Array  # () 1/m, frequency of the chipping along an edge
+    chip_shade: jax.Array  # () albedo of a chipped (recessed, fractured) edge relative to the brick face
+    arris_c: jax.Array  # () relief shading of the brick arrises: top edges lighter, bottom edges darker
+    arris_w_m: jax.Array  # () m, width of a shaded arris
+    arris_lr: jax.Array  # () in [-1, 1], the same for the left / right edges (side light)
+    mottle_amp: jax.Array  # () relative mottling of brick faces (15..120 cycles/m)
+    step_p: jax.Array  # () probability that a crack follows the mortar joints (brick only, else 0)
 
 
 def wall_look(texture_seed: jax.Array) -> WallLook:
@@ -277,7 +287,21 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         sun_ratio=jnp.where(P() < 0.3, 0.0, U(0.5, 4.0)),
         ground_base=U(0.08, 0.35),
         ground_amp=U(0.1, 0.4),
+        # drawn last, so the looks of session 13 and before are unchanged by these fields
+        chip_m=U(0.0, 0.012) * (P() < 0.8),
+        chip_freq=U(40.0, 160.0),
+        chip_shade=U(0.45, 1.1),
+        arris_c=U(0.0, 0.5) * (P() < 0.8),
+        arris_w_m=U(0.002, 0.01),
+        arris_lr=U(-1.0, 1.0),
+        mottle_amp=U(0.0, 0.25),
+        step_p=jnp.where(is_brick, 0.65, 0.0),
     )
+
+
+def brick_pitch_m(look: WallLook) -> tuple[jax.Array, jax.Array]:
+    """Brick course pitch ``pv`` (height + bed joint) and bond pitch ``pu`` (length + head joint), m."""
+    return look.brick_h_m + look.mortar_m, look.brick_l_m + look.mortar_m
 
 
 def sun_dir_w(look: WallLook) -> jax.Array:
@@ -334,18 +358,30 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     stucco = fbm(x, y, seed + jnp.uint32(555), sg, 20.0, 3, 0.6)
     a_plaster = a * (1.0 + 0.12 * stucco)
 
-    # brick, running bond
-    pv = look.brick_h_m + look.mortar_m
-    pu = look.brick_l_m + look.mortar_m
+    # brick, running bond (joints centred on v = k pv and, in row r, on u = m pu - (r odd) pu / 2),
+    # with relief: chipped, irregular brick edges and arrises lit from above (sky) and one side
+    pv, pu = brick_pitch_m(look)
     row = jnp.floor(y / pv).astype(jnp.int32)
     xs = x + jnp.where(row % 2 == 1, 0.5 * pu, 0.0)
     col = jnp.floor(xs / pu).astype(jnp.int32)
-    mh = line_coverage(_periodic_dist(y, pv), look.mortar_m, sg)
-    mv = line_coverage(_periodic_dist(xs, pu), look.mortar_m, sg)
+    yy = y - jnp.round(y / pv) * pv  # signed offset from the nearest bed joint's centre line
+    xx = xs - jnp.round(xs / pu) * pu  # ... and head joint's
+    chip = look.chip_m * aa_gain(look.chip_freq, sg)
+    chip = chip * jnp.maximum(gnoise(x * look.chip_freq, y * look.chip_freq, seed + jnp.uint32(10)) + 0.2, 0.0)
+    mh = line_coverage(jnp.abs(yy), look.mortar_m, sg)
+    mv = line_coverage(jnp.abs(xx), look.mortar_m, sg)
     mcov = jnp.maximum(mh, mv)
+    w_chip = look.mortar_m + 2.0 * chip
+    ccov = jnp.maximum(line_coverage(jnp.abs(yy), w_chip, sg), line_coverage(jnp.abs(xx), w_chip, sg))
+    ccov = jnp.maximum(ccov - mcov, 0.0)  # chipped brick edge beside the joint
     brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
+    face = a * brick_tone * (1.0 + look.mottle_amp * fbm(x, y, seed + jnp.uint32(11), sg, 15.0, 4, 0.4))
+    edge = 0.5 * look.mortar_m + chip + 0.5 * look.arris_w_m
+    ah = line_coverage(jnp.abs(jnp.abs(yy) - edge), look.arris_w_m, sg) * -jnp.sign(yy)
+    av = line_coverage(jnp.abs(jnp.abs(xx) - edge), look.arris_w_m, sg) * jnp.sign(xx) * look.arris_lr
+    face = face * (1.0 + look.arris_c * (ah + av))
     mortar = look.base * look.mortar_rel * (1.0 + 0.3 * fbm(x, y, seed + jnp.uint32(3), sg, 60.0, 2, 0.5))
-    a_brick = (a * brick_tone) * (1.0 - mcov) + mortar * mcov
+    a_brick = face * (1.0 - mcov - ccov) + face * look.chip_shade * ccov + mortar * mcov
     # recessed joints: the brick above shades the top of each bed joint
     shade_w = look.mortar_m * look.joint_shadow
     dtop = _periodic_dist(y, pv, 0.5 * look.mortar_m - 0.5 * shade_w)
@@ -422,6 +458,7 @@ class CrackGeom:
     wiggle_m: jax.Array  # (C,) m, amplitude of the sub-segment jaggedness
     wiggle_freq: jax.Array  # (C,) 1/m
     seed: jax.Array  # (C,) uint32
+    stepped: jax.Array  # (C,) bool, the crack follows the mortar joints of a brick wall
 
 
 def _walk(rng: _Rng, n_seg: int, heading0, turn_sigma):
@@ -494,9 +531,54 @@ def _one_crack(seed, center_uv, length, width, angle, present):
     )
 
 
+def _stepped_crack(seed, center_uv, length, width, angle, present, pv, pu):
+    """A crack through the mortar joints of running-bond brick: one polyline of ``N_PTS`` points.
+
+    It climbs course by course: up a head joint, along the bed joint to the head joint of the next
+    course nearest the line from ``center_uv - d/2`` to ``center_uv + d/2`` (``d``: the scene's
+    length and angle), so steep cracks come out toothed and shallow ones stair-stepped; it starts
+    and ends on a bed joint at the line's two ``u`` ends. At most ``(N_PTS - 2) // 2`` vertical
+    steps: a crack of more courses steps several at a time (straight up through the bricks between).
+    """
+    rng = _Rng(seed, 3)
+    n_max = (N_PTS - 2) // 2
+    du = length * jnp.cos(angle) * jnp.where(jnp.sin(angle) < 0, -1.0, 1.0)  # walk upwards
+    dv = jnp.abs(length * jnp.sin(angle))
+    k = jnp.maximum(1.0, jnp.ceil(dv / pv / n_max))  # courses per vertical step
+    n_s = jnp.clip(jnp.round(dv / pv / k), 1, n_max).astype(jnp.int32)
+    v0 = jnp.round((center_uv[1] - 0.5 * n_s * k * pv) / pv) * pv
+    u_s = center_uv[0] - 0.5 * du
+    i = jnp.arange(n_max)
+    v_i = v0 + i * k * pv
+    off = jnp.where(jnp.round(v_i / pv).astype(jnp.int32) % 2 == 1, 0.5 * pu, 0.0)
+    u_t = u_s + (i + 0.5) / n_s * du
+    h_i = jnp.round((u_t + off) / pu) * pu - off  # nearest head joint of the course above v_i
+    steps = jnp.stack([jnp.stack([h_i, v_i], -1), jnp.stack([h_i, v_i + k * pv], -1)], 1).reshape(-1, 2)
+    end = jnp.stack([u_s + du, v0 + n_s * k * pv])
+    pts = jnp.concatenate([jnp.stack([u_s, v0])[None], steps, end[None], end[None]])  # (N_PTS, 2)
+    j = jnp.arange(N_PTS)
+    n_pts = 2 * n_s + 2
+    pts = jnp.where((j >= n_pts - 1)[:, None], end, pts)
+    valid = (j < n_pts) & present
+    seg = jnp.linalg.norm(pts[1:] - pts[:-1], axis=-1)
+    arc = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
+    t = arc / jnp.maximum(arc[n_pts - 1], 1e-9)
+    jitter = 1.0 + 0.2 * rng.uniform((N_PTS,), -1.0, 1.0)
+    w = jnp.sqrt(jnp.clip(3.0 * jnp.sin(jnp.pi * jnp.clip(t, 0.0, 1.0)), 0.0, 1.0)) * jitter
+    w = jnp.where((j > 0) & (j < n_pts - 1), w, 0.0)
+    w = w / jnp.maximum(jnp.max(w), 1e-9) * width
+    depth = jnp.clip(0.7 + 0.2 * rng.uniform() + 6.0 * width, 0.7, 0.97)
+    wig = (0.15 * width + 0.0008) * rng.uniform((), 0.5, 1.0)
+    return pts, w, arc, valid, depth, wig, jnp.float32(1.0 / 0.03)
+
+
 def crack_geometry(scene: Scene) -> CrackGeom:
-    """Polylines, widths and appearance of one world's cracks (deterministic from the seeds)."""
-    uv, w, arc, valid, depth, wig, wfreq = jax.vmap(_one_crack)(
+    """Polylines, widths and appearance of one world's cracks (deterministic from the seeds).
+
+    On brick walls a crack follows the mortar joints (:func:`_stepped_crack`) with the look's
+    ``step_p``; otherwise it is a random-walk stem with branches (:func:`_one_crack`).
+    """
+    args = (
         scene.crack_seed,
         scene.crack_uv_m,
         scene.crack_len_m,
@@ -504,6 +586,13 @@ def crack_geometry(scene: Scene) -> CrackGeom:
         scene.crack_angle_rad,
         scene.crack_mask,
     )
+    look = wall_look(scene.texture_seed)
+    pv, pu = brick_pitch_m(look)
+    walk = jax.vmap(_one_crack)(*args)
+    step = jax.vmap(_stepped_crack, in_axes=(0, 0, 0, 0, 0, 0, None, None))(*args, pv, pu)
+    stepped = hash01(jnp.asarray(scene.crack_seed, jnp.int32), jnp.int32(4), jnp.uint32(0x5EED)) < look.step_p
+    pick = lambda a, b: jnp.where(stepped.reshape((-1,) + (1,) * (a.ndim - 1)), b, a)  # noqa: E731
+    uv, w, arc, valid, depth, wig, wfreq = (pick(a, b) for a, b in zip(walk, step, strict=True))
     return CrackGeom(
         uv_m=uv,
         width_m=w,
@@ -513,6 +602,7 @@ def crack_geometry(scene: Scene) -> CrackGeom:
         wiggle_m=wig,
         wiggle_freq=wfreq,
         seed=jnp.asarray(scene.crack_seed, jnp.uint32),
+        stepped=stepped,
     )
 
 
