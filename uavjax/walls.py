@@ -568,8 +568,8 @@ def _stepped_crack(seed, center_uv, length, width, angle, present, pv, pu):
     w = jnp.where((j > 0) & (j < n_pts - 1), w, 0.0)
     w = w / jnp.maximum(jnp.max(w), 1e-9) * width
     depth = jnp.clip(0.7 + 0.2 * rng.uniform() + 6.0 * width, 0.7, 0.97)
-    wig = (0.15 * width + 0.0008) * rng.uniform((), 0.5, 1.0)
-    return pts, w, arc, valid, depth, wig, jnp.float32(1.0 / 0.03)
+    wig = (0.15 * width + 0.0008) * rng.uniform((), 0.5, 1.0)  # straight-edged: small jaggedness ...
+    return pts, w, arc, valid, depth, wig, jnp.float32(1.0 / 0.03)  # ... every ~3 cm along the joint
 
 
 def crack_geometry(scene: Scene) -> CrackGeom:
