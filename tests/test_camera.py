@@ -260,6 +260,114 @@ def test_brick_relief_lights_top_arrises_and_chips_edges():
     np.testing.assert_allclose(far, 1.0, atol=1e-3)
 
 
+def _relief_look(**kw):
+    """A brick look stripped of everything but its joints (recessed 8 mm, 12 mm wide) and flat faces."""
+    look = walls.wall_look(_rect_scene_of_kind(True).texture_seed)
+    flat = dict(win_on=False, stain_amp=0.0, streak_amp=0.0, spall_p=0.0, joint_shadow=0.0, mottle_amp=0.0)
+    flat.update(arris_c=0.0, chip_m=0.0, recess_m=0.008, mortar_m=0.012, brick_tone_amp=0.0, grain_amp=0.0)
+    flat.update(tone_amp=0.0, pore_amp=0.0, speckle_amp=0.0, shadow_amp=0.0)
+    return look.replace(**{**flat, **kw})
+
+
+def _course_points(look, n, dv=0.0, du=None, seed=0, rows=(5, 40), u_range=(1.0, 9.0)):
+    """``n`` wall points (u, v) at offset ``dv`` from bed joints (or ``du`` from head joints, mid-course)."""
+    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
+    rng = np.random.default_rng(seed)
+    k = rng.integers(*rows, n)
+    if du is None:
+        u = rng.uniform(*u_range, n)
+        xs = u + 0.5 * pu * (k % 2)
+        keep = np.abs(xs - np.round(xs / pu) * pu) > 0.03  # off the head joints
+        return u[keep], k[keep] * pv + dv
+    j = rng.integers(int(np.ceil(u_range[0] / pu)) + 1, int(u_range[1] / pu), n)
+    return j * pu - 0.5 * pu * (k % 2) + du, (k + 0.5) * pv
+
+
+def test_brick_relief_slopes_and_joint_shadows():
+    look = _relief_look()
+    m, rec = 0.012, 0.008
+
+    def relief(u, v, sun, sg=2e-4, lk=look):
+        e, sgv = jnp.zeros(len(u), jnp.int32), jnp.full(len(u), sg)
+        su = jnp.broadcast_to(jnp.asarray(sun, jnp.float32) / np.linalg.norm(sun), (len(u), 3))
+        return [np.asarray(a) for a in walls.brick_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, su)]
+
+    h = lambda u, v, sg: np.asarray(  # noqa: E731
+        walls.brick_height_m(look, jnp.zeros(len(u), jnp.int32), jnp.asarray(u), jnp.asarray(v), jnp.full(len(u), sg))
+    )
+    # the joints lie recess_m behind the brick face
+    u, v = _course_points(look, 500)
+    np.testing.assert_allclose(h(u, v, 2e-4), -rec, atol=1e-5)
+    np.testing.assert_allclose(h(u, v + 0.5 * float(walls.brick_pitch_m(look)[0]), 2e-4), 0.0, atol=1e-6)
+    # slopes are the derivatives of the filtered height (central differences, 2 mm footprint, below the cap)
+    rng = np.random.default_rng(3)
+    u, v = rng.uniform(1.0, 9.0, 2000).astype(np.float32), rng.uniform(1.0, 5.0, 2000).astype(np.float32)
+    gu, gv, _ = relief(u, v, [0, 0, 1], sg=2e-3)
+    eps = 2e-4
+    fd_u = (h(u + eps, v, 2e-3) - h(u - eps, v, 2e-3)) / (2 * eps)
+    fd_v = (h(u, v + eps, 2e-3) - h(u, v - eps, 2e-3)) / (2 * eps)
+    assert np.abs(fd_v).max() > 1.0  # the points do cross joint edges
+    # (all but the few points on a kink: where a bed and a head joint meet, max() of their coverages)
+    assert np.mean(np.abs(gu - fd_u) < 0.05) > 0.995 and np.mean(np.abs(gv - fd_v) < 0.05) > 0.995
+    assert np.median(np.abs(gv - fd_v)[np.abs(fd_v) > 0.5]) < 0.01
+    # a sharp footprint: slopes capped at MAX_RELIEF_SLOPE
+    gu, gv, _ = relief(u, v, [0, 0, 1], sg=1e-5)
+    assert np.hypot(gu, gv).max() <= walls.MAX_RELIEF_SLOPE + 1e-4
+    # sun from above (v) at tan = 0.5 off the normal: the bed joint's top 4 mm lie in the arris' shadow
+    sun_up = [0.0, 0.5, 1.0]
+    assert relief(*_course_points(look, 300, dv=0.5 * m - 0.002), sun_up)[2].max() < 0.02
+    assert relief(*_course_points(look, 300, dv=0.5 * m - 0.006), sun_up)[2].min() > 0.98
+    assert relief(*_course_points(look, 300, dv=0.5 * m - 0.002), [0.0, 0.0, 1.0])[2].min() > 0.98
+    # sun from +u: the +u side of each head joint is shaded, the -u side lit; from -u the reverse
+    for side in (1.0, -1.0):
+        sun = [side * 0.5, 0.0, 1.0]
+        assert relief(*_course_points(look, 300, du=side * (0.5 * m - 0.002)), sun)[2].max() < 0.02
+        assert relief(*_course_points(look, 300, du=-side * (0.5 * m - 0.002)), sun)[2].min() > 0.98
+    # other materials: no relief
+    other = walls.wall_look(_rect_scene_of_kind(False).texture_seed).replace(recess_m=0.008)
+    gu, gv, f = relief(u, v, sun_up, lk=other)
+    assert not gu.any() and not gv.any() and np.all(f == 1.0)
+
+
+def test_brick_joint_edges_shade_with_the_light():
+    """The camera's shading normal: arrises facing the sky or the sun are brighter than those facing away."""
+    s = _rect_scene_of_kind(True).replace(crack_mask=jnp.zeros(1, bool))
+    _, _, _, tangent, normal, _ = wall_frames(s.fp_xy_w, s.fp_mask)
+    e, m, eps = 0, 0.012, 0.001  # eps: one footprint std outside the joint
+    t_u = np.array([*np.asarray(tangent[e]), 0.0])
+    n_w = np.array([*np.asarray(normal[e]), 0.0])
+    geom = walls.crack_geometry(s)
+    cfg = CFG_CLEAN.replace(width_px=420, hfov_deg=40.0)  # 1.7 mm/px at 1 m: footprint std ~1 mm
+    where = dict(rows=(12, 16), u_range=(1.0, 2.2))
+
+    def radiance(look, u, v):
+        pts = walls.wall_to_world(s, jnp.full(len(u), e), jnp.stack([jnp.asarray(u), jnp.asarray(v)], -1))
+        origin = jnp.asarray(np.mean(np.asarray(pts), 0) + 1.0 * n_w, jnp.float32)
+        d = pts - origin
+        rad, _, hit, _, _ = camera._shade(cfg, s, look, geom, origin, d / jnp.linalg.norm(d, axis=-1)[:, None])
+        assert np.all(np.asarray(hit.code) == e)
+        return np.asarray(rad)
+
+    def sun_look(sun_uvn, ratio=2.0):
+        sw = np.asarray(sun_uvn, float) / np.linalg.norm(sun_uvn)
+        sw = sw[0] * t_u + sw[1] * np.array([0.0, 0.0, 1.0]) + sw[2] * n_w
+        az, el = float(np.arctan2(sw[1], sw[0])), float(np.arcsin(sw[2]))
+        return _relief_look(sun_ratio=ratio, sun_az_rad=az, sun_el_rad=el)
+
+    # overcast: the top arris of the course below a bed joint (facing up) sees more sky than the
+    # bottom arris of the course above it (facing down)
+    lk = sun_look([0.0, 0.3, 1.0], ratio=0.0)
+    up = radiance(lk, *_course_points(lk, 400, dv=-(0.5 * m + eps), seed=1, **where))
+    down = radiance(lk, *_course_points(lk, 400, dv=0.5 * m + eps, seed=1, **where))
+    assert np.median(up) > 1.1 * np.median(down)
+    # sun low from -u: the arris on the +u side of a head joint faces -u and is lit, the other is not
+    for side in (-1.0, 1.0):
+        lk = sun_look([side * 1.0, 0.0, 0.6])
+        toward = radiance(lk, *_course_points(lk, 400, du=-side * (0.5 * m + eps), seed=2, **where))
+        away = radiance(lk, *_course_points(lk, 400, du=side * (0.5 * m + eps), seed=2, **where))
+        assert np.median(toward) > 1.2 * np.median(away)
+
+
 def test_line_coverage_conserves_area():
     d = np.linspace(-0.2, 0.2, 40001)
     step = d[1] - d[0]

@@ -305,7 +305,7 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     code = hit.code
     on_wall = code >= 0
 
-    a_wall, sun_f = walls.wall_albedo(
+    a_wall, sun_f, relief_w = walls.wall_albedo(
         look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, hit.wall_len_m, scene.height_m
     )
     cov, dark, width = walls.crack_coverage(geom, scene.crack_wall, code, hit.u_m, hit.v_m, sigma)
@@ -316,9 +316,18 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     sun_f = jnp.where(on_wall, sun_f, 1.0)
 
     sun = walls.sun_dir_w(look)
-    nz = hit.normal_w[:, 2]
+    # brick relief: shading normal from the recessed joints' slopes, and their cast shadows
+    n_w = hit.normal_w
+    t_u = jnp.stack([-n_w[:, 1], n_w[:, 0], jnp.zeros_like(n_w[:, 0])], -1)  # wall u direction (scene.wall_frames)
+    sun_uvn = jnp.stack([t_u @ sun, jnp.broadcast_to(sun[2], n_w[:, 0].shape), n_w @ sun], -1)
+    gu, gv, sun_relief = walls.brick_relief(look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, sun_uvn)
+    gu, gv, sun_relief = gu * relief_w, gv * relief_w, 1.0 - (1.0 - sun_relief) * relief_w
+    n_s = n_w - gu[:, None] * t_u - gv[:, None] * jnp.array([0.0, 0.0, 1.0])
+    n_s = jnp.where((on_wall & (look.kind == 3))[:, None], n_s / jnp.linalg.norm(n_s, axis=-1, keepdims=True), n_w)
+    sun_f = jnp.where(on_wall, sun_f * sun_relief, sun_f)
+    nz = n_s[:, 2]
     e_amb = 0.5 * (1.0 + nz) + 0.5 * (1.0 - nz) * look.ground_base * (1.0 + look.sun_ratio * jnp.sin(look.sun_el_rad))
-    lam = jnp.maximum(jnp.sum(hit.normal_w * sun, -1), 0.0)
+    lam = jnp.maximum(jnp.sum(n_s * sun, -1), 0.0)
     start = hit.point_w + 2e-3 * hit.normal_w
     shadow = _any_box_hit(start, sun, scene.box_center_w, scene.box_half_m, scene.box_mask)
     if scene.obs_box_center_w.shape[0] > 0:

@@ -231,6 +231,7 @@ class WallLook:
     arris_lr: jax.Array  # () in [-1, 1], the same for the left / right edges (side light)
     mottle_amp: jax.Array  # () relative mottling of brick faces (15..120 cycles/m)
     step_p: jax.Array  # () probability that a crack follows the mortar joints (brick only, else 0)
+    recess_m: jax.Array  # () m, depth of the mortar joints behind the brick face (relief shading)
 
 
 def wall_look(texture_seed: jax.Array) -> WallLook:
@@ -296,6 +297,7 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         arris_lr=U(-1.0, 1.0),
         mottle_amp=U(0.0, 0.25),
         step_p=jnp.where(is_brick, 0.65, 0.0),
+        recess_m=U(0.002, 0.012) * (P() < 0.85),  # drawn after session 14's fields
     )
 
 
@@ -308,6 +310,33 @@ def sun_dir_w(look: WallLook) -> jax.Array:
     """Unit vector towards the sun, world frame, (3,)."""
     ce = jnp.cos(look.sun_el_rad)
     return jnp.stack([ce * jnp.cos(look.sun_az_rad), ce * jnp.sin(look.sun_az_rad), jnp.sin(look.sun_el_rad)])
+
+
+def _wall_seed(look: WallLook, wall_idx) -> jax.Array:
+    e = jnp.asarray(wall_idx, jnp.int32)
+    return look.seed ^ (e.astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
+
+
+def _brick_joints(look: WallLook, seed, x, y, sg):
+    """Running-bond geometry at wall points ``(x, y) (...)`` m: joints centred on ``v = k pv`` and, in
+    row r, on ``u = m pu - (r odd) pu / 2``.
+
+    Returns row, col (...) int32; yy, xx (...) m signed offsets from the nearest bed / head joint's
+    centre line; chip (...) m, the local chipping width of the brick edge; mcov, ccov (...) coverage of
+    the mortar joint and of the chipped band beside it.
+    """
+    pv, pu = brick_pitch_m(look)
+    row = jnp.floor(y / pv).astype(jnp.int32)
+    xs = x + jnp.where(row % 2 == 1, 0.5 * pu, 0.0)
+    col = jnp.floor(xs / pu).astype(jnp.int32)
+    yy = y - jnp.round(y / pv) * pv
+    xx = xs - jnp.round(xs / pu) * pu
+    chip = look.chip_m * aa_gain(look.chip_freq, sg)
+    chip = chip * jnp.maximum(gnoise(x * look.chip_freq, y * look.chip_freq, seed + jnp.uint32(10)) + 0.2, 0.0)
+    mcov = jnp.maximum(line_coverage(jnp.abs(yy), look.mortar_m, sg), line_coverage(jnp.abs(xx), look.mortar_m, sg))
+    w_chip = look.mortar_m + 2.0 * chip
+    ccov = jnp.maximum(line_coverage(jnp.abs(yy), w_chip, sg), line_coverage(jnp.abs(xx), w_chip, sg))
+    return row, col, yy, xx, chip, mcov, jnp.maximum(ccov - mcov, 0.0)
 
 
 # ----------------------------------------------------------------------------- wall albedo
@@ -325,10 +354,12 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
       height_m: () m, building height.
 
     Returns:
-      albedo (...) in [0, 1], sun_factor (...) in [0, 1] (multiplies direct sun only).
+      albedo (...) in [0, 1], sun_factor (...) in [0, 1] (multiplies direct sun only), and
+      relief_w (...) in [0, 1]: the part of the footprint that is bare wall (not window, not spall),
+      which carries the brick relief of :func:`brick_relief`.
     """
     e = jnp.asarray(wall_idx, jnp.int32)
-    seed = look.seed ^ (e.astype(jnp.uint32) * jnp.uint32(0x9E3779B9))
+    seed = _wall_seed(look, e)
     x, y, sg = u_m, v_m, sigma_m
 
     a = look.base * (1.0 + look.tone_amp * 2.0 * fbm(x, y, seed, sg, 0.25, 3, 0.5))
@@ -358,22 +389,9 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     stucco = fbm(x, y, seed + jnp.uint32(555), sg, 20.0, 3, 0.6)
     a_plaster = a * (1.0 + 0.12 * stucco)
 
-    # brick, running bond (joints centred on v = k pv and, in row r, on u = m pu - (r odd) pu / 2),
-    # with relief: chipped, irregular brick edges and arrises lit from above (sky) and one side
-    pv, pu = brick_pitch_m(look)
-    row = jnp.floor(y / pv).astype(jnp.int32)
-    xs = x + jnp.where(row % 2 == 1, 0.5 * pu, 0.0)
-    col = jnp.floor(xs / pu).astype(jnp.int32)
-    yy = y - jnp.round(y / pv) * pv  # signed offset from the nearest bed joint's centre line
-    xx = xs - jnp.round(xs / pu) * pu  # ... and head joint's
-    chip = look.chip_m * aa_gain(look.chip_freq, sg)
-    chip = chip * jnp.maximum(gnoise(x * look.chip_freq, y * look.chip_freq, seed + jnp.uint32(10)) + 0.2, 0.0)
-    mh = line_coverage(jnp.abs(yy), look.mortar_m, sg)
-    mv = line_coverage(jnp.abs(xx), look.mortar_m, sg)
-    mcov = jnp.maximum(mh, mv)
-    w_chip = look.mortar_m + 2.0 * chip
-    ccov = jnp.maximum(line_coverage(jnp.abs(yy), w_chip, sg), line_coverage(jnp.abs(xx), w_chip, sg))
-    ccov = jnp.maximum(ccov - mcov, 0.0)  # chipped brick edge beside the joint
+    # brick, running bond, with relief: chipped, irregular brick edges and arrises lit from above (sky)
+    # and one side (the camera adds the recessed joints' shading, :func:`brick_relief`)
+    row, col, yy, xx, chip, mcov, ccov = _brick_joints(look, seed, x, y, sg)
     brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
     face = a * brick_tone * (1.0 + look.mottle_amp * fbm(x, y, seed + jnp.uint32(11), sg, 15.0, 4, 0.4))
     edge = 0.5 * look.mortar_m + chip + 0.5 * look.arris_w_m
@@ -384,7 +402,7 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     a_brick = face * (1.0 - mcov - ccov) + face * look.chip_shade * ccov + mortar * mcov
     # recessed joints: the brick above shades the top of each bed joint
     shade_w = look.mortar_m * look.joint_shadow
-    dtop = _periodic_dist(y, pv, 0.5 * look.mortar_m - 0.5 * shade_w)
+    dtop = _periodic_dist(y, brick_pitch_m(look)[0], 0.5 * look.mortar_m - 0.5 * shade_w)
     a_brick = a_brick * (1.0 - 0.6 * line_coverage(dtop, shade_w, sg))
 
     a = jnp.select([look.kind == 0, look.kind == 1, look.kind == 2], [a_board, a_panel, a_plaster], a_brick)
@@ -430,7 +448,49 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     sh = fbm(x, y, seed + jnp.uint32(5000), sg, look.shadow_freq, 2, 0.6)
     soft = 0.02 + 2.0 * sg * look.shadow_freq
     sun_factor = 1.0 - look.shadow_amp * smoothstep(-soft, soft, sh)
-    return jnp.clip(a, 0.0, 1.0), sun_factor
+    return jnp.clip(a, 0.0, 1.0), sun_factor, (1.0 - scov) * (1.0 - outer)
+
+
+MAX_RELIEF_SLOPE = 3.0  # |grad h| cap of the filtered brick relief (a joint's side wall, ~72 deg)
+
+
+def brick_height_m(look: WallLook, wall_idx, u_m, v_m, sigma_m) -> jax.Array:
+    """Footprint-filtered relief of a brick wall (...) m along the wall's outward normal: the mortar
+    joints ``recess_m`` behind the brick face, the chipped edges beside them ``0.7 chip`` behind it."""
+    seed = _wall_seed(look, wall_idx)
+    *_, chip, mcov, ccov = _brick_joints(look, seed, u_m, v_m, sigma_m)
+    return -look.recess_m * mcov - 0.7 * chip * ccov
+
+
+def brick_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
+    """Shading terms of the brick relief at wall points (...), for the camera's shading.
+
+    Args:
+      look, wall_idx, u_m, v_m, sigma_m: as :func:`wall_albedo`.
+      sun_uvn: (..., 3) unit vector towards the sun in the wall's (u, v, outward normal) frame.
+
+    Returns:
+      dh_du, dh_dv (...) slopes of :func:`brick_height_m` (magnitude capped at ``MAX_RELIEF_SLOPE``),
+      sun_factor (...) in [0, 1]: the joints' cast shadow (the arris above a bed joint and the sun-side
+      arris of a head joint shade the recessed mortar by ``recess_m * tan`` of the sun's angle there).
+      Zero slopes and factor 1 on the other materials.
+    """
+    one = jnp.ones_like(u_m)
+    _, gu = jax.jvp(lambda x: brick_height_m(look, wall_idx, x, v_m, sigma_m), (u_m,), (one,))
+    _, gv = jax.jvp(lambda y: brick_height_m(look, wall_idx, u_m, y, sigma_m), (v_m,), (one,))
+    scale = jnp.minimum(1.0, MAX_RELIEF_SLOPE / jnp.maximum(jnp.hypot(gu, gv), 1e-9))
+    _, _, yy, xx, _, _, _ = _brick_joints(look, _wall_seed(look, wall_idx), u_m, v_m, sigma_m)
+    m = look.mortar_m
+    sn = jnp.maximum(sun_uvn[..., 2], 1e-3)
+    lv = jnp.minimum(look.recess_m * jnp.maximum(sun_uvn[..., 1], 0.0) / sn, m)  # below the bed joint's top
+    lu = jnp.minimum(look.recess_m * jnp.abs(sun_uvn[..., 0]) / sn, m)  # beside the sun-side edge
+    cu = jnp.sign(sun_uvn[..., 0]) * (0.5 * m - 0.5 * lu)
+    cast = jnp.maximum(
+        line_coverage(jnp.abs(yy - (0.5 * m - 0.5 * lv)), lv, sigma_m),
+        line_coverage(jnp.abs(xx - cu), lu, sigma_m) * (jnp.abs(yy) > 0.5 * m),
+    )
+    on = look.kind == 3
+    return jnp.where(on, gu * scale, 0.0), jnp.where(on, gv * scale, 0.0), jnp.where(on, 1.0 - cast, 1.0)
 
 
 def ground_albedo(look: WallLook, x_m, y_m, sigma_m, is_ground=True):
