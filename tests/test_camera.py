@@ -340,11 +340,16 @@ def test_brick_joint_edges_shade_with_the_light():
     cfg = CFG_CLEAN.replace(width_px=420, hfov_deg=40.0)  # 1.7 mm/px at 1 m: footprint std ~1 mm
     where = dict(rows=(12, 16), u_range=(1.0, 2.2))
 
+    shade = jax.jit(lambda look, origin, d: camera._shade(cfg, s, look, geom, origin, d))
+
     def radiance(look, u, v):
-        pts = walls.wall_to_world(s, jnp.full(len(u), e), jnp.stack([jnp.asarray(u), jnp.asarray(v)], -1))
+        n = 256  # fixed ray count: one compile
+        uv = jnp.stack([jnp.asarray(u[:n]), jnp.asarray(v[:n])], -1)
+        assert uv.shape[0] == n
+        pts = walls.wall_to_world(s, jnp.full(n, e), uv)
         origin = jnp.asarray(np.mean(np.asarray(pts), 0) + 1.0 * n_w, jnp.float32)
         d = pts - origin
-        rad, _, hit, _, _ = camera._shade(cfg, s, look, geom, origin, d / jnp.linalg.norm(d, axis=-1)[:, None])
+        rad, _, hit, _, _ = shade(look, origin, d / jnp.linalg.norm(d, axis=-1)[:, None])
         assert np.all(np.asarray(hit.code) == e)
         return np.asarray(rad)
 
