@@ -321,10 +321,11 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     t_u = jnp.stack([-n_w[:, 1], n_w[:, 0], jnp.zeros_like(n_w[:, 0])], -1)  # wall u direction (scene.wall_frames)
     sun_uvn = jnp.stack([t_u @ sun, jnp.broadcast_to(sun[2], n_w[:, 0].shape), n_w @ sun], -1)
     gu, gv, sun_relief = walls.brick_relief(look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, sun_uvn)
+    relief_w = jnp.where(on_wall, relief_w, 0.0)  # zero slopes, no cast shadow: n_s == n_w exactly
     gu, gv, sun_relief = gu * relief_w, gv * relief_w, 1.0 - (1.0 - sun_relief) * relief_w
     n_s = n_w - gu[:, None] * t_u - gv[:, None] * jnp.array([0.0, 0.0, 1.0])
-    n_s = jnp.where((on_wall & (look.kind == 3))[:, None], n_s / jnp.linalg.norm(n_s, axis=-1, keepdims=True), n_w)
-    sun_f = jnp.where(on_wall, sun_f * sun_relief, sun_f)
+    n_s = n_s / jnp.linalg.norm(n_s, axis=-1, keepdims=True)
+    sun_f = sun_f * sun_relief
     nz = n_s[:, 2]
     e_amb = 0.5 * (1.0 + nz) + 0.5 * (1.0 - nz) * look.ground_base * (1.0 + look.sun_ratio * jnp.sin(look.sun_el_rad))
     lam = jnp.maximum(jnp.sum(n_s * sun, -1), 0.0)

@@ -457,9 +457,12 @@ MAX_RELIEF_SLOPE = 3.0  # |grad h| cap of the filtered brick relief (a joint's s
 def brick_height_m(look: WallLook, wall_idx, u_m, v_m, sigma_m) -> jax.Array:
     """Footprint-filtered relief of a brick wall (...) m along the wall's outward normal: the mortar
     joints ``recess_m`` behind the brick face, the chipped edges beside them ``0.7 chip`` behind it."""
-    seed = _wall_seed(look, wall_idx)
-    *_, chip, mcov, ccov = _brick_joints(look, seed, u_m, v_m, sigma_m)
-    return -look.recess_m * mcov - 0.7 * chip * ccov
+    return _brick_height_and_offsets(look, _wall_seed(look, wall_idx), u_m, v_m, sigma_m)[0]
+
+
+def _brick_height_and_offsets(look: WallLook, seed, x, y, sg):
+    _, _, yy, xx, chip, mcov, ccov = _brick_joints(look, seed, x, y, sg)
+    return -look.recess_m * mcov - 0.7 * chip * ccov, (yy, xx)
 
 
 def brick_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
@@ -475,11 +478,13 @@ def brick_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
       arris of a head joint shade the recessed mortar by ``recess_m * tan`` of the sun's angle there).
       Zero slopes and factor 1 on the other materials.
     """
-    one = jnp.ones_like(u_m)
-    _, gu = jax.jvp(lambda x: brick_height_m(look, wall_idx, x, v_m, sigma_m), (u_m,), (one,))
-    _, gv = jax.jvp(lambda y: brick_height_m(look, wall_idx, u_m, y, sigma_m), (v_m,), (one,))
+    seed = _wall_seed(look, wall_idx)
+    _, d_h, (yy, xx) = jax.linearize(
+        lambda x, y: _brick_height_and_offsets(look, seed, x, y, sigma_m), u_m, v_m, has_aux=True
+    )
+    one, zero = jnp.ones_like(u_m), jnp.zeros_like(u_m)
+    gu, gv = d_h(one, zero), d_h(zero, one)
     scale = jnp.minimum(1.0, MAX_RELIEF_SLOPE / jnp.maximum(jnp.hypot(gu, gv), 1e-9))
-    _, _, yy, xx, _, _, _ = _brick_joints(look, _wall_seed(look, wall_idx), u_m, v_m, sigma_m)
     m = look.mortar_m
     sn = jnp.maximum(sun_uvn[..., 2], 1e-3)
     lv = jnp.minimum(look.recess_m * jnp.maximum(sun_uvn[..., 1], 0.0) / sn, m)  # below the bed joint's top
