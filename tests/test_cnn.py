@@ -39,7 +39,12 @@ def test_shipped_weights_load_small_and_described(model):
 def test_heldout_rendered_accuracy(model):
     sampler = jax.jit(lambda k: cnn.sample_tiles(k, 256, motion_blur=False))
     key = jax.random.PRNGKey(424242 + cnn.TEST_SEED_OFFSET)  # never drawn in training
-    parts = [sampler(k) for k in jax.random.split(key, 2)]
+    chunk_keys = jax.random.split(key, 2)
+    parts = [sampler(k) for k in chunk_keys]
+    # each tile's material is its world's wall look, as the key-only lookup finds it
+    for k, p in zip(chunk_keys, parts, strict=True):
+        want = jax.vmap(cnn._tile_material)(jax.random.split(k, 256))
+        np.testing.assert_array_equal(np.asarray(p.material), np.asarray(want))
     tiles = np.concatenate([np.asarray(p.tiles) for p in parts])
     label = np.concatenate([np.asarray(p.label) for p in parts])
     probs = np.asarray(jax.jit(cnn.predict_tiles)(cnn.split_model(model), jnp.asarray(tiles)))
@@ -83,13 +88,18 @@ def test_save_load_roundtrip(model, tmp_path):
 
 def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
     """A few CPU-mode steps through the CLI: the weights file holds the requested layer sizes
-    and loads back; a malformed --widths is refused naming the option."""
+    and loads back; a malformed --widths or --brick-frac is refused naming the option."""
     out = tmp_path / "small.npz"
     args = ["cnn", "train", "--steps", "2", "--chunk", "1", "--batch", "8", "--data-tiles", "32"]
     args += ["--test-tiles", "32", "--widths", "4,4,8,8", "--hidden", "8", "--out", str(out), "--json"]
-    assert cnn.main(args) == 0
+    cache = tmp_path / "data.npz"
+    assert cnn.main(args + ["--brick-frac", "1", "--data-cache", str(cache)]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["steps"] == 2 and 0.0 <= res["test"]["accuracy"] <= 1.0
+    assert res["brick_frac"] == 1.0 and cnn.model_meta(cnn.load_model(out))["brick_frac"] == 1.0
+    assert res["test"]["n_crack"] + res["test"]["n_clean"] > 0
+    with pytest.raises(ValueError, match="brick_frac"):  # a cache rendered with another mix is refused
+        cnn.train(steps=1, chunk=1, batch=8, data_tiles=32, data_cache=cache, test_tiles=32, progress=False)
     m = cnn.load_model(out)
     assert m.widths == (4, 4, 8, 8) and m.fc.out_features == 8
     assert cnn.n_params(m) < cnn.n_params(cnn.load_model())
@@ -97,6 +107,44 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
         with pytest.raises(SystemExit):
             cnn.main(["cnn", "train", "--widths", bad])
         assert "--widths" in capsys.readouterr().err
+    for bad in ("1.5", "-0.1", "nan", "x"):
+        with pytest.raises(SystemExit):
+            cnn.main(["cnn", "train", "--brick-frac", bad])
+        assert "--brick-frac" in capsys.readouterr().err
+
+
+def test_material_mix_keys_set_the_brick_share():
+    """The training-only mix draws the asked share of brick worlds from distinct keys; without it
+    about a quarter of the worlds are brick (walls.wall_look's mix, kept for the mission)."""
+    brick = cnn.walls.KINDS.index("brick")
+    key = jax.random.PRNGKey(5)
+    for frac in (0.0, 0.5, 1.0):
+        keys = cnn.material_mix_keys(key, 64, frac)
+        mat = np.asarray(jax.vmap(cnn._tile_material)(keys))
+        assert (mat == brick).sum() == round(64 * frac)
+        assert len({tuple(k) for k in np.asarray(keys).tolist()}) == 64
+    natural = np.asarray(jax.vmap(cnn._tile_material)(jax.random.split(key, 2000)))
+    assert 0.2 < (natural == brick).mean() < 0.3
+
+
+def test_by_material_hand_computed():
+    n = 6
+    z = np.zeros(n)
+    tb = cnn.TileBatch(
+        tiles=np.zeros((n, 2, 2)),
+        label=np.array([1, 0, 1, 0, -1, 1]),
+        cov_sum=z,
+        cov_peak=z,
+        width_px=z,
+        width_m=z,
+        gsd_m=z,
+        standoff_m=z,
+        material=np.array([3, 3, 3, 0, 0, 0]),
+    )
+    m = cnn.by_material(tb, np.array([0.9, 0.8, 0.1, 0.2, 0.9, 0.7]))
+    assert set(m) == {"board_concrete", "brick"}
+    assert m["brick"]["accuracy"] == 1 / 3 and m["brick"]["n_crack"] == 2 and m["brick"]["n_clean"] == 1
+    assert m["board_concrete"]["accuracy"] == 1.0 and m["board_concrete"]["n_crack"] == 1
 
 
 def test_eval_help_states_the_tile_rules(capsys):

@@ -220,6 +220,7 @@ class TileBatch:
     width_m: jax.Array  # (N,) largest local crack width in metres inside the tile (0: none)
     gsd_m: jax.Array  # (N,) m/px, median pixel footprint over the tile's wall pixels
     standoff_m: jax.Array  # (N,) m, camera to target distance
+    material: jax.Array  # (N,) int32, the building's wall look, index into walls.KINDS
 
 
 def label_from_coverage(cov_sum, cov_peak):
@@ -359,16 +360,45 @@ def _sample_one(key, tile_px: int, base_cam: CameraConfig, p_crack: float, augme
         img = jax.lax.switch(k, [lambda x: x, jnp.rot90, lambda x: jnp.rot90(x, 2), lambda x: jnp.rot90(x, 3)], img)
         img = jnp.where(jax.random.uniform(kb) < 0.5, img[:, ::-1], img)
         img = jnp.clip(img, 0.0, 1.0) ** jax.random.uniform(kc, minval=0.75, maxval=1.33)
-    return img, cov_sum, cov_peak, wpx, wm, gsd, dist
+    return img, cov_sum, cov_peak, wpx, wm, gsd, dist, walls.wall_look(scene.texture_seed).kind
+
+
+def _tile_material(key) -> jax.Array:
+    """The wall look (index into walls.KINDS) of the world :func:`_sample_one` draws from ``key``."""
+    return walls.wall_look(sample_scene(jax.random.split(key, 10)[0], TRAIN_SCENE).texture_seed).kind
+
+
+def material_mix_keys(key, n: int, brick_frac: float, pool: int = 4) -> jax.Array:
+    """``n`` tile keys of which ``brick_frac`` draw brick worlds (as far as ``pool * n`` candidates hold).
+
+    A training-only change of the material mix (the mission's worlds keep ``walls.wall_look``'s
+    25% brick): candidates are split from ``key`` and the first bricks / non-bricks are kept.
+    """
+    cand = jax.random.split(key, pool * n)
+    is_b = jax.vmap(_tile_material)(cand) == walls.KINDS.index("brick")
+    n_b = jnp.minimum(jnp.round(brick_frac * n).astype(jnp.int32), jnp.sum(is_b))
+    take = jnp.where(is_b, jnp.cumsum(is_b) <= n_b, jnp.cumsum(~is_b) <= n - n_b)
+    return cand[jnp.nonzero(take, size=n)[0]]
 
 
 def sample_tiles(
-    key, n: int, tile_px: int = TILE_PX, p_crack: float = 0.7, augment: bool = False, motion_blur: bool = True
+    key,
+    n: int,
+    tile_px: int = TILE_PX,
+    p_crack: float = 0.7,
+    augment: bool = False,
+    motion_blur: bool = True,
+    brick_frac: float | None = None,
 ) -> TileBatch:
-    """Render ``n`` labelled tiles from random worlds and poses (jittable; ``n``, ``tile_px`` static)."""
+    """Render ``n`` labelled tiles from random worlds and poses (jittable; ``n``, ``tile_px`` static).
+
+    ``brick_frac`` (training only) sets the share of brick worlds (:func:`material_mix_keys`);
+    ``None`` keeps the mission's mix.
+    """
     base = CameraConfig(motion_blur=motion_blur, blur_samples=3)
-    out = jax.vmap(lambda k: _sample_one(k, tile_px, base, p_crack, augment))(jax.random.split(key, n))
-    img, cov_sum, cov_peak, wpx, wm, gsd, dist = out
+    keys = jax.random.split(key, n) if brick_frac is None else material_mix_keys(key, n, brick_frac)
+    out = jax.vmap(lambda k: _sample_one(k, tile_px, base, p_crack, augment))(keys)
+    img, cov_sum, cov_peak, wpx, wm, gsd, dist, material = out
     return TileBatch(
         tiles=img,
         label=label_from_coverage(cov_sum, cov_peak),
@@ -378,13 +408,15 @@ def sample_tiles(
         width_m=wm,
         gsd_m=gsd,
         standoff_m=dist,
+        material=material,
     )
 
 
 def sample_frames(key, n: int, cam: CameraConfig | None = None, standoff=(2.0, 6.0)):
     """Render ``n`` full capture-like frames (default camera) aimed near cracks.
 
-    Returns ``(images (n, H, W), masks (n, H, W), width_m (n, H, W), gsd_m (n, H, W), hit_wall (n, H, W))``.
+    Returns ``(images, masks, width_m, gsd_m, hit_wall)``, each ``(n, H, W)``, and ``material (n,)``
+    (index into ``walls.KINDS``).
     """
     cam = CameraConfig() if cam is None else cam
 
@@ -394,7 +426,8 @@ def sample_frames(key, n: int, cam: CameraConfig | None = None, standoff=(2.0, 6
         scene = scene.replace(crack_width_m=_loguniform(ks[1], scene.crack_width_m.shape, *WIDTH_RANGE_M))
         pos, quat, _, _ = _view(ks[2], cam, scene, TILE_PX, 0.8, standoff, frame=True)
         fr = camera.render_window(cam, scene, pos, quat, jnp.zeros(3), ks[3], 0.0, 0.0, cam.width_px, cam.height_px)
-        return fr.image, fr.crack_mask, fr.crack_width_m, fr.gsd_m, fr.hit_wall
+        material = walls.wall_look(scene.texture_seed).kind
+        return fr.image, fr.crack_mask, fr.crack_width_m, fr.gsd_m, fr.hit_wall, material
 
     return jax.vmap(one)(jax.random.split(key, n))
 
@@ -445,7 +478,20 @@ def breakdown(batch: TileBatch, probs: np.ndarray, threshold: float = 0.5) -> di
         by_width_mm=_binned_rate(b.width_m[has] * 1e3, hit, [0, 0.5, 1, 2, 3, 5, 8, 12, 20, 1e9]),
         by_gsd_mm=_binned_rate(b.gsd_m[has] * 1e3, hit, [0, 2, 4, 8, 12, 16, 20, 30, 1e9]),
         false_alarm_rate_clean=float(np.mean(np.asarray(probs)[b.label == 0] >= threshold)),
+        by_material=by_material(b, probs, threshold),
     )
+
+
+def by_material(batch: TileBatch, probs: np.ndarray, threshold: float = 0.5) -> dict:
+    """Accuracy / precision / recall / F1 of the labelled tiles of each wall look (``walls.KINDS``)."""
+    lab, mat, probs = np.asarray(batch.label), np.asarray(batch.material), np.asarray(probs)
+    out = {}
+    for i, name in enumerate(walls.KINDS):
+        sel = (lab >= 0) & (mat == i)
+        if sel.any():
+            m = binary_metrics(lab[sel], probs[sel], threshold)
+            out[name] = {k: m[k] for k in ("accuracy", "precision", "recall", "f1", "n_crack", "n_clean")}
+    return out
 
 
 def _predict_np(params, tiles: np.ndarray, batch: int = 512) -> np.ndarray:
@@ -520,6 +566,7 @@ def train(
     init: str | Path | None = None,
     widths: tuple[int, int, int, int] = WIDTHS,
     hidden: int = HIDDEN,
+    brick_frac: float | None = None,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -536,18 +583,28 @@ def train(
     draw augmented minibatches from it (:func:`augment_tiles`) instead of rendering
     every batch afresh (the GPU mode, with motion blur). ``widths`` (conv channels) and
     ``hidden`` size a new model; with ``init`` the loaded model's own sizes are kept.
+    ``brick_frac`` sets the share of brick worlds in the training tiles (:func:`material_mix_keys`;
+    ``None``: the mission's mix); the held-out test keeps the mission's mix.
     """
     from tqdm import tqdm
 
+    if brick_frac is not None and not 0.0 <= brick_frac <= 1.0:
+        raise ValueError(f"brick_frac must be in [0, 1], got {brick_frac}")
     key = jax.random.PRNGKey(seed)
     data = None
+    mix = np.nan if brick_frac is None else float(brick_frac)
     if data_tiles > 0:
         if data_cache is not None and Path(data_cache).exists():
             with np.load(data_cache) as z:
                 tiles, cov_sum, cov_peak = z["tiles"], z["cov_sum"], z["cov_peak"]
+                cached = float(z["brick_frac"]) if "brick_frac" in z else np.nan
+            if not (cached == mix or (np.isnan(cached) and np.isnan(mix))):
+                raise ValueError(f"data_cache {data_cache} was rendered with brick_frac {cached}, not {mix}")
         else:
             rchunk = 256
-            sampler = jax.jit(lambda k: sample_tiles(k, rchunk, tile_px, augment=False, motion_blur=False))
+            sampler = jax.jit(
+                lambda k: sample_tiles(k, rchunk, tile_px, augment=False, motion_blur=False, brick_frac=brick_frac)
+            )
             parts = []
             dkey = jax.random.fold_in(key, 999_999)
             n_r = -(-data_tiles // rchunk)
@@ -556,7 +613,7 @@ def train(
                 parts.append((np.asarray(tb.tiles), np.asarray(tb.cov_sum), np.asarray(tb.cov_peak)))
             tiles, cov_sum, cov_peak = (np.concatenate(x) for x in zip(*parts, strict=True))
             if data_cache is not None:
-                np.savez(data_cache, tiles=tiles, cov_sum=cov_sum, cov_peak=cov_peak)
+                np.savez(data_cache, tiles=tiles, cov_sum=cov_sum, cov_peak=cov_peak, brick_frac=mix)
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
@@ -568,7 +625,7 @@ def train(
     def one_step(carry, k, data):
         params, opt_state = carry
         if data is None:
-            tb = sample_tiles(k, batch, tile_px, augment=True)
+            tb = sample_tiles(k, batch, tile_px, augment=True, brick_frac=brick_frac)
             x, lab = tb.tiles, tb.label
         else:
             k1, k2 = jax.random.split(k)
@@ -656,6 +713,7 @@ def train(
         data_crack_frac=float(jnp.mean(data[1] == 1)) if data is not None else None,
         test_motion_blur=data is None,
         n_params=n_params(model),
+        brick_frac=brick_frac,
     )
     if out is not None:
         save_model(model, out, meta)
@@ -739,11 +797,12 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
     """Metrics on the tile grid of freshly rendered full frames (default camera, 2-6 m stand-off)."""
     t = model.tile_px
     gen = jax.jit(lambda k: sample_frames(k, chunk))
-    tiles, cs, cp, wpx, wm, gs = [], [], [], [], [], []
+    tiles, cs, cp, wpx, wm, gs, mat = [], [], [], [], [], [], []
     for k in jax.random.split(key, max(1, n_frames // chunk)):
-        img, msk, wid, gsd, hw = gen(k)
+        img, msk, wid, gsd, hw, material = gen(k)
         ct = lambda x: np.asarray(cut_tiles(x, t)).reshape((-1, t, t))
         tiles.append(ct(img))
+        mat.append(np.repeat(np.asarray(material), tiles[-1].shape[0] // chunk))
         m, wd, g, h = ct(msk), ct(wid), ct(gsd), ct(hw)
         stats = jax.vmap(_tile_stats)(m, wd, g, h)
         for lst, s in zip((cs, cp, wpx, wm, gs), stats, strict=True):
@@ -758,6 +817,7 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
         width_m=cat(wm),
         gsd_m=cat(gs),
         standoff_m=np.zeros(len(cat(cs))),
+        material=cat(mat),
     )
     probs = _predict_np(nnx.split(model), batch.tiles)
     sel = batch.label >= 0
@@ -774,6 +834,16 @@ def _positive_int(text: str) -> int:
     v = int(text)
     if v < 1:
         raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
     return v
 
 
@@ -800,6 +870,7 @@ def _cmd_train(args) -> int:
         init=args.init,
         widths=args.widths,
         hidden=args.hidden,
+        brick_frac=args.brick_frac,
     )
     print(json.dumps(res, indent=None if args.json else 2, default=float))
     return 0
@@ -856,6 +927,13 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     )
     t.add_argument(
         "--hidden", type=_positive_int, default=HIDDEN, help="dense layer size of a new model (--init keeps its own)"
+    )
+    t.add_argument(
+        "--brick-frac",
+        type=_fraction,
+        default=None,
+        help="share of brick worlds in the training tiles, 0..1 (default: the mission's mix, 25%%); "
+        "the held-out test keeps the mission's mix",
     )
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
