@@ -290,7 +290,7 @@ def test_brick_relief_slopes_and_joint_shadows():
     def relief(u, v, sun, sg=2e-4, lk=look):
         e, sgv = jnp.zeros(len(u), jnp.int32), jnp.full(len(u), sg)
         su = jnp.broadcast_to(jnp.asarray(sun, jnp.float32) / np.linalg.norm(sun), (len(u), 3))
-        return [np.asarray(a) for a in walls.brick_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, su)]
+        return [np.asarray(a) for a in walls.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, su)]
 
     h = lambda u, v, sg: np.asarray(  # noqa: E731
         walls.brick_height_m(look, jnp.zeros(len(u), jnp.int32), jnp.asarray(u), jnp.asarray(v), jnp.full(len(u), sg))
@@ -323,10 +323,40 @@ def test_brick_relief_slopes_and_joint_shadows():
         sun = [side * 0.5, 0.0, 1.0]
         assert relief(*_course_points(look, 300, du=side * (0.5 * m - 0.002)), sun)[2].max() < 0.02
         assert relief(*_course_points(look, 300, du=-side * (0.5 * m - 0.002)), sun)[2].min() > 0.98
-    # other materials: no relief
-    other = walls.wall_look(_rect_scene_of_kind(False).texture_seed).replace(recess_m=0.008)
-    gu, gv, f = relief(u, v, sun_up, lk=other)
-    assert not gu.any() and not gv.any() and np.all(f == 1.0)
+    # concrete: no relief, whatever its recess and stucco fields hold
+    for kind in (0, 1):
+        other = look.replace(kind=jnp.int32(kind), stucco_m=0.003)
+        gu, gv, f = relief(u, v, sun_up, lk=other)
+        assert not gu.any() and not gv.any() and np.all(f == 1.0)
+
+
+def test_plaster_relief_slopes_are_the_stucco_height_derivatives():
+    """Plaster's lumps: slopes of the filtered stucco height (central differences), no cast shadow,
+    flat when stucco_m is 0; the brick joints' fields play no part."""
+    look = _relief_look(kind=jnp.int32(2), stucco_m=0.003, stucco_freq=20.0)
+    rng = np.random.default_rng(4)
+    n, sg = 2000, 1e-3
+    u, v = rng.uniform(1.0, 9.0, n).astype(np.float32), rng.uniform(1.0, 5.0, n).astype(np.float32)
+    e, sgv = jnp.zeros(n, jnp.int32), jnp.full(n, sg)
+    sun = jnp.broadcast_to(jnp.array([0.6, 0.3, 0.74]), (n, 3))
+
+    def relief(lk):
+        return [np.asarray(a) for a in walls.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, sun)]
+
+    h = lambda du, dv: np.asarray(walls.stucco_height_m(look, e, jnp.asarray(u + du), jnp.asarray(v + dv), sgv))  # noqa: E731
+    gu, gv, f = relief(look)
+    eps = 1e-4
+    fd_u, fd_v = (h(eps, 0) - h(-eps, 0)) / (2 * eps), (h(0, eps) - h(0, -eps)) / (2 * eps)
+    assert 0.05 < np.median(np.hypot(fd_u, fd_v)) < 1.0  # visible lumps, well below the slope cap
+    # (all but the points right on a ridge's crease, where the height's curvature is high)
+    assert np.mean(np.abs(gu - fd_u) < 2e-3) > 0.99 and np.mean(np.abs(gv - fd_v) < 2e-3) > 0.99
+    assert np.median(np.abs(gu - fd_u)) < 5e-4  # float32 differences at u ~ 5 m
+    assert np.all(f == 1.0)
+    assert np.abs(h(0, 0)).max() <= 0.003 * 1.5
+    gu0, gv0, _ = relief(look.replace(stucco_m=0.0))
+    assert not gu0.any() and not gv0.any()
+    gu1, gv1, _ = relief(look.replace(recess_m=0.02, mortar_m=0.03, chip_m=0.01))
+    np.testing.assert_array_equal(gu1, gu)
 
 
 def test_brick_joint_edges_shade_with_the_light():

@@ -316,11 +316,11 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     sun_f = jnp.where(on_wall, sun_f, 1.0)
 
     sun = walls.sun_dir_w(look)
-    # brick relief: shading normal from the recessed joints' slopes, and their cast shadows
+    # wall relief (brick joints, plaster lumps): shading normal from its slopes, and the joints' cast shadows
     n_w = hit.normal_w
     t_u = jnp.stack([-n_w[:, 1], n_w[:, 0], jnp.zeros_like(n_w[:, 0])], -1)  # wall u direction (scene.wall_frames)
     sun_uvn = jnp.stack([t_u @ sun, jnp.broadcast_to(sun[2], n_w[:, 0].shape), n_w @ sun], -1)
-    gu, gv, sun_relief = walls.brick_relief(look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, sun_uvn)
+    gu, gv, sun_relief = walls.wall_relief(look, jnp.maximum(code, 0), hit.u_m, hit.v_m, sigma, sun_uvn)
     relief_w = jnp.where(on_wall, relief_w, 0.0)  # zero slopes, no cast shadow: n_s == n_w exactly
     gu, gv, sun_relief = gu * relief_w, gv * relief_w, 1.0 - (1.0 - sun_relief) * relief_w
     n_s = n_w - gu[:, None] * t_u - gv[:, None] * jnp.array([0.0, 0.0, 1.0])

@@ -232,6 +232,8 @@ class WallLook:
     mottle_amp: jax.Array  # () relative mottling of brick faces (15..120 cycles/m)
     step_p: jax.Array  # () probability that a crack follows the mortar joints (brick only, else 0)
     recess_m: jax.Array  # () m, depth of the mortar joints behind the brick face (relief shading)
+    stucco_m: jax.Array  # () m, amplitude of the plaster's lumpy relief (relief shading; plaster only)
+    stucco_freq: jax.Array  # () 1/m, lowest frequency of that relief
 
 
 def wall_look(texture_seed: jax.Array) -> WallLook:
@@ -298,6 +300,8 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         mottle_amp=U(0.0, 0.25),
         step_p=jnp.where(is_brick, 0.65, 0.0),
         recess_m=U(0.002, 0.012) * (P() < 0.85),  # drawn after session 14's fields
+        stucco_m=U(0.001, 0.005) * (P() < 0.8),  # drawn after session 15's fields
+        stucco_freq=U(6.0, 25.0),
     )
 
 
@@ -356,7 +360,7 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     Returns:
       albedo (...) in [0, 1], sun_factor (...) in [0, 1] (multiplies direct sun only), and
       relief_w (...) in [0, 1]: the part of the footprint that is bare wall (not window, not spall),
-      which carries the brick relief of :func:`brick_relief`.
+      which carries the relief of :func:`wall_relief`.
     """
     e = jnp.asarray(wall_idx, jnp.int32)
     seed = _wall_seed(look, e)
@@ -390,7 +394,7 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     a_plaster = a * (1.0 + 0.12 * stucco)
 
     # brick, running bond, with relief: chipped, irregular brick edges and arrises lit from above (sky)
-    # and one side (the camera adds the recessed joints' shading, :func:`brick_relief`)
+    # and one side (the camera adds the recessed joints' shading, :func:`wall_relief`)
     row, col, yy, xx, chip, mcov, ccov = _brick_joints(look, seed, x, y, sg)
     brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
     face = a * brick_tone * (1.0 + look.mottle_amp * fbm(x, y, seed + jnp.uint32(11), sg, 15.0, 4, 0.4))
@@ -465,23 +469,41 @@ def _brick_height_and_offsets(look: WallLook, seed, x, y, sg):
     return -look.recess_m * mcov - 0.7 * chip * ccov, (yy, xx)
 
 
-def brick_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
-    """Shading terms of the brick relief at wall points (...), for the camera's shading.
+def stucco_height_m(look: WallLook, wall_idx, u_m, v_m, sigma_m) -> jax.Array:
+    """Footprint-filtered lumpy relief of a plaster wall (...) m along the outward normal: fractal
+    noise of amplitude ``stucco_m`` from ``stucco_freq`` up (3 octaves)."""
+    return _stucco_height(look, _wall_seed(look, wall_idx), u_m, v_m, sigma_m)
+
+
+def _stucco_height(look: WallLook, seed, x, y, sg):
+    n = fbm(x, y, seed + jnp.uint32(556), sg, look.stucco_freq, 3, 0.8)
+    return look.stucco_m * (0.5 * n + 0.6 - 2.0 * jnp.sqrt(n * n + 1e-4))  # lumps with creased ridges
+
+
+def wall_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
+    """Shading terms of the wall's relief at wall points (...), for the camera's shading.
+
+    Brick walls: the recessed joints of :func:`brick_height_m`; plaster: the lumps of
+    :func:`stucco_height_m`; the other materials are flat.
 
     Args:
       look, wall_idx, u_m, v_m, sigma_m: as :func:`wall_albedo`.
       sun_uvn: (..., 3) unit vector towards the sun in the wall's (u, v, outward normal) frame.
 
     Returns:
-      dh_du, dh_dv (...) slopes of :func:`brick_height_m` (magnitude capped at ``MAX_RELIEF_SLOPE``),
-      sun_factor (...) in [0, 1]: the joints' cast shadow (the arris above a bed joint and the sun-side
-      arris of a head joint shade the recessed mortar by ``recess_m * tan`` of the sun's angle there).
-      Zero slopes and factor 1 on the other materials.
+      dh_du, dh_dv (...) slopes of the height (magnitude capped at ``MAX_RELIEF_SLOPE``),
+      sun_factor (...) in [0, 1]: the brick joints' cast shadow (the arris above a bed joint and the
+      sun-side arris of a head joint shade the recessed mortar by ``recess_m * tan`` of the sun's angle
+      there); 1 on the other materials. Zero slopes on flat materials.
     """
     seed = _wall_seed(look, wall_idx)
-    _, d_h, (yy, xx) = jax.linearize(
-        lambda x, y: _brick_height_and_offsets(look, seed, x, y, sigma_m), u_m, v_m, has_aux=True
-    )
+    is_brick, is_plaster = look.kind == 3, look.kind == 2
+
+    def height(x, y):
+        hb, offsets = _brick_height_and_offsets(look, seed, x, y, sigma_m)
+        return jnp.where(is_brick, hb, jnp.where(is_plaster, _stucco_height(look, seed, x, y, sigma_m), 0.0)), offsets
+
+    _, d_h, (yy, xx) = jax.linearize(height, u_m, v_m, has_aux=True)
     one, zero = jnp.ones_like(u_m), jnp.zeros_like(u_m)
     gu, gv = d_h(one, zero), d_h(zero, one)
     scale = jnp.minimum(1.0, MAX_RELIEF_SLOPE / jnp.maximum(jnp.hypot(gu, gv), 1e-9))
@@ -494,8 +516,8 @@ def brick_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
         line_coverage(jnp.abs(yy - (0.5 * m - 0.5 * lv)), lv, sigma_m),
         line_coverage(jnp.abs(xx - cu), lu, sigma_m) * (jnp.abs(yy) > 0.5 * m),
     )
-    on = look.kind == 3
-    return jnp.where(on, gu * scale, 0.0), jnp.where(on, gv * scale, 0.0), jnp.where(on, 1.0 - cast, 1.0)
+    on = is_brick | is_plaster
+    return jnp.where(on, gu * scale, 0.0), jnp.where(on, gv * scale, 0.0), jnp.where(is_brick, 1.0 - cast, 1.0)
 
 
 def ground_albedo(look: WallLook, x_m, y_m, sigma_m, is_ground=True):
