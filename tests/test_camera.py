@@ -352,7 +352,7 @@ def test_plaster_relief_slopes_are_the_stucco_height_derivatives():
     assert np.mean(np.abs(gu - fd_u) < 2e-3) > 0.99 and np.mean(np.abs(gv - fd_v) < 2e-3) > 0.99
     assert np.median(np.abs(gu - fd_u)) < 5e-4  # float32 differences at u ~ 5 m
     assert np.all(f == 1.0)
-    assert np.abs(h(0, 0)).max() <= 0.003 * 1.5
+    assert -0.003 * 2.0 <= h(0, 0).min() and h(0, 0).max() <= 0.003 * 0.65
     gu0, gv0, _ = relief(look.replace(stucco_m=0.0))
     assert not gu0.any() and not gv0.any()
     gu1, gv1, _ = relief(look.replace(recess_m=0.02, mortar_m=0.03, chip_m=0.01))

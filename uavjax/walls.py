@@ -470,8 +470,9 @@ def _brick_height_and_offsets(look: WallLook, seed, x, y, sg):
 
 
 def stucco_height_m(look: WallLook, wall_idx, u_m, v_m, sigma_m) -> jax.Array:
-    """Footprint-filtered lumpy relief of a plaster wall (...) m along the outward normal: fractal
-    noise of amplitude ``stucco_m`` from ``stucco_freq`` up (3 octaves)."""
+    """Footprint-filtered lumpy relief of a plaster wall (...) m along the outward normal: 3 octaves of
+    fractal noise from ``stucco_freq`` up, folded into ridges creased where the noise crosses zero;
+    heights from about -1.8 to +0.6 times ``stucco_m`` (the crests)."""
     return _stucco_height(look, _wall_seed(look, wall_idx), u_m, v_m, sigma_m)
 
 
