@@ -598,7 +598,7 @@ def train(
             with np.load(data_cache) as z:
                 tiles, cov_sum, cov_peak = z["tiles"], z["cov_sum"], z["cov_peak"]
                 cached = float(z["brick_frac"]) if "brick_frac" in z else np.nan
-            if not (cached == mix or (np.isnan(cached) and np.isnan(mix))):
+            if not np.array_equal(cached, mix, equal_nan=True):
                 raise ValueError(f"data_cache {data_cache} was rendered with brick_frac {cached}, not {mix}")
         else:
             rchunk = 256

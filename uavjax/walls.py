@@ -517,8 +517,7 @@ def wall_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
         line_coverage(jnp.abs(yy - (0.5 * m - 0.5 * lv)), lv, sigma_m),
         line_coverage(jnp.abs(xx - cu), lu, sigma_m) * (jnp.abs(yy) > 0.5 * m),
     )
-    on = is_brick | is_plaster
-    return jnp.where(on, gu * scale, 0.0), jnp.where(on, gv * scale, 0.0), jnp.where(is_brick, 1.0 - cast, 1.0)
+    return gu * scale, gv * scale, jnp.where(is_brick, 1.0 - cast, 1.0)  # height() is 0 on flat materials
 
 
 def ground_albedo(look: WallLook, x_m, y_m, sigma_m, is_ground=True):
