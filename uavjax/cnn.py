@@ -715,8 +715,6 @@ def train(
                 n_chunks = max(i, fit)
                 bar.total = n_chunks
                 bar.refresh()
-                if hard_every <= 0:  # five re-scorings over the cut run
-                    every = max(1, n_chunks // 5)
     bar.close()
     train_s = time.time() - t0
     nnx.update(model, params)
