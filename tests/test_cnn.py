@@ -113,35 +113,6 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
         assert "--brick-frac" in capsys.readouterr().err
 
 
-def test_hard_cdf_draws_tiles_in_proportion_to_their_loss():
-    """Hard-example mining: draws through the CDF follow each tile's cross-entropy (floored), so a
-    confidently wrong tile is drawn far more often than a confidently right one."""
-    probs, label = np.array([0.99, 0.01, 0.5, 0.9, 1.0]), np.array([1, 0, 1, 0, 1])
-    cdf = cnn.hard_cdf(probs, label)
-    loss = np.maximum([-np.log(0.99), -np.log(0.99), np.log(2), -np.log(0.1), 1e-7], 1e-3)
-    u = np.random.default_rng(0).uniform(size=200_000)
-    freq = np.bincount(np.searchsorted(cdf, u), minlength=5) / u.size
-    np.testing.assert_allclose(freq, loss / loss.sum(), atol=3e-3)
-    assert cdf[-1] == 1.0 and np.all(np.diff(cdf) > 0)
-
-
-def test_train_hard_frac_is_recorded_and_needs_a_data_set(tmp_path, capsys):
-    """--hard-frac trains (CPU mode, a few steps), lands in the weights' metadata; without
-    --data-tiles it is refused naming the field, and a value outside 0..1 names the option."""
-    out = tmp_path / "hard.npz"
-    args = ["cnn", "train", "--steps", "4", "--chunk", "1", "--batch", "8", "--data-tiles", "32", "--hard-frac", "0.5"]
-    args += ["--hard-every", "2", "--test-tiles", "32", "--widths", "4,4,8,8", "--hidden", "8", "--out", str(out)]
-    assert cnn.main(args + ["--json"]) == 0
-    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert res["steps"] == 4 and res["hard_frac"] == 0.5 and res["hard_every"] == 2
-    assert cnn.model_meta(cnn.load_model(out))["hard_frac"] == 0.5
-    with pytest.raises(ValueError, match="hard_frac"):
-        cnn.train(steps=1, chunk=1, batch=8, hard_frac=0.5, test_tiles=32, progress=False)
-    with pytest.raises(SystemExit):
-        cnn.main(["cnn", "train", "--hard-frac", "2"])
-    assert "--hard-frac" in capsys.readouterr().err
-
-
 def test_material_mix_keys_set_the_brick_share():
     """The training-only mix draws the asked share of brick worlds from distinct keys; without it
     about a quarter of the worlds are brick (walls.wall_look's mix, kept for the mission)."""

@@ -550,18 +550,6 @@ def _lr_at(frac: float, lr: float, warmup: float = 0.05) -> float:
     return lr * (0.02 + 0.98 * c)
 
 
-def hard_cdf(probs: np.ndarray, label: np.ndarray, floor: float = 1e-3) -> np.ndarray:
-    """Cumulative draw probabilities ``(N,)`` proportional to each tile's cross-entropy loss.
-
-    ``probs`` (N,) crack probabilities, ``label`` (N,) 0/1; each loss is floored at ``floor`` so
-    no tile has zero chance. Draw with ``searchsorted(cdf, uniform)``.
-    """
-    p = np.clip(np.asarray(probs, np.float64), 1e-7, 1.0 - 1e-7)
-    loss = np.where(np.asarray(label) == 1, -np.log(p), -np.log1p(-p))
-    c = np.cumsum(np.maximum(loss, floor))
-    return (c / c[-1]).astype(np.float32)
-
-
 def train(
     steps: int = 6000,
     batch: int = 256,
@@ -579,8 +567,6 @@ def train(
     widths: tuple[int, int, int, int] = WIDTHS,
     hidden: int = HIDDEN,
     brick_frac: float | None = None,
-    hard_frac: float = 0.0,
-    hard_every: int = 0,
     progress: bool = True,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
@@ -598,20 +584,12 @@ def train(
     every batch afresh (the GPU mode, with motion blur). ``widths`` (conv channels) and
     ``hidden`` size a new model; with ``init`` the loaded model's own sizes are kept.
     ``brick_frac`` sets the share of brick worlds in the training tiles (:func:`material_mix_keys`;
-    ``None``: the mission's mix); the held-out test keeps the mission's mix. With ``hard_frac``
-    (``--data-tiles`` mode only) that share of each minibatch is drawn with probability
-    proportional to the model's loss on each data tile (:func:`hard_cdf`), re-scored at the start
-    and every ``hard_every`` chunks (0: five times over the run); the rest is drawn uniformly.
+    ``None``: the mission's mix); the held-out test keeps the mission's mix.
     """
     from tqdm import tqdm
 
     if brick_frac is not None and not 0.0 <= brick_frac <= 1.0:
         raise ValueError(f"brick_frac must be in [0, 1], got {brick_frac}")
-    if not 0.0 <= hard_frac <= 1.0:
-        raise ValueError(f"hard_frac must be in [0, 1], got {hard_frac}")
-    if hard_frac > 0 and data_tiles <= 0:
-        raise ValueError("hard_frac needs data_tiles > 0 (it re-weights a fixed data set)")
-    n_hard = int(round(batch * hard_frac))
     key = jax.random.PRNGKey(seed)
     data = None
     mix = np.nan if brick_frac is None else float(brick_frac)
@@ -637,9 +615,7 @@ def train(
             if data_cache is not None:
                 np.savez(data_cache, tiles=tiles, cov_sum=cov_sum, cov_peak=cov_peak, brick_frac=mix)
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
-        n_data = int((lab >= 0).sum())
-        # the hard-tile CDF starts uniform; with hard_frac it is re-scored from the model's losses
-        data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]), jnp.arange(1, n_data + 1) / n_data)
+        data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
     model = CrackCNN(tile_px, widths, hidden, rngs=nnx.Rngs(seed)) if init is None else load_model(init)
     graphdef, params = nnx.split(model, nnx.Param)
@@ -653,10 +629,7 @@ def train(
             x, lab = tb.tiles, tb.label
         else:
             k1, k2 = jax.random.split(k)
-            idx = jax.random.randint(k1, (batch - n_hard,), 0, data[1].shape[0])
-            if n_hard:
-                u = jax.random.uniform(jax.random.fold_in(k, 7), (n_hard,))
-                idx = jnp.concatenate([idx, jnp.minimum(jnp.searchsorted(data[2], u), data[1].shape[0] - 1)])
+            idx = jax.random.randint(k1, (batch,), 0, data[1].shape[0])
             x, lab = augment_tiles(k2, data[0][idx]), data[1][idx]
         (loss, (logits, w, y)), grads = jax.value_and_grad(_loss, has_aux=True)(params, graphdef, x, lab)
         updates, opt_state = opt.update(grads, opt_state, params)
@@ -695,11 +668,7 @@ def train(
     bar = tqdm(total=n_chunks, desc="cnn train", disable=not progress, file=sys.stderr)
     i = 0
     t_first = None
-    every = hard_every if hard_every > 0 else max(1, n_chunks // 5)
     while i < n_chunks:
-        if n_hard and i % every == 0:
-            probs = _predict_np((graphdef, params), np.asarray(data[0]))
-            data = data[:2] + (jnp.asarray(hard_cdf(probs, np.asarray(data[1]))),)
         lr_now = jnp.float32(_lr_at(i / n_chunks, lr))
         params, opt_state, loss, acc, pos = run_chunk(params, opt_state, jax.random.fold_in(key, i), lr_now, data)
         history.append((float(loss), float(acc)))
@@ -745,8 +714,6 @@ def train(
         test_motion_blur=data is None,
         n_params=n_params(model),
         brick_frac=brick_frac,
-        hard_frac=hard_frac,
-        hard_every=every if n_hard else None,
     )
     if out is not None:
         save_model(model, out, meta)
@@ -904,8 +871,6 @@ def _cmd_train(args) -> int:
         widths=args.widths,
         hidden=args.hidden,
         brick_frac=args.brick_frac,
-        hard_frac=args.hard_frac,
-        hard_every=args.hard_every or 0,
     )
     print(json.dumps(res, indent=None if args.json else 2, default=float))
     return 0
@@ -969,17 +934,6 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         default=None,
         help="share of brick worlds in the training tiles, 0..1 (default: the mission's mix, 25%%); "
         "the held-out test keeps the mission's mix",
-    )
-    t.add_argument(
-        "--hard-frac",
-        type=_fraction,
-        default=0.0,
-        help="with --data-tiles: share of each minibatch drawn in proportion to the model's loss on each "
-        "tile (hard-example mining), 0..1 (default 0)",
-    )
-    t.add_argument(
-        "--hard-every", type=_positive_int, default=None, help="re-score the hard tiles every N chunks "
-        "(default: 5 times over the run)",
     )
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
