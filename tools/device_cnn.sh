@@ -6,7 +6,7 @@
 #    $OUT/bench_vision.jsonl);
 # 2. two trainings side by side on the one GPU, every batch rendered afresh with motion blur (the
 #    GPU mode of `cnn train`, no --data-tiles), 40% brick worlds: $OUT/ft.npz fine-tunes the shipped
-#    weights, $OUT/big.npz is a new 4x-wider model from scratch; their JSON results in $OUT/*.json.
+#    weights, $OUT/big.npz a new model twice as wide (~4x the FLOPs) from scratch; JSON in $OUT/*.json.
 # Score the weights here on the fixed sets (models/MODEL_CARD.md) before shipping either.
 set -uo pipefail
 budget=${1:-200} frames=${2:-512}
