@@ -86,6 +86,29 @@ def test_save_load_roundtrip(model, tmp_path):
         cnn.load_model(tmp_path / "missing.npz")
 
 
+def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_path, capsys):
+    """Widening the shipped model gives the same logits on random tiles; the new channels are live
+    (non-zero gradients reach their weights); narrower sizes are refused, through the CLI naming them."""
+    from flax import nnx
+
+    wide = cnn.widen_model(model, (20, 40, 72, 100), 72, seed=1)
+    x = jax.random.uniform(jax.random.PRNGKey(3), (16, cnn.TILE_PX, cnn.TILE_PX))
+    np.testing.assert_allclose(np.asarray(wide(x)), np.asarray(model(x)), atol=1e-5)
+    assert wide.widths == (20, 40, 72, 100) and wide.fc.out_features == 72
+    graphdef, params = nnx.split(wide, nnx.Param)
+    grads = jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p)(x) ** 2))(params)
+    g = nnx.to_pure_dict(grads)
+    assert float(jnp.max(jnp.abs(g["out"]["kernel"][64:]))) > 0.0  # the new hidden units reach the logit
+    assert float(jnp.max(jnp.abs(g["c4"]["kernel"][..., 64:, :]))) > 0.0  # new conv channels feed on
+    with pytest.raises(ValueError, match="widths"):
+        cnn.widen_model(model, (8, 32, 64, 96), 64)
+    with pytest.raises(ValueError, match="hidden"):
+        cnn.widen_model(model, model.widths, 32)
+    args = ["cnn", "train", "--init", str(cnn.DEFAULT_WEIGHTS), "--widths", "8,32,64,96", "--steps", "1"]
+    assert cnn.main(args + ["--out", str(tmp_path / "w.npz")]) == 2
+    assert "widths" in capsys.readouterr().err and not (tmp_path / "w.npz").exists()
+
+
 def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
     """A few CPU-mode steps through the CLI: the weights file holds the requested layer sizes
     and loads back; a malformed --widths or --brick-frac is refused naming the option."""

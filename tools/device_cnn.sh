@@ -6,7 +6,8 @@
 #    tiles/s (JSON lines to $OUT/bench.jsonl);
 # 2. two trainings side by side on the one GPU, every batch rendered afresh with motion blur (the
 #    GPU mode of `cnn train`, no --data-tiles), 40% brick worlds: $OUT/ft.npz fine-tunes the shipped
-#    weights, $OUT/big.npz a new model twice as wide (~4x the FLOPs) from scratch; JSON in $OUT/*.json.
+#    weights, $OUT/big.npz the shipped weights widened to twice the channels (~4x the FLOPs; the same
+#    function at the start, cnn.widen_model) and trained on; JSON in $OUT/*.json.
 # Score the weights here on the fixed sets (models/MODEL_CARD.md) before shipping either.
 set -uo pipefail
 budget=${1:-200} frames=${2:-512}
@@ -19,7 +20,8 @@ common=(--steps 400000 --batch 256 --chunk 200 --time-budget-s "$budget" --brick
 cap=$((budget + 120))
 timeout "$cap" python3 -m uavjax.cli cnn train --init models/crack_cnn.npz --lr 5e-4 --seed 21 \
   --out "$OUT/ft.npz" "${common[@]}" >"$OUT/ft.json" 2>"$OUT/ft.err" &
-timeout "$cap" python3 -m uavjax.cli cnn train --widths 32,64,128,192 --hidden 128 --lr 2e-3 --seed 22 \
+timeout "$cap" python3 -m uavjax.cli cnn train --init models/crack_cnn.npz --widths 32,64,128,192 --hidden 128 \
+  --lr 1e-3 --seed 22 \
   --out "$OUT/big.npz" "${common[@]}" >"$OUT/big.json" 2>"$OUT/big.err" &
 wait
 for r in ft big; do

@@ -145,6 +145,52 @@ def load_model(path: str | Path | None = None) -> CrackCNN:
     return model
 
 
+def widen_model(model: CrackCNN, widths, hidden: int, seed: int = 0) -> CrackCNN:
+    """A wider copy of ``model`` that computes the same logits (function-preserving, Net2Net-like).
+
+    ``widths`` / ``hidden`` must each be >= the model's. The old weights fill the leading block of
+    each layer; the new channels get a fresh random init, and the weights from a new channel into an
+    old one are zero, so the new channels start as a parallel sub-network whose only way into the
+    logit is the output layer's new rows (zero too) until training moves them.
+    """
+    widths = tuple(int(w) for w in widths)
+    old_w, old_h = model.widths, model.fc.out_features
+    if len(widths) != 4 or any(n < o for n, o in zip(widths, old_w, strict=True)):
+        raise ValueError(f"widths {widths} must be >= the model's {old_w} layer by layer")
+    if hidden < old_h:
+        raise ValueError(f"hidden {hidden} must be >= the model's {old_h}")
+    wide = CrackCNN(model.tile_px, widths, hidden, rngs=nnx.Rngs(seed))
+
+    def put(dst, src, rows_old, rows_new, cols_old):
+        """Copy ``src`` into ``dst``'s leading block; zero ``dst[rows, :cols_old]`` for new rows."""
+        d = np.array(_var_value(dst))
+        s = np.asarray(_var_value(src))
+        if s.ndim == 1:  # bias
+            d[: s.shape[0]] = s
+        else:
+            keep = np.zeros(d.shape[-2], bool)
+            for (a, b), (c, _) in zip(rows_old, rows_new, strict=True):
+                d[..., c : c + (b - a), : s.shape[-1]] = s[..., a:b, :]
+                keep[c : c + (b - a)] = True
+            d[..., ~keep, :cols_old] = 0.0
+        dst.set_value(jnp.asarray(d))
+
+    (w1, w2, w3, w4), (n1, n2, n3, n4) = old_w, widths
+    plan = [
+        (wide.c1, model.c1, [(0, 1)], [(0, 1)], w1),
+        (wide.c2, model.c2, [(0, w1)], [(0, n1)], w2),
+        (wide.c3, model.c3, [(0, w2)], [(0, n2)], w3),
+        (wide.c4, model.c4, [(0, w3)], [(0, n3)], w4),
+        (wide.fc, model.fc, [(0, w4), (w4, 2 * w4)], [(0, n4), (n4, 2 * n4)], old_h),  # [mean, max]
+        (wide.out, model.out, [(0, old_h)], [(0, hidden)], 1),
+    ]
+    for dst, src, rows_old, rows_new, cols_old in plan:
+        put(dst.kernel, src.kernel, rows_old, rows_new, cols_old)
+        put(dst.bias, src.bias, None, None, cols_old)
+    wide.meta_json = getattr(model, "meta_json", "{}")
+    return wide
+
+
 def model_meta(model: CrackCNN) -> dict:
     """The metadata saved with the weights (training settings and test metrics); {} if none."""
     return json.loads(getattr(model, "meta_json", "{}"))
@@ -564,8 +610,8 @@ def train(
     data_cache: str | Path | None = None,
     dump_test: str | Path | None = None,
     init: str | Path | None = None,
-    widths: tuple[int, int, int, int] = WIDTHS,
-    hidden: int = HIDDEN,
+    widths: tuple[int, int, int, int] | None = None,
+    hidden: int | None = None,
     brick_frac: float | None = None,
     progress: bool = True,
 ) -> dict:
@@ -582,7 +628,8 @@ def train(
     many tiles is rendered first (no motion blur; ambiguous tiles dropped) and the steps
     draw augmented minibatches from it (:func:`augment_tiles`) instead of rendering
     every batch afresh (the GPU mode, with motion blur). ``widths`` (conv channels) and
-    ``hidden`` size a new model; with ``init`` the loaded model's own sizes are kept.
+    ``hidden`` size a new model (default :data:`WIDTHS`, :data:`HIDDEN`); with ``init`` the loaded
+    model keeps its sizes unless they are given larger, when it is widened (:func:`widen_model`).
     ``brick_frac`` sets the share of brick worlds in the training tiles (:func:`material_mix_keys`;
     ``None``: the mission's mix); the held-out test keeps the mission's mix.
     """
@@ -617,7 +664,14 @@ def train(
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
-    model = CrackCNN(tile_px, widths, hidden, rngs=nnx.Rngs(seed)) if init is None else load_model(init)
+    widened_from = None
+    if init is None:
+        model = CrackCNN(tile_px, widths or WIDTHS, hidden or HIDDEN, rngs=nnx.Rngs(seed))
+    else:
+        model = load_model(init)
+        if (widths or model.widths) != model.widths or (hidden or model.fc.out_features) != model.fc.out_features:
+            widened_from = dict(widths=list(model.widths), hidden=model.fc.out_features)
+            model = widen_model(model, widths or model.widths, hidden or model.fc.out_features, seed)
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
@@ -710,6 +764,7 @@ def train(
         data_tiles=int(data[1].shape[0]) if data is not None else 0,
         init=str(init) if init is not None else None,
         init_steps=model_meta(model).get("steps") if init is not None else 0,
+        widened_from=widened_from,
         data_crack_frac=float(jnp.mean(data[1] == 1)) if data is not None else None,
         test_motion_blur=data is None,
         n_params=n_params(model),
@@ -855,7 +910,17 @@ def _widths(text: str) -> tuple[int, ...]:
 
 
 def _cmd_train(args) -> int:
-    res = train(
+    try:
+        res = _train_from_args(args)
+    except ValueError as e:  # e.g. --widths narrower than the --init model's, a mismatched --data-cache
+        print(f"uavjax cnn train: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=None if args.json else 2, default=float))
+    return 0
+
+
+def _train_from_args(args) -> dict:
+    return train(
         steps=args.steps,
         batch=args.batch,
         seed=args.seed,
@@ -872,8 +937,6 @@ def _cmd_train(args) -> int:
         hidden=args.hidden,
         brick_frac=args.brick_frac,
     )
-    print(json.dumps(res, indent=None if args.json else 2, default=float))
-    return 0
 
 
 def _fmt(m: dict) -> str:
@@ -922,11 +985,15 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     t.add_argument(
         "--widths",
         type=_widths,
-        default=WIDTHS,
-        help="conv channels of a new model, 4 comma-separated ints (--init keeps its own)",
+        default=None,
+        help=f"conv channels, 4 comma-separated ints (default {','.join(map(str, WIDTHS))}); with --init, "
+        "larger ones widen the loaded model keeping its function, default its own",
     )
     t.add_argument(
-        "--hidden", type=_positive_int, default=HIDDEN, help="dense layer size of a new model (--init keeps its own)"
+        "--hidden",
+        type=_positive_int,
+        default=None,
+        help=f"dense layer size (default {HIDDEN}); with --init, a larger one widens the loaded model",
     )
     t.add_argument(
         "--brick-frac",
