@@ -637,6 +637,14 @@ def train(
 
     if brick_frac is not None and not 0.0 <= brick_frac <= 1.0:
         raise ValueError(f"brick_frac must be in [0, 1], got {brick_frac}")
+    widened_from = None  # the model first: a bad size fails before any rendering
+    if init is None:
+        model = CrackCNN(tile_px, widths or WIDTHS, hidden or HIDDEN, rngs=nnx.Rngs(seed))
+    else:
+        model = load_model(init)
+        if (widths or model.widths) != model.widths or (hidden or model.fc.out_features) != model.fc.out_features:
+            widened_from = dict(widths=list(model.widths), hidden=model.fc.out_features)
+            model = widen_model(model, widths or model.widths, hidden or model.fc.out_features, seed)
     key = jax.random.PRNGKey(seed)
     data = None
     mix = np.nan if brick_frac is None else float(brick_frac)
@@ -664,14 +672,6 @@ def train(
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
-    widened_from = None
-    if init is None:
-        model = CrackCNN(tile_px, widths or WIDTHS, hidden or HIDDEN, rngs=nnx.Rngs(seed))
-    else:
-        model = load_model(init)
-        if (widths or model.widths) != model.widths or (hidden or model.fc.out_features) != model.fc.out_features:
-            widened_from = dict(widths=list(model.widths), hidden=model.fc.out_features)
-            model = widen_model(model, widths or model.widths, hidden or model.fc.out_features, seed)
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
