@@ -98,8 +98,9 @@ def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_p
     graphdef, params = nnx.split(wide, nnx.Param)
     grads = jax.grad(lambda p: jnp.sum(nnx.merge(graphdef, p)(x) ** 2))(params)
     g = nnx.to_pure_dict(grads)
-    assert float(jnp.max(jnp.abs(g["out"]["kernel"][64:]))) > 0.0  # the new hidden units reach the logit
-    assert float(jnp.max(jnp.abs(g["c4"]["kernel"][..., 64:, :]))) > 0.0  # new conv channels feed on
+    # the new hidden units reach the logit; the new conv channels feed the next layer
+    assert float(jnp.max(jnp.abs(g["out"]["kernel"][model.fc.out_features :]))) > 0.0
+    assert float(jnp.max(jnp.abs(g["c4"]["kernel"][..., model.widths[2] :, :]))) > 0.0
     with pytest.raises(ValueError, match="widths"):
         cnn.widen_model(model, (8, 32, 64, 96), 64)
     with pytest.raises(ValueError, match="hidden"):

@@ -161,32 +161,24 @@ def widen_model(model: CrackCNN, widths, hidden: int, seed: int = 0) -> CrackCNN
         raise ValueError(f"hidden {hidden} must be >= the model's {old_h}")
     wide = CrackCNN(model.tile_px, widths, hidden, rngs=nnx.Rngs(seed))
 
-    def put(dst, src, rows_old, rows_new, cols_old):
-        """Copy ``src`` into ``dst``'s leading block; zero ``dst[rows, :cols_old]`` for new rows."""
-        d = np.array(_var_value(dst))
-        s = np.asarray(_var_value(src))
+    def embed(dst, src, blocks=None):
+        """Copy ``src`` into ``dst``'s leading block, input rows ``src[a:b]`` -> ``dst[c:]`` for each
+        ``(a, b, c)`` of ``blocks`` (default: all rows at 0); every other input row into an old output is zero."""
+        d, s = np.array(_var_value(dst)), np.asarray(_var_value(src))
         if s.ndim == 1:  # bias
             d[: s.shape[0]] = s
         else:
-            keep = np.zeros(d.shape[-2], bool)
-            for (a, b), (c, _) in zip(rows_old, rows_new, strict=True):
-                d[..., c : c + (b - a), : s.shape[-1]] = s[..., a:b, :]
-                keep[c : c + (b - a)] = True
-            d[..., ~keep, :cols_old] = 0.0
+            d[..., : s.shape[-1]] = 0.0
+            for a, b, c in blocks or [(0, s.shape[-2], 0)]:
+                d[..., c : c + b - a, : s.shape[-1]] = s[..., a:b, :]
         dst.set_value(jnp.asarray(d))
 
-    (w1, w2, w3, w4), (n1, n2, n3, n4) = old_w, widths
-    plan = [
-        (wide.c1, model.c1, [(0, 1)], [(0, 1)], w1),
-        (wide.c2, model.c2, [(0, w1)], [(0, n1)], w2),
-        (wide.c3, model.c3, [(0, w2)], [(0, n2)], w3),
-        (wide.c4, model.c4, [(0, w3)], [(0, n3)], w4),
-        (wide.fc, model.fc, [(0, w4), (w4, 2 * w4)], [(0, n4), (n4, 2 * n4)], old_h),  # [mean, max]
-        (wide.out, model.out, [(0, old_h)], [(0, hidden)], 1),
-    ]
-    for dst, src, rows_old, rows_new, cols_old in plan:
-        put(dst.kernel, src.kernel, rows_old, rows_new, cols_old)
-        put(dst.bias, src.bias, None, None, cols_old)
+    w4, n4 = old_w[3], widths[3]
+    for name in ("c1", "c2", "c3", "c4", "fc", "out"):
+        dst, src = getattr(wide, name), getattr(model, name)
+        blocks = [(0, w4, 0), (w4, 2 * w4, n4)] if name == "fc" else None  # fc's input is [mean, max] of c4
+        embed(dst.kernel, src.kernel, blocks)
+        embed(dst.bias, src.bias)
     wide.meta_json = getattr(model, "meta_json", "{}")
     return wide
 
@@ -642,9 +634,11 @@ def train(
         model = CrackCNN(tile_px, widths or WIDTHS, hidden or HIDDEN, rngs=nnx.Rngs(seed))
     else:
         model = load_model(init)
-        if (widths or model.widths) != model.widths or (hidden or model.fc.out_features) != model.fc.out_features:
-            widened_from = dict(widths=list(model.widths), hidden=model.fc.out_features)
-            model = widen_model(model, widths or model.widths, hidden or model.fc.out_features, seed)
+        old = (model.widths, model.fc.out_features)
+        new = (tuple(widths or old[0]), hidden or old[1])
+        if new != old:
+            widened_from = dict(widths=list(old[0]), hidden=old[1])
+            model = widen_model(model, *new, seed)
     key = jax.random.PRNGKey(seed)
     data = None
     mix = np.nan if brick_frac is None else float(brick_frac)
