@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(BIN)/uavjax sweep sweeps/default.toml --out runs/default
+	$(BIN)/uavjax sweep --out runs/default
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -32,12 +32,12 @@ import numpy as np
 import pandas as pd
 from IPython.display import display
 
-from uavjax import results, sweep
+from uavjax.experiments import results, runner
 
 RESULTS = Path(os.environ.get("UAVJAX_RESULTS", "runs/pid_gains"))
 METRIC = os.environ.get("UAVJAX_METRIC", "loc_err_median_m")
 df = results.read_table(RESULTS)
-manifest = sweep.read_manifest(RESULTS)
+manifest = runner.read_manifest(RESULTS)
 axes = [a["path"] for a in manifest["axes"]]
 print(f"{len(df)} worlds, {df['setting'].nunique()} settings, swept: {axes or 'nothing'}")
 display(df.head())

@@ -29,13 +29,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import display
 
-from uavjax import sweep, viz
+from uavjax.experiments import recording, runner, sweepfile
 
 SWEEP = os.environ.get("UAVJAX_SWEEP") or None
 WORLD = int(os.environ.get("UAVJAX_WORLD", "0"))
 RRD = os.environ.get("UAVJAX_RRD")
 PAD_TO = int(os.environ["UAVJAX_PAD_TO"]) if os.environ.get("UAVJAX_PAD_TO") else None
-plan = sweep.load_sweep(SWEEP)
+plan = sweepfile.load_sweep(SWEEP)
 print(f"{plan.source}: world {WORLD} of {plan.n_worlds}")
 print(plan.world_index(np.array([WORLD])), plan.settings[int(plan.world_index(np.array([WORLD]))["setting"][0])])
 
@@ -46,11 +46,11 @@ print(plan.world_index(np.array([WORLD])), plan.settings[int(plan.world_index(np
 # metrics equal the world's row of the sweep's results table.
 
 # %%
-metrics, traces, scenes = sweep.fly_worlds(plan, [WORLD], size=PAD_TO, traces=True)
+metrics, traces, scenes = runner.fly_worlds(plan, [WORLD], size=PAD_TO, traces=True)
 display({k: float(np.asarray(v)[0]) for k, v in metrics.items() if np.ndim(v) == 1})
 
 # %%
-arr = viz.trace_arrays(traces, 0)
+arr = recording.trace_arrays(traces, 0)
 valid = arr["valid"].astype(bool)
 t = arr["t_s"][valid]
 pos = arr["pos_w"][valid]
@@ -101,5 +101,5 @@ fig.tight_layout()
 
 # %%
 if RRD:
-    sent = viz.record_mission(RRD, traces, 0, metrics)
+    sent = recording.record_mission(RRD, traces, 0, metrics)
     print(f"wrote {RRD}: {len(sent)} entities")

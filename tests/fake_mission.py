@@ -6,13 +6,13 @@ as a mission does, so device placement under ``jax.distributed`` is exercised.""
 import jax
 import jax.numpy as jnp
 
-from uavjax import sim
-from uavjax.sweep import METRICS
+from uavjax.experiments.schema import METRICS
+from uavjax.sim import loop
 
 
 def run_batch(cfg, params, scenes, keys):
     """``{metric: (W,)}`` for ``params`` (per-world Config), ``scenes`` (W worlds), ``keys`` (W,)."""
-    sim.build_worlds(cfg, scenes)  # as a mission does: its device placement must work in every process
+    loop.build_worlds(cfg, scenes)  # as a mission does: its device placement must work in every process
     u = jax.vmap(lambda k: jax.random.uniform(k, (len(METRICS),)))(keys)  # (W, n_metrics)
     u = u * params.control.pid.kp[:, None]
     return {m: u[:, i] for i, m in enumerate(METRICS)} | {"collisions": jnp.zeros(keys.shape[0], jnp.int32)}

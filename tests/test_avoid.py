@@ -11,9 +11,14 @@ from flax import struct
 from mujoco import mjx
 from scipy import stats
 
-from uavjax import avoid, control, lidar, obstacles, planning, quad, sim
-from uavjax.config import ConfigError, broadcast, from_dict
-from uavjax.scene import SceneConfig, sample_scene
+from uavjax.core import phases
+from uavjax.core.config import ConfigError, broadcast, from_dict
+from uavjax.guidance import avoid, planning
+from uavjax.sensing import lidar
+from uavjax.sim import loop
+from uavjax.vehicle import airframe, control
+from uavjax.world import obstacles
+from uavjax.world.scene import SceneConfig, sample_scene
 
 MAX_R = 20.0
 LC = lidar.LidarConfig(resolution_deg=1.0, max_range_m=MAX_R)
@@ -306,7 +311,7 @@ def _kinematic_crossing(cfg, mover_dir, t_offset_s, speed=1.5, fov=135.0):
         v = v + dv
         p = p + v * 0.02
         c = np.asarray(obstacles.mover_pos(mv, t))[0]
-        clear = min(clear, np.hypot(*(p[:2] - c[:2])) - 0.3 - quad.COLLISION_RADIUS_M)
+        clear = min(clear, np.hypot(*(p[:2] - c[:2])) - 0.3 - airframe.COLLISION_RADIUS_M)
         flagged |= bool(st.obs_moving)
     return clear, flagged
 
@@ -385,9 +390,9 @@ def _min_scan_from_route(corner_style, buffer_m, n_worlds=4, seed=0):
     scenes = jax.jit(jax.vmap(lambda k: sample_scene(k, scfg)))(jax.random.split(jax.random.key(seed), n_worlds))
     routes = _plan_routes(scenes, rc)
     assert not np.asarray(routes.overflow).any()
-    m, mx = quad.build_model(0, 0, 0.002)
-    mxb, axes = quad.world_models(mx, scenes)
-    return np.asarray(_route_scan(mxb, axes, quad.quad_body_id(m))(mxb, routes)), np.asarray(scenes.shape)
+    m, mx = airframe.build_model(0, 0, 0.002)
+    mxb, axes = airframe.world_models(mx, scenes)
+    return np.asarray(_route_scan(mxb, axes, airframe.quad_body_id(m))(mxb, routes)), np.asarray(scenes.shape)
 
 
 _SCANNERS = {}
@@ -402,7 +407,7 @@ def _route_scan(mxb, axes, body):
         def one(mx1, route):
             d = mjx.kinematics(mx1, mjx.make_data(mx1))
             r, _ = jax.vmap(lambda p, y: lidar.true_ranges(cfg, mx1, d, p, y, body))(route.pos_w, route.yaw_rad)
-            sel = route.mask & (route.phase == planning.INSPECT)
+            sel = route.mask & (route.phase == phases.INSPECT)
             return jnp.min(jnp.where(sel[:, None], r, jnp.inf))
 
         _SCANNERS[key] = jax.jit(jax.vmap(one, in_axes=(axes, 0)))
@@ -559,7 +564,7 @@ def test_mover_ray_and_distance_match_geometry():
 
 def test_obstacle_slot_count_errors():
     scene = sample_scene(jax.random.key(0), SceneConfig(n_obstacle_cyls=1))
-    route = sim.Waypoints.from_list([[0.0, 0.0, 2.0], [5.0, 0.0, 2.0]], phase=[planning.INSPECT] * 2)
+    route = loop.Waypoints.from_list([[0.0, 0.0, 2.0], [5.0, 0.0, 2.0]], phase=[phases.INSPECT] * 2)
     with pytest.raises(ConfigError, match="obstacles.n_poles"):
         obstacles.place_obstacles(jax.random.key(1), scene, route, obstacles.ObstacleConfig(n_poles=2))
     with pytest.raises(ConfigError, match="obstacles.n_ledges"):
@@ -572,21 +577,21 @@ def test_obstacle_slot_count_errors():
 @struct.dataclass
 class _Params:
     control: control.ControlConfig
-    follow: sim.FollowConfig
+    follow: loop.FollowConfig
     lidar: lidar.LidarConfig
     avoid: avoid.AvoidConfig
 
 
 @struct.dataclass
 class _Root:
-    sim: sim.SimConfig
+    sim: loop.SimConfig
     scene: SceneConfig
 
 
 # Tiny worlds for the 2-core CI: small box buildings, one lap at 2 m, 200 Hz physics without
 # contact dynamics (a collision is the hull overlapping an obstacle: sim's clearance < 0, or a
 # mover closer than the hull radius), 270-deg lidar at 3 deg / 5 Hz.
-SIM = sim.SimConfig(dt_s=0.005, ctrl_hz=50.0, slow_hz=0.5, record_hz=5.0, max_time_s=60.0, contacts=False)
+SIM = loop.SimConfig(dt_s=0.005, ctrl_hz=50.0, slow_hz=0.5, record_hz=5.0, max_time_s=60.0, contacts=False)
 LIDAR_CL = lidar.LidarConfig(resolution_deg=3.0, rate_hz=5.0)
 SCENE_CL = SceneConfig(
     length_m=(8.0, 10.0),
@@ -610,25 +615,25 @@ def _flight(scenes, wps, movers, acfg, lc=LIDAR_CL, sim_cfg=SIM, key=99, params=
     (a navigation hook; default the truth) and ``est`` (the initial estimator state) replace the defaults."""
     n = scenes.home_w.shape[0]
     root = _Root(sim_cfg, SCENE_CL)
-    worlds = sim.build_worlds(root, scenes)
-    m, _ = quad.build_model(0, SCENE_CL.n_obstacle_cyls, sim_cfg.dt_s, sim_cfg.contacts)
-    mid, avoid_hook = avoid.make_hooks(lc, quad.quad_body_id(m))
-    hooks = sim.Hooks(avoid=avoid_hook) if acfg.law == "off" else sim.Hooks(mid=mid, avoid=avoid_hook)
+    worlds = loop.build_worlds(root, scenes)
+    m, _ = airframe.build_model(0, SCENE_CL.n_obstacle_cyls, sim_cfg.dt_s, sim_cfg.contacts)
+    mid, avoid_hook = avoid.make_hooks(lc, airframe.quad_body_id(m))
+    hooks = loop.Hooks(avoid=avoid_hook) if acfg.law == "off" else loop.Hooks(mid=mid, avoid=avoid_hook)
     if nav is not None:
         hooks = hooks.replace(nav=nav)
     if params is None:
-        params = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), lc, acfg), n)
-    st0 = sim.initial_states(worlds, scenes.home_w)
+        params = broadcast(_Params(control.ControlConfig(), loop.FollowConfig(), lc, acfg), n)
+    st0 = loop.initial_states(worlds, scenes.home_w)
     keys = jax.random.split(jax.random.key(key), n)
     aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, lc.n_beams, lc.max_range_m, mv))(keys, movers)
     st0 = st0.replace(avoid=aux) if est is None else st0.replace(avoid=aux, est=est)
-    return sim.fly(root, params, worlds, wps, st0, hooks)
+    return loop.fly(root, params, worlds, wps, st0, hooks)
 
 
 def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     """One batched flight along the routes; returns per-world numpy metrics."""
     n = scenes.home_w.shape[0]
-    wps = sim.Waypoints(
+    wps = loop.Waypoints(
         pos_w=routes.pos_w, yaw_rad=routes.yaw_rad, hover_s=routes.hover_s, phase=routes.phase, mask=routes.mask
     )
     st, tr = _flight(scenes, wps, movers, acfg, lc)
@@ -637,7 +642,7 @@ def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     c = np.asarray(scenes.obs_cyl_center_w[:, 0])
     rad = np.asarray(scenes.obs_cyl_radius_m[:, 0])
     dd = np.where(val, np.linalg.norm(pos[..., :2] - c[:, None, :2], axis=-1) - rad[:, None], np.inf)
-    on_lap = tr.valid & (tr.phase == planning.INSPECT)  # (a done world falls through the contact-free floor)
+    on_lap = tr.valid & (tr.phase == phases.INSPECT)  # (a done world falls through the contact-free floor)
     dev_max, _ = avoid.deviation_summary_batch(tr.pos_w, on_lap, routes.pos_w, routes.mask)
     return dict(
         static_hit=mc < 0,
@@ -686,7 +691,7 @@ def test_closed_loop_pole_on_the_route():
         assert r["done"].mean() > 0.97
         assert r["static_hit"].mean() < 0.1 * off["static_hit"].mean() + 0.02
         # Residual collisions: on the way home / landing (blind spot), not on the laps.
-        lap_hits = r["static_hit"] & (r["phase_at_nearest"] == planning.INSPECT)
+        lap_hits = r["static_hit"] & (r["phase_at_nearest"] == phases.INSPECT)
         assert lap_hits.sum() <= max(1, 0.2 * r["static_hit"].sum())
     assert literal["done"].mean() < 0.5
 
@@ -760,13 +765,13 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     bias = jnp.asarray(np.c_[drift * u, np.zeros(n)], jnp.float32)  # (W, 3) real minus believed velocity
     yaw = np.arctan2(u[:, 1], u[:, 0])  # facing the wall (inside the lidar's field of view)
     hover = np.c_[home[:, :2], np.full(n, 2.0)]
-    wps = jax.vmap(lambda p, y: sim.Waypoints.from_list(jnp.stack([p, p]), jnp.stack([y, y]), jnp.array([0.0, 40.0])))(
+    wps = jax.vmap(lambda p, y: loop.Waypoints.from_list(jnp.stack([p, p]), jnp.stack([y, y]), jnp.array([0.0, 40.0])))(
         jnp.asarray(hover, jnp.float32), jnp.asarray(yaw, jnp.float32)
     )
     dt_c = 1.0 / SIM.ctrl_hz
 
     def nav(params, est, d, tick, acc_mean):
-        tr = sim.truth_nav(d)
+        tr = loop.truth_nav(d)
         off = params.bias * (tick * dt_c)
         return tr.replace(pos_w=tr.pos_w - off, vel_w=tr.vel_w - params.bias), est.replace(est_pos_w=tr.pos_w - off)
 
@@ -774,11 +779,18 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     class P(_Params):
         bias: jax.Array
 
-    base = broadcast(_Params(control.ControlConfig(), sim.FollowConfig(), LIDAR_CL, PAPER_CL), n)
+    base = broadcast(_Params(control.ControlConfig(), loop.FollowConfig(), LIDAR_CL, PAPER_CL), n)
     params = P(base.control, base.follow, base.lidar, base.avoid, bias)
     st, tr = _flight(
-        scenes, wps, movers, PAPER_CL, sim_cfg=SIM.replace(max_time_s=40.0), key=5,
-        params=params, nav=nav, est=_Drift(jnp.zeros((n, 3))),
+        scenes,
+        wps,
+        movers,
+        PAPER_CL,
+        sim_cfg=SIM.replace(max_time_s=40.0),
+        key=5,
+        params=params,
+        nav=nav,
+        est=_Drift(jnp.zeros((n, 3))),
     )
     clear = np.asarray(st.metrics.min_clearance_m)
     believed_drift = np.linalg.norm(np.asarray(tr.est_pos_w - tr.pos_w)[:, -1, :2], axis=-1)

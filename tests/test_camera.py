@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from uavjax import camera, walls
-from uavjax.config import ConfigError, from_dict
-from uavjax.scene import SceneConfig, sample_scene, wall_frames
+from uavjax.core.config import ConfigError, from_dict
+from uavjax.sensing import camera
+from uavjax.world import facade
+from uavjax.world.scene import SceneConfig, sample_scene, wall_frames
 
 W, H = 64, 48
 CFG_CLEAN = camera.CameraConfig(
@@ -131,8 +132,8 @@ def test_crack_mask_lands_where_the_polyline_projects():
     quat = camera.look_at_quat(cfg, -n3 + jnp.array([0.0, 0.0, 0.05]))
     img, mask, _, code = _render(cfg, s, pos, quat, jnp.zeros(3), jax.random.PRNGKey(1))
     img, mask, code = np.asarray(img), np.asarray(mask), np.asarray(code)
-    pts, valid = walls.crack_polyline_w(s)
-    stem = np.asarray(pts[0][: walls.STEM_PTS])[2:-2]  # interior stem points (width > 0)
+    pts, valid = facade.crack_polyline_w(s)
+    stem = np.asarray(pts[0][: facade.STEM_PTS])[2:-2]  # interior stem points (width > 0)
     px, py, depth = (np.asarray(a) for a in camera.project(cfg, pos, quat, jnp.asarray(stem)))
     inside = (px > 1) & (px < W - 1) & (py > 1) & (py < H - 1) & (depth > 0)
     assert inside.sum() >= 5
@@ -157,52 +158,52 @@ def test_crack_mask_lands_where_the_polyline_projects():
 
 def _rect_scene_of_kind(brick: bool, seed=7, **kw):
     """The first ``_rect_scene`` from ``seed`` on whose look is (or is not) brick."""
-    while (int(walls.wall_look(_rect_scene(seed, **kw).texture_seed).kind) == 3) != brick:
+    while (int(facade.wall_look(_rect_scene(seed, **kw).texture_seed).kind) == 3) != brick:
         seed += 1
     return _rect_scene(seed, **kw)
 
 
 def test_crack_polyline_matches_scene_parameters():
     s = _rect_scene_of_kind(False, n_cracks=3, len_m=1.5)  # random-walk cracks (brick ones may follow joints)
-    assert not np.any(np.asarray(walls.crack_geometry(s).stepped))
-    uv, valid = walls.crack_polyline_uv(s)
-    stem = np.asarray(uv[:, : walls.STEM_PTS])
+    assert not np.any(np.asarray(facade.crack_geometry(s).stepped))
+    uv, valid = facade.crack_polyline_uv(s)
+    stem = np.asarray(uv[:, : facade.STEM_PTS])
     ends = stem[:, -1] - stem[:, 0]
     np.testing.assert_allclose(np.linalg.norm(ends, axis=-1), 1.5, rtol=1e-4)
     np.testing.assert_allclose(0.5 * (stem[:, 0] + stem[:, -1]), np.asarray(s.crack_uv_m), atol=1e-4)
     ang = np.arctan2(ends[:, 1], ends[:, 0])
     np.testing.assert_allclose(np.cos(ang - np.asarray(s.crack_angle_rad)), 1.0, atol=1e-5)
-    g = walls.crack_geometry(s)
+    g = facade.crack_geometry(s)
     assert np.all(np.asarray(g.width_m) <= np.asarray(s.crack_width_m)[:, None] + 1e-9)
     np.testing.assert_allclose(
-        np.asarray(g.width_m)[:, : walls.STEM_PTS].max(-1), np.asarray(s.crack_width_m), rtol=1e-5
+        np.asarray(g.width_m)[:, : facade.STEM_PTS].max(-1), np.asarray(s.crack_width_m), rtol=1e-5
     )
     # world points lie on their wall's plane; distance_to_cracks is zero on the polyline
-    pts, _ = walls.crack_polyline_w(s)
+    pts, _ = facade.crack_polyline_w(s)
     p0, _, _, tangent, normal, _ = wall_frames(s.fp_xy_w, s.fp_mask)
     for c in range(3):
         e = int(s.crack_wall[c])
         off = np.asarray(pts[c, :, :2] - p0[e]) @ np.asarray(normal[e])
         np.testing.assert_allclose(off[np.asarray(valid[c])], 0.0, atol=1e-4)
-        d = walls.distance_to_cracks(s, pts[c, 5])
+        d = facade.distance_to_cracks(s, pts[c, 5])
         assert float(d[c]) < 1e-5
-        d_off = walls.distance_to_cracks(s, pts[c, 5] + jnp.concatenate([normal[e], jnp.zeros(1)]) * 0.3)
+        d_off = facade.distance_to_cracks(s, pts[c, 5] + jnp.concatenate([normal[e], jnp.zeros(1)]) * 0.3)
         np.testing.assert_allclose(float(d_off[c]), 0.3, atol=1e-4)
     # deterministic from the seed
-    uv2, _ = walls.crack_polyline_uv(s)
+    uv2, _ = facade.crack_polyline_uv(s)
     np.testing.assert_array_equal(np.asarray(uv), np.asarray(uv2))
     s3 = s.replace(crack_mask=jnp.array([True, False, True]))
-    _, v3 = walls.crack_polyline_w(s3)
+    _, v3 = facade.crack_polyline_w(s3)
     assert not np.any(np.asarray(v3[1]))
-    assert np.isinf(float(walls.distance_to_cracks(s3, pts[1, 3])[1]))
+    assert np.isinf(float(facade.distance_to_cracks(s3, pts[1, 3])[1]))
 
 
 def test_cracks_on_brick_follow_the_mortar_joints():
     s = _rect_scene_of_kind(True, n_cracks=8, len_m=1.3)
     s = s.replace(crack_angle_rad=jnp.linspace(-1.5, 1.5, 8))
-    look = walls.wall_look(s.texture_seed)
-    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
-    g = walls.crack_geometry(s)
+    look = facade.wall_look(s.texture_seed)
+    pv, pu = (float(a) for a in facade.brick_pitch_m(look))
+    g = facade.crack_geometry(s)
     stepped = np.asarray(g.stepped)
     assert 0 < stepped.sum() < 8  # step_p = 0.65 per crack
     for c in np.nonzero(stepped)[0]:
@@ -225,13 +226,13 @@ def test_cracks_on_brick_follow_the_mortar_joints():
         np.testing.assert_allclose(0.5 * (p.min(0) + p.max(0)), np.asarray(s.crack_uv_m[c]), atol=max(pu, pv))
         np.testing.assert_allclose(float(np.max(g.width_m[c])), float(s.crack_width_m[c]), rtol=1e-5)
     # never on other materials
-    assert not np.any(np.asarray(walls.crack_geometry(_rect_scene_of_kind(False, n_cracks=8)).stepped))
+    assert not np.any(np.asarray(facade.crack_geometry(_rect_scene_of_kind(False, n_cracks=8)).stepped))
 
 
 def test_brick_relief_lights_top_arrises_and_chips_edges():
-    look = walls.wall_look(_rect_scene_of_kind(True).texture_seed)
+    look = facade.wall_look(_rect_scene_of_kind(True).texture_seed)
     look = look.replace(win_on=False, stain_amp=0.0, streak_amp=0.0, spall_p=0.0, joint_shadow=0.0, mottle_amp=0.0)
-    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
+    pv, pu = (float(a) for a in facade.brick_pitch_m(look))
     m, aw = float(look.mortar_m), 0.006
     rng = np.random.default_rng(0)
     k = rng.integers(5, 40, 3000)
@@ -243,7 +244,7 @@ def test_brick_relief_lights_top_arrises_and_chips_edges():
     def alb(lk, dv):
         v = jnp.asarray(k * pv + dv, jnp.float32)
         e, uu, sg = jnp.zeros(len(u), jnp.int32), jnp.asarray(u, jnp.float32), jnp.full(len(u), 2e-4)
-        return np.asarray(walls.wall_albedo(lk, e, uu, v, sg, 20.0, 10.0)[0])
+        return np.asarray(facade.wall_albedo(lk, e, uu, v, sg, 20.0, 10.0)[0])
 
     flat = look.replace(arris_c=0.0, chip_m=0.0)
     lit = flat.replace(arris_c=0.4, arris_w_m=aw)
@@ -262,7 +263,7 @@ def test_brick_relief_lights_top_arrises_and_chips_edges():
 
 def _relief_look(**kw):
     """A brick look stripped of everything but its joints (recessed 8 mm, 12 mm wide) and flat faces."""
-    look = walls.wall_look(_rect_scene_of_kind(True).texture_seed)
+    look = facade.wall_look(_rect_scene_of_kind(True).texture_seed)
     flat = dict(win_on=False, stain_amp=0.0, streak_amp=0.0, spall_p=0.0, joint_shadow=0.0, mottle_amp=0.0)
     flat.update(arris_c=0.0, chip_m=0.0, recess_m=0.008, mortar_m=0.012, brick_tone_amp=0.0, grain_amp=0.0)
     flat.update(tone_amp=0.0, pore_amp=0.0, speckle_amp=0.0, shadow_amp=0.0)
@@ -271,7 +272,7 @@ def _relief_look(**kw):
 
 def _course_points(look, n, dv=0.0, du=None, seed=0, rows=(5, 40), u_range=(1.0, 9.0)):
     """``n`` wall points (u, v) at offset ``dv`` from bed joints (or ``du`` from head joints, mid-course)."""
-    pv, pu = (float(a) for a in walls.brick_pitch_m(look))
+    pv, pu = (float(a) for a in facade.brick_pitch_m(look))
     rng = np.random.default_rng(seed)
     k = rng.integers(*rows, n)
     if du is None:
@@ -290,15 +291,15 @@ def test_brick_relief_slopes_and_joint_shadows():
     def relief(u, v, sun, sg=2e-4, lk=look):
         e, sgv = jnp.zeros(len(u), jnp.int32), jnp.full(len(u), sg)
         su = jnp.broadcast_to(jnp.asarray(sun, jnp.float32) / np.linalg.norm(sun), (len(u), 3))
-        return [np.asarray(a) for a in walls.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, su)]
+        return [np.asarray(a) for a in facade.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, su)]
 
     h = lambda u, v, sg: np.asarray(  # noqa: E731
-        walls.brick_height_m(look, jnp.zeros(len(u), jnp.int32), jnp.asarray(u), jnp.asarray(v), jnp.full(len(u), sg))
+        facade.brick_height_m(look, jnp.zeros(len(u), jnp.int32), jnp.asarray(u), jnp.asarray(v), jnp.full(len(u), sg))
     )
     # the joints lie recess_m behind the brick face
     u, v = _course_points(look, 500)
     np.testing.assert_allclose(h(u, v, 2e-4), -rec, atol=1e-5)
-    np.testing.assert_allclose(h(u, v + 0.5 * float(walls.brick_pitch_m(look)[0]), 2e-4), 0.0, atol=1e-6)
+    np.testing.assert_allclose(h(u, v + 0.5 * float(facade.brick_pitch_m(look)[0]), 2e-4), 0.0, atol=1e-6)
     # slopes are the derivatives of the filtered height (central differences, 2 mm footprint, below the cap)
     rng = np.random.default_rng(3)
     u, v = rng.uniform(1.0, 9.0, 2000).astype(np.float32), rng.uniform(1.0, 5.0, 2000).astype(np.float32)
@@ -312,7 +313,7 @@ def test_brick_relief_slopes_and_joint_shadows():
     assert np.median(np.abs(gv - fd_v)[np.abs(fd_v) > 0.5]) < 0.01
     # a sharp footprint: slopes capped at MAX_RELIEF_SLOPE
     gu, gv, _ = relief(u, v, [0, 0, 1], sg=1e-5)
-    assert np.hypot(gu, gv).max() <= walls.MAX_RELIEF_SLOPE + 1e-4
+    assert np.hypot(gu, gv).max() <= facade.MAX_RELIEF_SLOPE + 1e-4
     # sun from above (v) at tan = 0.5 off the normal: the bed joint's top 4 mm lie in the arris' shadow
     sun_up = [0.0, 0.5, 1.0]
     assert relief(*_course_points(look, 300, dv=0.5 * m - 0.002), sun_up)[2].max() < 0.02
@@ -341,9 +342,9 @@ def test_plaster_relief_slopes_are_the_stucco_height_derivatives():
     sun = jnp.broadcast_to(jnp.array([0.6, 0.3, 0.74]), (n, 3))
 
     def relief(lk):
-        return [np.asarray(a) for a in walls.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, sun)]
+        return [np.asarray(a) for a in facade.wall_relief(lk, e, jnp.asarray(u), jnp.asarray(v), sgv, sun)]
 
-    h = lambda du, dv: np.asarray(walls.stucco_height_m(look, e, jnp.asarray(u + du), jnp.asarray(v + dv), sgv))  # noqa: E731
+    h = lambda du, dv: np.asarray(facade.stucco_height_m(look, e, jnp.asarray(u + du), jnp.asarray(v + dv), sgv))  # noqa: E731
     gu, gv, f = relief(look)
     eps = 1e-4
     fd_u, fd_v = (h(eps, 0) - h(-eps, 0)) / (2 * eps), (h(0, eps) - h(0, -eps)) / (2 * eps)
@@ -366,7 +367,7 @@ def test_brick_joint_edges_shade_with_the_light():
     e, m, eps = 0, 0.012, 0.001  # eps: one footprint std outside the joint
     t_u = np.array([*np.asarray(tangent[e]), 0.0])
     n_w = np.array([*np.asarray(normal[e]), 0.0])
-    geom = walls.crack_geometry(s)
+    geom = facade.crack_geometry(s)
     cfg = CFG_CLEAN.replace(width_px=420, hfov_deg=40.0)  # 1.7 mm/px at 1 m: footprint std ~1 mm
     where = dict(rows=(12, 16), u_range=(1.0, 2.2))
 
@@ -376,7 +377,7 @@ def test_brick_joint_edges_shade_with_the_light():
         n = 256  # fixed ray count: one compile
         uv = jnp.stack([jnp.asarray(u[:n]), jnp.asarray(v[:n])], -1)
         assert uv.shape[0] == n
-        pts = walls.wall_to_world(s, jnp.full(n, e), uv)
+        pts = facade.wall_to_world(s, jnp.full(n, e), uv)
         origin = jnp.asarray(np.mean(np.asarray(pts), 0) + 1.0 * n_w, jnp.float32)
         d = pts - origin
         rad, _, hit, _, _ = shade(look, origin, d / jnp.linalg.norm(d, axis=-1)[:, None])
@@ -407,10 +408,10 @@ def test_line_coverage_conserves_area():
     d = np.linspace(-0.2, 0.2, 40001)
     step = d[1] - d[0]
     for w, sg in [(0.005, 0.02), (0.03, 0.004), (0.001, 0.0001)]:
-        area = float(np.sum(walls.line_coverage(jnp.abs(jnp.asarray(d)), w, sg)) * step)
+        area = float(np.sum(facade.line_coverage(jnp.abs(jnp.asarray(d)), w, sg)) * step)
         np.testing.assert_allclose(area, w, rtol=2e-3)
     # a 5 mm crack under a 2 cm footprint is faint: peak coverage ~ w / (sqrt(2 pi) sigma)
-    peak = float(walls.line_coverage(0.0, 0.005, 0.02))
+    peak = float(facade.line_coverage(0.0, 0.005, 0.02))
     np.testing.assert_allclose(peak, 0.005 / (math.sqrt(2 * math.pi) * 0.02), rtol=0.02)
 
 
@@ -420,8 +421,8 @@ def test_texture_is_seeded_and_antialiased():
     e = jnp.zeros(4000, jnp.int32)
 
     def alb(seed, sigma):
-        look = walls.wall_look(jnp.uint32(seed))
-        return np.asarray(walls.wall_albedo(look, e, u, v, jnp.full(4000, sigma), 20.0, 10.0)[0])
+        look = facade.wall_look(jnp.uint32(seed))
+        return np.asarray(facade.wall_albedo(look, e, u, v, jnp.full(4000, sigma), 20.0, 10.0)[0])
 
     a1, a2, b = alb(11, 0.002), alb(11, 0.002), alb(12, 0.002)
     np.testing.assert_array_equal(a1, a2)
@@ -429,10 +430,10 @@ def test_texture_is_seeded_and_antialiased():
     # a wide footprint removes fine detail: neighbouring samples agree better
     du = 0.004
     fine = alb(11, 0.001) - np.asarray(
-        walls.wall_albedo(walls.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.001), 20.0, 10.0)[0]
+        facade.wall_albedo(facade.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.001), 20.0, 10.0)[0]
     )
     coarse = alb(11, 0.05) - np.asarray(
-        walls.wall_albedo(walls.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.05), 20.0, 10.0)[0]
+        facade.wall_albedo(facade.wall_look(jnp.uint32(11)), e, u + du, v, jnp.full(4000, 0.05), 20.0, 10.0)[0]
     )
     assert np.std(coarse) < 0.5 * np.std(fine)
 

@@ -11,7 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uavjax import cnn
+from uavjax.cli import cnn
+from uavjax.perception.cnn import dataset, evaluation, network, training
 
 # Held-out accuracy the shipped weights must reach on fresh rendered tiles (no motion blur, so the
 # test compiles quickly). models/MODEL_CARD.md gives the full-size figure (94.8% on 2637 labelled
@@ -22,34 +23,34 @@ MIN_HELDOUT_ACCURACY = 0.90
 
 @pytest.fixture(scope="module")
 def model():
-    return cnn.load_model()
+    return network.load_model()
 
 
 def test_shipped_weights_load_small_and_described(model):
-    path = cnn.DEFAULT_WEIGHTS
+    path = network.DEFAULT_WEIGHTS
     assert path.exists() and path.stat().st_size < 3_000_000
-    assert 10_000 < cnn.n_params(model) < 200_000
-    assert model.tile_px == cnn.TILE_PX
+    assert 10_000 < network.n_params(model) < 200_000
+    assert model.tile_px == network.TILE_PX
     card = Path(path).with_name("MODEL_CARD.md").read_text()
     assert "uavjax cnn train" in card
-    meta = cnn.model_meta(model)
+    meta = network.model_meta(model)
     assert meta["steps"] > 0 and 0.0 <= meta["test"]["accuracy"] <= 1.0
 
 
 def test_heldout_rendered_accuracy(model):
-    sampler = jax.jit(lambda k: cnn.sample_tiles(k, 256, motion_blur=False))
-    key = jax.random.PRNGKey(424242 + cnn.TEST_SEED_OFFSET)  # never drawn in training
+    sampler = jax.jit(lambda k: dataset.sample_tiles(k, 256, motion_blur=False))
+    key = jax.random.PRNGKey(424242 + dataset.TEST_SEED_OFFSET)  # never drawn in training
     chunk_keys = jax.random.split(key, 2)
     parts = [sampler(k) for k in chunk_keys]
     # each tile's material is its world's wall look, as the key-only lookup finds it
     for k, p in zip(chunk_keys, parts, strict=True):
-        want = jax.vmap(cnn._tile_material)(jax.random.split(k, 256))
+        want = jax.vmap(dataset._tile_material)(jax.random.split(k, 256))
         np.testing.assert_array_equal(np.asarray(p.material), np.asarray(want))
     tiles = np.concatenate([np.asarray(p.tiles) for p in parts])
     label = np.concatenate([np.asarray(p.label) for p in parts])
-    probs = np.asarray(jax.jit(cnn.predict_tiles)(cnn.split_model(model), jnp.asarray(tiles)))
+    probs = np.asarray(jax.jit(network.predict_tiles)(network.split_model(model), jnp.asarray(tiles)))
     sel = label >= 0
-    m = cnn.binary_metrics(label[sel], probs[sel])
+    m = evaluation.binary_metrics(label[sel], probs[sel])
     assert m["n_crack"] >= 60 and m["n_clean"] >= 60
     assert m["accuracy"] >= MIN_HELDOUT_ACCURACY, m
 
@@ -58,32 +59,32 @@ def test_classify_tiles_jit_vmap_matches_unbatched(model):
     rng = np.random.default_rng(0)
     imgs = rng.uniform(0.2, 0.8, (3, 100, 140)).astype(np.float32)
     imgs[1, 40:42, :] = 0.05  # a dark line through one image
-    params = cnn.split_model(model)
-    batched = jax.jit(jax.vmap(cnn.classify_tiles, in_axes=(None, 0)))(params, jnp.asarray(imgs))
+    params = network.split_model(model)
+    batched = jax.jit(jax.vmap(network.classify_tiles, in_axes=(None, 0)))(params, jnp.asarray(imgs))
     assert batched.shape == (3, 100 // 32, 140 // 32)
     for i in range(3):
-        single = cnn.classify_tiles(model, jnp.asarray(imgs[i]))
+        single = network.classify_tiles(model, jnp.asarray(imgs[i]))
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single), atol=1e-5)
     # the tile grid is centred; tile (r, c) is exactly what predict_tiles sees
-    nh, nw, y0, x0 = cnn.tile_grid(100, 140, 32)
+    nh, nw, y0, x0 = network.tile_grid(100, 140, 32)
     assert (nh, nw, y0, x0) == (3, 4, 2, 6)
     t = imgs[1, y0 + 32 : y0 + 64, x0 + 64 : x0 + 96]
-    p = cnn.predict_tiles(model, jnp.asarray(t[None]))
+    p = network.predict_tiles(model, jnp.asarray(t[None]))
     np.testing.assert_allclose(float(p[0]), float(batched[1, 1, 2]), atol=1e-5)
-    c = cnn.tile_centers_px(100, 140, 32)
+    c = network.tile_centers_px(100, 140, 32)
     np.testing.assert_allclose(c[1, 2], [x0 + 2.5 * 32, y0 + 1.5 * 32])
     # a larger cut tile is resampled to the model's size
-    assert cnn.classify_tiles(params, jnp.asarray(imgs[0]), 64).shape == (1, 2)
+    assert network.classify_tiles(params, jnp.asarray(imgs[0]), 64).shape == (1, 2)
 
 
 def test_save_load_roundtrip(model, tmp_path):
-    path = cnn.save_model(model, tmp_path / "w.npz", {"note": "x"})
-    m2 = cnn.load_model(path)
+    path = network.save_model(model, tmp_path / "w.npz", {"note": "x"})
+    m2 = network.load_model(path)
     x = jnp.asarray(np.random.default_rng(1).uniform(0, 1, (4, 32, 32)), jnp.float32)
     np.testing.assert_allclose(np.asarray(m2(x)), np.asarray(model(x)), atol=1e-6)
-    assert cnn.model_meta(m2)["note"] == "x"
+    assert network.model_meta(m2)["note"] == "x"
     with pytest.raises(FileNotFoundError):
-        cnn.load_model(tmp_path / "missing.npz")
+        network.load_model(tmp_path / "missing.npz")
 
 
 def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_path, capsys):
@@ -91,8 +92,8 @@ def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_p
     (non-zero gradients reach their weights); narrower sizes are refused, through the CLI naming them."""
     from flax import nnx
 
-    wide = cnn.widen_model(model, (20, 40, 72, 100), 72, seed=1)
-    x = jax.random.uniform(jax.random.PRNGKey(3), (16, cnn.TILE_PX, cnn.TILE_PX))
+    wide = network.widen_model(model, (20, 40, 72, 100), 72, seed=1)
+    x = jax.random.uniform(jax.random.PRNGKey(3), (16, network.TILE_PX, network.TILE_PX))
     np.testing.assert_allclose(np.asarray(wide(x)), np.asarray(model(x)), atol=1e-5)
     assert wide.widths == (20, 40, 72, 100) and wide.fc.out_features == 72
     graphdef, params = nnx.split(wide, nnx.Param)
@@ -102,10 +103,10 @@ def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_p
     assert float(jnp.max(jnp.abs(g["out"]["kernel"][model.fc.out_features :]))) > 0.0
     assert float(jnp.max(jnp.abs(g["c4"]["kernel"][..., model.widths[2] :, :]))) > 0.0
     with pytest.raises(ValueError, match="widths"):
-        cnn.widen_model(model, (8, 32, 64, 96), 64)
+        network.widen_model(model, (8, 32, 64, 96), 64)
     with pytest.raises(ValueError, match="hidden"):
-        cnn.widen_model(model, model.widths, 32)
-    args = ["cnn", "train", "--init", str(cnn.DEFAULT_WEIGHTS), "--widths", "8,32,64,96", "--steps", "1"]
+        network.widen_model(model, model.widths, 32)
+    args = ["cnn", "train", "--init", str(network.DEFAULT_WEIGHTS), "--widths", "8,32,64,96", "--steps", "1"]
     assert cnn.main(args + ["--out", str(tmp_path / "w.npz")]) == 2
     assert "widths" in capsys.readouterr().err and not (tmp_path / "w.npz").exists()
 
@@ -120,13 +121,13 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
     assert cnn.main(args + ["--brick-frac", "1", "--data-cache", str(cache)]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["steps"] == 2 and 0.0 <= res["test"]["accuracy"] <= 1.0
-    assert res["brick_frac"] == 1.0 and cnn.model_meta(cnn.load_model(out))["brick_frac"] == 1.0
+    assert res["brick_frac"] == 1.0 and network.model_meta(network.load_model(out))["brick_frac"] == 1.0
     assert res["test"]["n_crack"] + res["test"]["n_clean"] > 0
     with pytest.raises(ValueError, match="brick_frac"):  # a cache rendered with another mix is refused
-        cnn.train(steps=1, chunk=1, batch=8, data_tiles=32, data_cache=cache, test_tiles=32, progress=False)
-    m = cnn.load_model(out)
+        training.train(steps=1, chunk=1, batch=8, data_tiles=32, data_cache=cache, test_tiles=32, progress=False)
+    m = network.load_model(out)
     assert m.widths == (4, 4, 8, 8) and m.fc.out_features == 8
-    assert cnn.n_params(m) < cnn.n_params(cnn.load_model())
+    assert network.n_params(m) < network.n_params(network.load_model())
     for bad in ("8,16,32", "8,16,x,48", "8,0,32,48"):
         with pytest.raises(SystemExit):
             cnn.main(["cnn", "train", "--widths", bad])
@@ -140,21 +141,21 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
 def test_material_mix_keys_set_the_brick_share():
     """The training-only mix draws the asked share of brick worlds from distinct keys; without it
     about a quarter of the worlds are brick (walls.wall_look's mix, kept for the mission)."""
-    brick = cnn.walls.KINDS.index("brick")
+    brick = network.walls.KINDS.index("brick")
     key = jax.random.PRNGKey(5)
     for frac in (0.0, 0.5, 1.0):
-        keys = cnn.material_mix_keys(key, 64, frac)
-        mat = np.asarray(jax.vmap(cnn._tile_material)(keys))
+        keys = dataset.material_mix_keys(key, 64, frac)
+        mat = np.asarray(jax.vmap(dataset._tile_material)(keys))
         assert (mat == brick).sum() == round(64 * frac)
         assert len({tuple(k) for k in np.asarray(keys).tolist()}) == 64
-    natural = np.asarray(jax.vmap(cnn._tile_material)(jax.random.split(key, 2000)))
+    natural = np.asarray(jax.vmap(dataset._tile_material)(jax.random.split(key, 2000)))
     assert 0.2 < (natural == brick).mean() < 0.3
 
 
 def test_by_material_hand_computed():
     n = 6
     z = np.zeros(n)
-    tb = cnn.TileBatch(
+    tb = dataset.TileBatch(
         tiles=np.zeros((n, 2, 2)),
         label=np.array([1, 0, 1, 0, -1, 1]),
         cov_sum=z,
@@ -165,7 +166,7 @@ def test_by_material_hand_computed():
         standoff_m=z,
         material=np.array([3, 3, 3, 0, 0, 0]),
     )
-    m = cnn.by_material(tb, np.array([0.9, 0.8, 0.1, 0.2, 0.9, 0.7]))
+    m = evaluation.by_material(tb, np.array([0.9, 0.8, 0.1, 0.2, 0.9, 0.7]))
     assert set(m) == {"board_concrete", "brick"}
     assert m["brick"]["accuracy"] == 1 / 3 and m["brick"]["n_crack"] == 2 and m["brick"]["n_clean"] == 1
     assert m["board_concrete"]["accuracy"] == 1.0 and m["board_concrete"]["n_crack"] == 1
@@ -184,12 +185,12 @@ def test_eval_help_states_the_tile_rules(capsys):
 def test_binary_metrics_hand_computed():
     y = np.array([1, 1, 1, 0, 0, 0, 0, 1])
     p = np.array([0.9, 0.6, 0.2, 0.1, 0.7, 0.3, 0.0, 0.5])
-    m = cnn.binary_metrics(y, p)
+    m = evaluation.binary_metrics(y, p)
     # tp=3 (0.9, 0.6, 0.5), fn=1, fp=1 (0.7), tn=3
     assert m["confusion"] == [[3, 1], [1, 3]]
     assert m["accuracy"] == 6 / 8 and m["precision"] == 0.75 and m["recall"] == 0.75
     assert math.isclose(m["f1"], 0.75)
-    assert cnn.real_min_crack_px(64) == 20 and cnn.real_min_crack_px(32) == 10
+    assert dataset.real_min_crack_px(64) == 20 and dataset.real_min_crack_px(32) == 10
 
 
 def _real_root():
@@ -225,7 +226,7 @@ def test_real_photo_eval_cli(subset, capsys):
     for k in ("accuracy", "precision", "recall", "f1", "n_crack", "n_clean", "confusion"):
         assert k in res
     # the tile labels follow the stated rule, recomputed here from the masks
-    files = sorted(p for p in (root / "images").iterdir() if p.suffix.lower() in cnn.IMAGE_EXTS)[:n_img]
+    files = sorted(p for p in (root / "images").iterdir() if p.suffix.lower() in dataset.IMAGE_EXTS)[:n_img]
     n_crack = n_clean = 0
     for f in files:
         img = cv2.imread(str(f))
@@ -246,7 +247,7 @@ def test_real_photo_eval_cli(subset, capsys):
 
 def test_bench_vision_reports_throughput():
     """`uavjax bench --stages vision` prints frames/s and tiles/s rows for the default camera."""
-    from uavjax import bench
+    from uavjax.experiments import bench
 
     rows = bench.bench_vision(2)
     cam, net = rows

@@ -8,19 +8,20 @@ from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from uavjax import config as C
-from uavjax import estimation as E
-from uavjax import sensors as S
-from uavjax.config import ConfigError
-from uavjax.scene import wall_frames
+from uavjax.core import config as C
+from uavjax.core import constants, rotation
+from uavjax.core.config import ConfigError
+from uavjax.estimation import complementary, estimator, inertial, kalman
+from uavjax.sensing import sensors
+from uavjax.world.scene import wall_frames
 
-G = S.GRAVITY_MPS2
+G = constants.GRAVITY_MPS2
 
 
-def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> S.BuildingGeom:
+def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> sensors.BuildingGeom:
     poly = jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]] + [[x0, y1]] * 4)
     p0, _, length, tangent, normal, wmask = wall_frames(poly, jnp.arange(8) < 4)
-    return S.BuildingGeom(
+    return sensors.BuildingGeom(
         wall_p0_xy=p0,
         wall_tangent_xy=tangent,
         wall_normal_xy=normal,
@@ -45,7 +46,7 @@ def body_rates(quat_fn, t):
 
     def angvel(tt):
         q, qd = ddt(quat_fn, tt)
-        return 2.0 * S.quat_mul(S.quat_conj(q), qd)[1:]
+        return 2.0 * rotation.quat_mul(rotation.quat_conj(q), qd)[1:]
 
     return ddt(angvel, t)
 
@@ -69,8 +70,8 @@ def test_kf_predict_update_match_filterpy_float64():
     ref = KalmanFilter(dim_x=n, dim_z=k, dim_u=m)
     ref.x, ref.P, ref.F, ref.B, ref.Q, ref.H, ref.R = x0.reshape(n, 1), P0.copy(), F, B, Q, H, R
     with jax.enable_x64(True):
-        predict = jax.jit(E.kf_predict)
-        update = jax.jit(E.kf_update)
+        predict = jax.jit(kalman.kf_predict)
+        update = jax.jit(kalman.kf_update)
         x, P = jnp.asarray(x0), jnp.asarray(P0)
         assert x.dtype == jnp.float64
         for step in range(40):
@@ -99,9 +100,9 @@ CHECK_STEPS = [N_STEPS // 2, N_STEPS - 1]
 
 
 def consistency_setup():
-    sens = S.SensorsConfig(gps=S.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0))
-    base = E.EstimationConfig(p0_pos_m=0.5, p0_vel_mps=0.2, att_sigma_rad=0.0, range_pointing_sigma_rad=0.0)
-    est = E.matched_estimation_config(sens, base)
+    sens = sensors.SensorsConfig(gps=sensors.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0))
+    base = inertial.EstimationConfig(p0_pos_m=0.5, p0_vel_mps=0.2, att_sigma_rad=0.0, range_pointing_sigma_rad=0.0)
+    est = inertial.matched_estimation_config(sens, base)
     return sens, est
 
 
@@ -118,14 +119,14 @@ def simulate_ins(key, sens, est, geom):
     v = 0.2 * jax.random.normal(kt[5], (3,))
 
     def quat_fn(t):
-        return S.quat_from_euler(
+        return rotation.quat_from_euler(
             0.05 * jnp.sin(1.3 * t + att_ph[0]), 0.05 * jnp.sin(0.9 * t + att_ph[1]), 0.1 * jnp.sin(0.5 * t + att_ph[2])
         )
 
-    sstate = S.init_sensor_state(ks, sens)
-    ins0 = E.ins_init(est, p, v)
+    sstate = sensors.init_sensor_state(ks, sens)
+    ins0 = inertial.ins_init(est, p, v)
     e0 = jnp.sqrt(jnp.diag(ins0.P)[:6]) * jax.random.normal(ki, (6,))
-    ins = E.ins_init(est, p + e0[:3], v + e0[3:])
+    ins = inertial.ins_init(est, p + e0[:3], v + e0[3:])
 
     def body(carry, inp):
         p, v, sstate, ins = carry
@@ -134,13 +135,13 @@ def simulate_ins(key, sens, est, geom):
         acc = jnp.sum(amp * jnp.sin(freq * t + phase), axis=-1)
         q = quat_fn(t)
         w, wd = body_rates(quat_fn, t)
-        truth = S.TrueState(pos_w=p, vel_w=v, quat_wxyz=q, angvel_b=w, acc_w=acc, angacc_b=wd)
-        s_next, rd = S.sensors_step(key, sens, sstate, truth, geom, k, DT)
-        ins = E.ins_update(est, ins, rd, q, geom)
-        x_true = E.true_ins_vector(sens, sstate, p, v)
-        out = (E.ins_nees(ins, x_true, "full"), E.ins_nees(ins, x_true, "pos"), ins.n_rejected, p)
-        _, f = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
-        ins = E.ins_predict(est, ins, f, q, DT)
+        truth = sensors.TrueState(pos_w=p, vel_w=v, quat_wxyz=q, angvel_b=w, acc_w=acc, angacc_b=wd)
+        s_next, rd = sensors.sensors_step(key, sens, sstate, truth, geom, k, DT)
+        ins = inertial.ins_update(est, ins, rd, q, geom)
+        x_true = estimator.true_ins_vector(sens, sstate, p, v)
+        out = (estimator.ins_nees(ins, x_true, "full"), estimator.ins_nees(ins, x_true, "pos"), ins.n_rejected, p)
+        _, f = sensors.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+        ins = inertial.ins_predict(est, ins, f, q, DT)
         p, v = p + v * DT + 0.5 * acc * DT**2, v + acc * DT
         return (p, v, s_next, ins), out
 
@@ -174,7 +175,7 @@ def chi2_bounds(dof, n):
 def test_kalman_filter_is_nees_consistent_and_detects_overconfidence():
     sens, est = consistency_setup()
     suites = ["all", "baro_range"]
-    good = [E.with_suite(est, s) for s in suites]
+    good = [inertial.with_suite(est, s) for s in suites]
     scale = lambda c: c.replace(
         q_accel_mps2_rthz=c.q_accel_mps2_rthz / 10,
         q_bias_mps3_rthz=c.q_bias_mps3_rthz / 10,
@@ -222,7 +223,7 @@ def inspection_attitude(t, ph):
     yaw = ph[2] + 0.5 * jnp.pi * sum(s((t - t0) / 4.0) for t0 in (5.0, 15.0, 25.0))
     roll = 0.1 * jnp.sin(2 * jnp.pi * t / 7.0 + ph[0])
     pitch = 0.1 * jnp.sin(2 * jnp.pi * t / 9.0 + ph[1])
-    return S.quat_from_euler(roll, pitch, yaw)
+    return rotation.quat_from_euler(roll, pitch, yaw)
 
 
 def inspection_accel(t, ph):
@@ -238,14 +239,14 @@ def inspection_accel(t, ph):
 def run_cf(key, sens, cfcfg):
     kp, ks, kl = jax.random.split(key, 3)
     ph = jax.random.uniform(kp, (3,), maxval=2 * jnp.pi)
-    sstate = S.init_sensor_state(ks, sens)
+    sstate = sensors.init_sensor_state(ks, sens)
     geom = box_geom()
 
     def truth_at(k):
         t = k * CF_DT
         qf = lambda tt: inspection_attitude(tt, ph)
         w, wd = body_rates(qf, t)
-        return S.TrueState(
+        return sensors.TrueState(
             pos_w=jnp.array([-8.0, 15.0, 5.0]),
             vel_w=jnp.zeros(3),
             quat_wxyz=qf(t),
@@ -255,22 +256,22 @@ def run_cf(key, sens, cfcfg):
         )
 
     keys = jax.random.split(kl, CF_STEPS)
-    s1, rd = S.sensors_step(keys[0], sens, sstate, truth_at(0.0), geom, 0, CF_DT)
-    g0, a0 = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
-    cf = E.cf_init(cfcfg, a0, rd.mag_b, g0)
+    s1, rd = sensors.sensors_step(keys[0], sens, sstate, truth_at(0.0), geom, 0, CF_DT)
+    g0, a0 = sensors.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+    cf = complementary.cf_init(cfcfg, a0, rd.mag_b, g0)
 
     def body(carry, inp):
         cf, ss = carry
         k, key = inp
         truth = truth_at(k * 1.0)
-        ss, rd = S.sensors_step(key, sens, ss, truth, geom, k, CF_DT)
-        g, a = S.fuse_imus(sens, rd.gyro_b, rd.accel_b)
-        cf = E.cf_update(cfcfg, cf, g, a, rd.mag_b, CF_DT, rd.mag_due)
-        true_e = S.euler_from_quat(truth.quat_wxyz)
-        err = S.wrap_angle(cf.euler_rad - true_e)
-        raw_roll, raw_pitch = E.tilt_from_accel(a)
-        raw_err = S.wrap_angle(jnp.stack([raw_roll, raw_pitch]) - true_e[:2])
-        return (cf, ss), (err, E.attitude_error_rad(cf.quat_wxyz, truth.quat_wxyz), raw_err)
+        ss, rd = sensors.sensors_step(key, sens, ss, truth, geom, k, CF_DT)
+        g, a = sensors.fuse_imus(sens, rd.gyro_b, rd.accel_b)
+        cf = complementary.cf_update(cfcfg, cf, g, a, rd.mag_b, CF_DT, rd.mag_due)
+        true_e = rotation.euler_from_quat(truth.quat_wxyz)
+        err = rotation.wrap_angle(cf.euler_rad - true_e)
+        raw_roll, raw_pitch = complementary.tilt_from_accel(a)
+        raw_err = rotation.wrap_angle(jnp.stack([raw_roll, raw_pitch]) - true_e[:2])
+        return (cf, ss), (err, estimator.attitude_error_rad(cf.quat_wxyz, truth.quat_wxyz), raw_err)
 
     _, (err, att, raw) = jax.lax.scan(body, (cf, s1), (jnp.arange(1, CF_STEPS), keys[1:]))
     return err, att, raw, sstate
@@ -281,8 +282,8 @@ run_cf_batch = jax.jit(jax.vmap(run_cf, in_axes=(0, None, None)))
 
 def cf_bounds(sens, cfcfg, sstate, t):
     """Per-world error bounds (rad) of roll/pitch and yaw from the noise settings and drawn biases."""
-    fz = S.fused_imu_noise(sens)
-    wa, wg = S.imu_weights(sens)
+    fz = sensors.fused_imu_noise(sens)
+    wa, wg = sensors.imu_weights(sens)
     b_g = np.linalg.norm(np.asarray(wg @ sstate.gyro_bias_b), axis=-1)  # (W,)
     b_a = np.linalg.norm(np.asarray(wa @ sstate.accel_bias_b), axis=-1)
     dt = CF_DT
@@ -315,8 +316,8 @@ def cf_bounds(sens, cfcfg, sstate, t):
 
 
 def test_complementary_filter_error_bounded_on_inspection_manoeuvre():
-    sens = S.SensorsConfig()
-    cfcfg = E.CFConfig()
+    sens = sensors.SensorsConfig()
+    cfcfg = complementary.CFConfig()
     n_w = 32
     err, att, raw, sstate = run_cf_batch(jax.random.split(jax.random.PRNGKey(7), n_w), sens, cfcfg)
     err, att = np.asarray(err), np.asarray(att)  # (W, T, 3), (W, T)
@@ -337,9 +338,9 @@ def test_complementary_filter_error_bounded_on_inspection_manoeuvre():
 
 
 def test_complementary_filter_beats_accelerometer_tilt_under_vibration():
-    imu = S.ImuConfig(accel_noise_mps2_rthz=0.05)
-    sens = S.SensorsConfig(imu1=imu, imu2=imu.replace(lever_arm_b_m=(-0.06, -0.03, -0.01)))
-    err, _, raw, _ = run_cf_batch(jax.random.split(jax.random.PRNGKey(8), 32), sens, E.CFConfig())
+    imu = sensors.ImuConfig(accel_noise_mps2_rthz=0.05)
+    sens = sensors.SensorsConfig(imu1=imu, imu2=imu.replace(lever_arm_b_m=(-0.06, -0.03, -0.01)))
+    err, _, raw, _ = run_cf_batch(jax.random.split(jax.random.PRNGKey(8), 32), sens, complementary.CFConfig())
     rms_cf = np.sqrt(np.mean(np.asarray(err[:, 500:, :2]) ** 2))
     rms_raw = np.sqrt(np.mean(np.asarray(raw[:, 500:]) ** 2))
     print(f"tilt RMS: CF {rms_cf:.4f} rad, raw accelerometer {rms_raw:.4f} rad")
@@ -348,22 +349,24 @@ def test_complementary_filter_beats_accelerometer_tilt_under_vibration():
 
 @pytest.mark.parametrize("dt", [0.01, 0.004])
 def test_complementary_filter_time_constants_are_rate_independent(dt):
-    cfcfg = E.CFConfig(tau_tilt_s=1.0, tau_yaw_s=3.0, mag_declination_rad=0.3)
-    mag = S.MagConfig(noise_uT=0.0, declination_rad=0.3)
-    q_true = S.quat_from_euler(0.05, -0.03, 0.8)
-    accel = S.specific_force_b(
-        S.TrueState(jnp.zeros(3), jnp.zeros(3), q_true, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3)), jnp.zeros(3)
+    cfcfg = complementary.CFConfig(tau_tilt_s=1.0, tau_yaw_s=3.0, mag_declination_rad=0.3)
+    mag = sensors.MagConfig(noise_uT=0.0, declination_rad=0.3)
+    q_true = rotation.quat_from_euler(0.05, -0.03, 0.8)
+    accel = sensors.specific_force_b(
+        sensors.TrueState(jnp.zeros(3), jnp.zeros(3), q_true, jnp.zeros(3), jnp.zeros(3), jnp.zeros(3)), jnp.zeros(3)
     )
-    mag_b = S.mag_measure(jax.random.PRNGKey(0), mag, jnp.zeros(3), q_true)
+    mag_b = sensors.mag_measure(jax.random.PRNGKey(0), mag, jnp.zeros(3), q_true)
     # static alignment from one noise-free sample is exact
-    np.testing.assert_allclose(E.cf_init(cfcfg, accel, mag_b).euler_rad, [0.05, -0.03, 0.8], atol=1e-5)
+    np.testing.assert_allclose(complementary.cf_init(cfcfg, accel, mag_b).euler_rad, [0.05, -0.03, 0.8], atol=1e-5)
     truth = np.array([0.05, -0.03, 0.8])
-    step = jax.jit(lambda c: E.cf_update(cfcfg, c, jnp.zeros(3), accel, mag_b, dt))
+    step = jax.jit(lambda c: complementary.cf_update(cfcfg, c, jnp.zeros(3), accel, mag_b, dt))
 
     def run(e0, tau):
         e = truth + e0
         z = jnp.zeros(3)
-        cf = E.CFState(euler_rad=jnp.asarray(e), quat_wxyz=S.quat_from_euler(*e), gyro_prev_b=z, gyro_bias_b=z)
+        cf = complementary.CFState(
+            euler_rad=jnp.asarray(e), quat_wxyz=rotation.quat_from_euler(*e), gyro_prev_b=z, gyro_bias_b=z
+        )
         for _ in range(int(round(tau / dt))):
             cf = step(cf)
         return np.asarray(cf.euler_rad) - truth
@@ -380,17 +383,17 @@ def test_complementary_filter_time_constants_are_rate_independent(dt):
 
 def test_estimator_step_sweeps_suites_in_one_vmap():
     dt, n_steps, per = 0.01, 1500, 2
-    sens = S.SensorsConfig()
-    est = E.matched_estimation_config(sens)
-    names = list(E.SUITES)
-    cfgs = C.stack([E.with_suite(est, s) for s in names for _ in range(per)])
+    sens = sensors.SensorsConfig()
+    est = inertial.matched_estimation_config(sens)
+    names = list(inertial.SUITES)
+    cfgs = C.stack([inertial.with_suite(est, s) for s in names for _ in range(per)])
     n = len(names) * per
     geom = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n, *x.shape)), box_geom())
 
     def world(key, cfg, geom):
         kp, ks, kl = jax.random.split(key, 3)
         ph = jax.random.uniform(kp, (3,), maxval=2 * jnp.pi)
-        quat_fn = lambda t: S.quat_from_euler(
+        quat_fn = lambda t: rotation.quat_from_euler(
             0.03 * jnp.sin(t + ph[0]), 0.03 * jnp.sin(0.7 * t + ph[1]), 0.1 * jnp.sin(0.3 * t)
         )
         pos_fn = lambda t: (
@@ -402,21 +405,21 @@ def test_estimator_step_sweeps_suites_in_one_vmap():
             p, v = ddt(pos_fn, t)
             acc = ddt(lambda tt: ddt(pos_fn, tt)[1], t)[1]
             w, wd = body_rates(quat_fn, t)
-            return S.TrueState(pos_w=p, vel_w=v, quat_wxyz=quat_fn(t), angvel_b=w, acc_w=acc, angacc_b=wd)
+            return sensors.TrueState(pos_w=p, vel_w=v, quat_wxyz=quat_fn(t), angvel_b=w, acc_w=acc, angacc_b=wd)
 
-        ss = S.init_sensor_state(ks, sens)
+        ss = sensors.init_sensor_state(ks, sens)
         keys = jax.random.split(kl, n_steps)
-        ss, rd = S.sensors_step(keys[0], sens, ss, truth_at(0.0), geom, 0, dt)
-        st = E.estimator_init(sens, cfg, rd, *ddt(pos_fn, 0.0))
+        ss, rd = sensors.sensors_step(keys[0], sens, ss, truth_at(0.0), geom, 0, dt)
+        st = estimator.estimator_init(sens, cfg, rd, *ddt(pos_fn, 0.0))
 
         def body(carry, inp):
             st, ss = carry
             k, key = inp
             truth = truth_at(k * dt)
-            ss, rd = S.sensors_step(key, sens, ss, truth, geom, k, dt)
-            st = E.estimator_step(sens, cfg, st, rd, geom, dt)
+            ss, rd = sensors.sensors_step(key, sens, ss, truth, geom, k, dt)
+            st = estimator.estimator_step(sens, cfg, st, rd, geom, dt)
             P = st.ins.P
-            return (st, ss), (E.position_error_m(st.pos_w, truth.pos_w), P)
+            return (st, ss), (estimator.position_error_m(st.pos_w, truth.pos_w), P)
 
         (st, _), (perr, Ps) = jax.lax.scan(body, (st, ss), (jnp.arange(n_steps), keys))
         return st, perr, Ps
@@ -430,14 +433,14 @@ def test_estimator_step_sweeps_suites_in_one_vmap():
     print("min eig / max eig by suite", (eig[..., 0] / eig[..., -1]).reshape(len(names), -1).min(1))
     assert eig[..., 0].min() > 0
     final = np.asarray(perr[:, -1]).reshape(len(names), per)
-    acc = np.asarray(st.ins.n_accepted).reshape(len(names), per, len(E.AIDING_SENSORS))
+    acc = np.asarray(st.ins.n_accepted).reshape(len(names), per, len(inertial.AIDING_SENSORS))
     P = np.asarray(st.ins.P)
     assert np.all(np.isfinite(P)) and np.linalg.eigvalsh(P).min() > 0
     table = {s: float(final[i].mean()) for i, s in enumerate(names)}
     print("final position error by suite (m):", {k: round(v, 3) for k, v in table.items()})
     for i, s in enumerate(names):
-        for j, sensor in enumerate(E.AIDING_SENSORS):
-            if sensor in E.SUITES[s]:
+        for j, sensor in enumerate(inertial.AIDING_SENSORS):
+            if sensor in inertial.SUITES[s]:
                 assert acc[i, :, j].min() > 0.9 * n_steps * dt * getattr(sens, sensor).rate_hz * (
                     0.9 if sensor == "range" else 1
                 )
@@ -454,25 +457,25 @@ def test_metrics_against_scipy_and_hand_values():
     rots = Rotation.random(10, random_state=3)
     for a, b in zip(rots[:5], rots[5:], strict=True):
         qa, qb = jnp.asarray(np.roll(a.as_quat(), 1)), jnp.asarray(np.roll(b.as_quat(), 1))
-        np.testing.assert_allclose(E.attitude_error_rad(qa, qb), (a.inv() * b).magnitude(), atol=1e-5)
-        np.testing.assert_allclose(E.attitude_error_rad(qa, -qa), 0.0, atol=1e-3)
+        np.testing.assert_allclose(estimator.attitude_error_rad(qa, qb), (a.inv() * b).magnitude(), atol=1e-5)
+        np.testing.assert_allclose(estimator.attitude_error_rad(qa, -qa), 0.0, atol=1e-3)
     P = jnp.diag(jnp.array([4.0, 1.0, 0.25]))
-    np.testing.assert_allclose(E.nees(jnp.array([2.0, 1.0, 0.5]), P), 3.0, rtol=1e-6)
-    np.testing.assert_allclose(E.position_error_m(jnp.array([3.0, 4.0, 0.0]), jnp.zeros(3)), 5.0)
-    ins = E.ins_init(E.EstimationConfig(p0_pos_m=2.0), jnp.zeros(3))
-    np.testing.assert_allclose(E.ins_nees(ins, jnp.zeros(10).at[0].set(2.0), "pos"), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(kalman.nees(jnp.array([2.0, 1.0, 0.5]), P), 3.0, rtol=1e-6)
+    np.testing.assert_allclose(estimator.position_error_m(jnp.array([3.0, 4.0, 0.0]), jnp.zeros(3)), 5.0)
+    ins = inertial.ins_init(inertial.EstimationConfig(p0_pos_m=2.0), jnp.zeros(3))
+    np.testing.assert_allclose(estimator.ins_nees(ins, jnp.zeros(10).at[0].set(2.0), "pos"), 1.0, rtol=1e-6)
     with pytest.raises(ConfigError, match="block"):
-        E.ins_nees(ins, jnp.zeros(10), "attitude")
+        estimator.ins_nees(ins, jnp.zeros(10), "attitude")
 
 
 def test_matched_defaults_and_suites():
     off = {"use_pad": 0.0, "use_scan": 0.0}
-    assert E.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, **off}
-    assert E.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, **off}
-    assert set(E.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
-    d = E.EstimationConfig()
+    assert inertial.suite_flags("imu_only") == {"use_baro": 0.0, "use_range": 0.0, "use_gps": 0.0, **off}
+    assert inertial.suite_flags("baro_range") == {"use_baro": 1.0, "use_range": 1.0, "use_gps": 0.0, **off}
+    assert set(inertial.SUITES) == {"imu_only", "baro", "range", "gps", "baro_range", "all"}
+    d = inertial.EstimationConfig()
     assert d.use_baro == d.use_range == d.use_gps == 0.0  # the paper's IMU-only baseline
-    m = E.matched_estimation_config(S.SensorsConfig(), d)
+    m = inertial.matched_estimation_config(sensors.SensorsConfig(), d)
     for f in (
         "q_accel_mps2_rthz",
         "q_bias_mps3_rthz",
@@ -487,33 +490,35 @@ def test_matched_defaults_and_suites():
 
 def test_bad_estimation_config_raises_naming_the_field():
     with pytest.raises(ConfigError, match="r_baro_m"):
-        C.from_dict(E.EstimationConfig, {"r_baro_m": -0.1})
+        C.from_dict(inertial.EstimationConfig, {"r_baro_m": -0.1})
     with pytest.raises(ConfigError, match="q_accel_mps2_rthz"):
-        C.from_dict(E.EstimationConfig, {"q_accel_mps2_rthz": -1.0})
+        C.from_dict(inertial.EstimationConfig, {"q_accel_mps2_rthz": -1.0})
     with pytest.raises(ConfigError, match="gps_cov_m2"):
-        C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 2.0, 0.0, 1.0, 0.0, 1.0]})  # |corr| > 1
+        C.from_dict(inertial.EstimationConfig, {"gps_cov_m2": [1.0, 2.0, 0.0, 1.0, 0.0, 1.0]})  # |corr| > 1
     with pytest.raises(ConfigError, match="gps_cov_m2"):
-        C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.0, 0.0, -1.0, 0.0, 1.0]})
+        C.from_dict(inertial.EstimationConfig, {"gps_cov_m2": [1.0, 0.0, 0.0, -1.0, 0.0, 1.0]})
     with pytest.raises(ConfigError, match="cf.tau_tilt_s"):
-        C.from_dict(E.EstimationConfig, {"cf": {"tau_tilt_s": -1.0}})
+        C.from_dict(inertial.EstimationConfig, {"cf": {"tau_tilt_s": -1.0}})
     with pytest.raises(ConfigError, match="use_gps"):
-        C.from_dict(E.EstimationConfig, {"use_gps": 2.0})
+        C.from_dict(inertial.EstimationConfig, {"use_gps": 2.0})
     with pytest.raises(ConfigError, match="scan_assoc_m"):
-        C.from_dict(E.EstimationConfig, {"scan_assoc_m": [3.0, 3.0, 2.0, 1.0, -1.0]})
+        C.from_dict(inertial.EstimationConfig, {"scan_assoc_m": [3.0, 3.0, 2.0, 1.0, -1.0]})
     with pytest.raises(ConfigError, match="scan_assoc_m"):
-        C.from_dict(E.EstimationConfig, {"scan_assoc_m": []})
+        C.from_dict(inertial.EstimationConfig, {"scan_assoc_m": []})
     with pytest.raises(ConfigError, match="p0_pos_m"):
-        E.EstimationConfig(p0_pos_m=-1.0).check()
+        inertial.EstimationConfig(p0_pos_m=-1.0).check()
     with pytest.raises(ConfigError, match="suite"):
-        E.suite_flags("lidar_only")
+        inertial.suite_flags("lidar_only")
     with pytest.raises(ConfigError, match="sonar"):
-        E.sensor_flags(["baro", "sonar"])
+        inertial.sensor_flags(["baro", "sonar"])
     with pytest.raises(ConfigError, match="gps_cov_m2"):
-        E.check_covariance("gps_cov_m2", np.array([[1.0, 0.5], [0.4, 1.0]]))
-    batched = C.stack([E.EstimationConfig(), E.EstimationConfig(gps_cov_m2=(1.0, 1.5, 0.0, 1.0, 0.0, 4.0))])
+        inertial.check_covariance("gps_cov_m2", np.array([[1.0, 0.5], [0.4, 1.0]]))
+    batched = C.stack(
+        [inertial.EstimationConfig(), inertial.EstimationConfig(gps_cov_m2=(1.0, 1.5, 0.0, 1.0, 0.0, 4.0))]
+    )
     with pytest.raises(ConfigError, match="gps_cov_m2"):  # one bad world in a per-world batch
         batched.check()
-    ok = C.from_dict(E.EstimationConfig, {"gps_cov_m2": [1.0, 0.5, 0.0, 1.0, 0.0, 4.0], "use_baro": 1.0})
+    ok = C.from_dict(inertial.EstimationConfig, {"gps_cov_m2": [1.0, 0.5, 0.0, 1.0, 0.0, 4.0], "use_baro": 1.0})
     assert ok.use_baro == 1.0
 
 
@@ -523,15 +528,15 @@ def test_bad_estimation_config_raises_naming_the_field():
 def test_gps_reset_recovers_a_filter_that_lost_the_drone():
     """A filter 50 m off with a small covariance gates every fix out; after ``gps_reset_after`` of them
     the position is reset to the fix (and never without the reset)."""
-    cfg = E.EstimationConfig(use_gps=1.0, gps_multipath_m=0.0)
+    cfg = inertial.EstimationConfig(use_gps=1.0, gps_multipath_m=0.0)
     truth = jnp.array([-8.0, 15.0, 5.0])
-    ins0 = E.ins_init(cfg, truth + jnp.array([50.0, 0.0, 0.0]))
+    ins0 = inertial.ins_init(cfg, truth + jnp.array([50.0, 0.0, 0.0]))
     keys = jax.random.split(jax.random.PRNGKey(0), 15)
 
     def run(c):
         ins = before = ins0
         for i, k in enumerate(keys):
-            ins = E.ins_update_gps(c, ins, truth + jax.random.normal(k, (3,)) * jnp.array([1.0, 1.0, 2.0]))
+            ins = inertial.ins_update_gps(c, ins, truth + jax.random.normal(k, (3,)) * jnp.array([1.0, 1.0, 2.0]))
             if i == int(c.gps_reset_after) - 2:
                 before = ins
         return before, ins
@@ -550,16 +555,16 @@ def test_baro_reset_recovers_a_filter_that_lost_the_altitude():
     """A filter 6 m low with a small covariance gates every baro sample out; after
     ``baro_reset_after`` of them the altitude is reset to baro minus the bias estimate, the
     covariance stays symmetric positive definite, and the filter then accepts samples again."""
-    cfg = E.EstimationConfig(use_baro=1.0)
+    cfg = inertial.EstimationConfig(use_baro=1.0)
     z_true, bias = 7.0, 0.3
-    ins0 = E.ins_init(cfg, jnp.array([0.0, 0.0, z_true - 6.0]))
-    ins0 = ins0.replace(x=ins0.x.at[E.IDX_BARO_BIAS].set(bias), P=ins0.P.at[2, 2].set(0.01).at[9, 9].set(0.01))
+    ins0 = inertial.ins_init(cfg, jnp.array([0.0, 0.0, z_true - 6.0]))
+    ins0 = ins0.replace(x=ins0.x.at[inertial.IDX_BARO_BIAS].set(bias), P=ins0.P.at[2, 2].set(0.01).at[9, 9].set(0.01))
     keys = jax.random.split(jax.random.PRNGKey(1), 30)
 
     def run(c):
         ins = ins0
         for k in keys:
-            ins = E.ins_update_baro(c, ins, z_true + bias + 0.1 * jax.random.normal(k, ()))
+            ins = inertial.ins_update_baro(c, ins, z_true + bias + 0.1 * jax.random.normal(k, ()))
         return ins
 
     after = run(cfg)
@@ -576,19 +581,22 @@ def test_baro_reset_recovers_a_filter_that_lost_the_altitude():
 
 
 def test_gps_covariance_grows_near_the_building_and_matches_the_sensor():
-    sens = S.SensorsConfig()
-    cfg = E.matched_estimation_config(sens)
+    sens = sensors.SensorsConfig()
+    cfg = inertial.matched_estimation_config(sens)
     assert cfg.gps_multipath_m == pytest.approx(np.hypot(sens.gps.multipath_bias_m, sens.gps.multipath_noise_m))
-    base = np.asarray(E.gps_cov_matrix(cfg.gps_cov_m2))
-    at_wall = np.asarray(E.gps_cov_near(cfg, 0.0))
+    base = np.asarray(inertial.gps_cov_matrix(cfg.gps_cov_m2))
+    at_wall = np.asarray(inertial.gps_cov_near(cfg, 0.0))
     np.testing.assert_allclose(at_wall - base, cfg.gps_multipath_m**2 * np.eye(3), rtol=1e-5)
     d = 7.0
     np.testing.assert_allclose(
-        np.asarray(E.gps_cov_near(cfg, d)) - base,
-        (cfg.gps_multipath_m * np.exp(-d / cfg.gps_multipath_scale_m)) ** 2 * np.eye(3), rtol=1e-5,
+        np.asarray(inertial.gps_cov_near(cfg, d)) - base,
+        (cfg.gps_multipath_m * np.exp(-d / cfg.gps_multipath_scale_m)) ** 2 * np.eye(3),
+        rtol=1e-5,
     )
-    np.testing.assert_allclose(np.asarray(E.gps_cov_near(cfg, 1e6)), base, atol=1e-6)
-    clean = E.matched_estimation_config(S.SensorsConfig(gps=S.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0)))
+    np.testing.assert_allclose(np.asarray(inertial.gps_cov_near(cfg, 1e6)), base, atol=1e-6)
+    clean = inertial.matched_estimation_config(
+        sensors.SensorsConfig(gps=sensors.GpsConfig(multipath_bias_m=0.0, multipath_noise_m=0.0))
+    )
     assert clean.gps_multipath_m == 0.0
 
 
@@ -597,11 +605,11 @@ def test_range_variance_carries_the_beam_pointing_error(yaw_deg):
     """The innovation variance of a range update is P-part + r^2 + (sigma * range * tan(incidence))^2."""
     with jax.enable_x64(True):
         geom = box_geom()
-        cfg = E.EstimationConfig(use_range=1.0, range_pointing_sigma_rad=0.03)
-        ins = E.ins_init(cfg, jnp.array([-5.0, 15.0, 5.0], jnp.float64))
-        q = S.quat_from_euler(0.0, 0.0, np.deg2rad(yaw_deg))  # beam along body +x towards the wall x = 0
+        cfg = inertial.EstimationConfig(use_range=1.0, range_pointing_sigma_rad=0.03)
+        ins = inertial.ins_init(cfg, jnp.array([-5.0, 15.0, 5.0], jnp.float64))
+        q = rotation.quat_from_euler(0.0, 0.0, np.deg2rad(yaw_deg))  # beam along body +x towards the wall x = 0
         rng = 5.0 / np.cos(np.deg2rad(yaw_deg))
-        out = E.ins_update_range(cfg, ins, rng + 0.5, True, q, geom)  # 0.5 m innovation
+        out = inertial.ins_update_range(cfg, ins, rng + 0.5, True, q, geom)  # 0.5 m innovation
         h = np.array([-1.0 / np.cos(np.deg2rad(yaw_deg)), 0.0, 0.0])  # d range / d pos on the wall x = 0
         s_pos = h @ np.asarray(ins.P)[:3, :3] @ h
         var = s_pos + cfg.r_range_m**2 + (0.03 * rng * np.tan(np.deg2rad(yaw_deg))) ** 2
@@ -609,17 +617,19 @@ def test_range_variance_carries_the_beam_pointing_error(yaw_deg):
 
 
 def test_at_rest_alignment_estimates_the_gyro_bias():
-    from uavjax import mission, quad, settings, sim
-    from uavjax.scene import sample_scene
+    from uavjax.mission import hooks, settings
+    from uavjax.sim import loop
+    from uavjax.vehicle import airframe
+    from uavjax.world.scene import sample_scene
 
     cfg = settings.from_mapping({})
     scene = sample_scene(jax.random.key(1), cfg.scene)
-    _, mx = quad.build_model(0, 0, cfg.sim.dt_s)
-    d = sim.init_state(mx, scene.home_w).data
-    _, wg = S.imu_weights(cfg.sensors)
+    _, mx = airframe.build_model(0, 0, cfg.sim.dt_s)
+    d = loop.init_state(mx, scene.home_w).data
+    _, wg = sensors.imu_weights(cfg.sensors)
     errs, biases = [], []
     for seed in range(8):
-        b = mission._init_estimator(cfg, scene, d, jax.random.key(seed), cfg_align_s=cfg.estimation.align_s)
+        b = hooks._init_estimator(cfg, scene, d, jax.random.key(seed), cfg_align_s=cfg.estimation.align_s)
         true_bias = np.asarray(wg @ b.sens.gyro_bias_b)
         errs.append(np.linalg.norm(np.asarray(b.est.cf.gyro_bias_b) - true_bias))
         biases.append(np.linalg.norm(true_bias))
@@ -627,7 +637,7 @@ def test_at_rest_alignment_estimates_the_gyro_bias():
     sigma_mean = cfg.sensors.imu1.gyro_noise_rps_rthz * np.sqrt(cfg.sim.ctrl_hz) / np.sqrt(2 * n)  # 2 IMUs fused
     assert max(errs) < 6 * sigma_mean * np.sqrt(3) + 1e-5
     assert np.median(biases) > 10 * max(errs)  # the bias it removes is far larger than what it leaves
-    b0 = mission._init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
+    b0 = hooks._init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
     assert float(jnp.abs(b0.est.cf.gyro_bias_b).max()) == 0.0
 
 
@@ -635,37 +645,36 @@ def test_pad_marker_is_seen_only_inside_the_downward_cone_and_fixes_the_position
     """The landing-pad marker: seen below the drone, not 3 m off at 2 m height (56 deg > the 34 deg
     half FOV) nor when the drone is tilted 60 deg; its update pulls a 1 m off estimate to
     within a few centimetres, with the variance the sensor's noise (matched config) predicts."""
-    sens = S.SensorsConfig()
+    sens = sensors.SensorsConfig()
     pad = jnp.array([-8.0, -8.0, 0.0])
     level = jnp.array([1.0, 0.0, 0.0, 0.0])
-    tilted = S.quat_from_euler(0.0, 1.05, 0.0)
+    tilted = rotation.quat_from_euler(0.0, 1.05, 0.0)
     key = jax.random.PRNGKey(3)
-    rel, seen = S._pad(jax.random.normal(key, (3,)), sens.pad, pad, pad + jnp.array([0.2, -0.1, 2.0]), level)
+    rel, seen = sensors._pad(jax.random.normal(key, (3,)), sens.pad, pad, pad + jnp.array([0.2, -0.1, 2.0]), level)
     assert bool(seen)
-    np.testing.assert_allclose(rel, [-0.2, 0.1, -2.0], atol=6 * S.pad_sigma_m(sens.pad, 2.0))
-    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([3.0, 0.0, 2.0]), level)[1])
-    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 2.0]), tilted)[1])
-    assert not bool(S._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 9.0]), level)[1])
+    np.testing.assert_allclose(rel, [-0.2, 0.1, -2.0], atol=6 * sensors.pad_sigma_m(sens.pad, 2.0))
+    assert not bool(sensors._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([3.0, 0.0, 2.0]), level)[1])
+    assert not bool(sensors._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 2.0]), tilted)[1])
+    assert not bool(sensors._pad(jnp.zeros(3), sens.pad, pad, pad + jnp.array([0.0, 0.0, 9.0]), level)[1])
 
-    cfg = E.matched_estimation_config(sens).replace(use_pad=1.0)
+    cfg = inertial.matched_estimation_config(sens).replace(use_pad=1.0)
     truth = pad + jnp.array([0.3, 0.2, 1.5])
-    ins = E.ins_init(cfg.replace(p0_pos_m=1.0), truth + jnp.array([1.0, -1.0, 0.5]))
+    ins = inertial.ins_init(cfg.replace(p0_pos_m=1.0), truth + jnp.array([1.0, -1.0, 0.5]))
     errs = []
     for k in jax.random.split(key, 20):
-        r, s = S._pad(jax.random.normal(k, (3,)), sens.pad, pad, truth, level)
-        ins = E.ins_update_pad(cfg, ins, r, level, pad, s)
+        r, s = sensors._pad(jax.random.normal(k, (3,)), sens.pad, pad, truth, level)
+        ins = inertial.ins_update_pad(cfg, ins, r, level, pad, s)
         errs.append(float(jnp.linalg.norm(ins.pos_w - truth)))
     assert int(ins.n_accepted[3]) == 20 and errs[-1] < 0.03
-    sigma = float(S.pad_sigma_m(sens.pad, float(jnp.linalg.norm(truth - pad))))
+    sigma = float(sensors.pad_sigma_m(sens.pad, float(jnp.linalg.norm(truth - pad))))
     var = sigma**2 + (cfg.att_sigma_rad * float(jnp.linalg.norm(truth - pad))) ** 2
     np.testing.assert_allclose(np.diag(np.asarray(ins.P))[:3], var / 20, rtol=0.2)
-    off = E.ins_update_pad(cfg.replace(use_pad=0.0), E.ins_init(cfg, truth + 1.0), r, level, pad, True)
+    off = inertial.ins_update_pad(cfg.replace(use_pad=0.0), inertial.ins_init(cfg, truth + 1.0), r, level, pad, True)
     assert int(off.n_accepted[3]) == 0
 
 
-
 def _true_scan(pos, quat, geom, sens, key):
-    return S.scan_measure(jax.random.normal(key, (sens.scan.n_beams,)), sens.scan, geom, pos, quat)
+    return sensors.scan_measure(jax.random.normal(key, (sens.scan.n_beams,)), sens.scan, geom, pos, quat)
 
 
 @pytest.mark.parametrize(
@@ -681,14 +690,14 @@ def test_scan_matching_fixes_the_observable_axes(where, err, tol_x, tol_y):
     normal is observable and the along-wall error is left alone; off a corner both axes are fixed,
     also from metres off (re-association with shrinking radii)."""
     geom = box_geom()
-    sens = S.SensorsConfig()
-    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    sens = sensors.SensorsConfig()
+    cfg = inertial.matched_estimation_config(sens).replace(use_scan=1.0)
     truth = jnp.array([24.0, 15.0, 5.0]) if where == "beside the east wall" else jnp.array([23.0, 33.0, 5.0])
-    q = S.quat_from_euler(0.02, -0.01, 2.3)
-    ins = E.ins_init(cfg.replace(p0_pos_m=3.0), truth + jnp.array([*err, 0.0]))
+    q = rotation.quat_from_euler(0.02, -0.01, 2.3)
+    ins = inertial.ins_init(cfg.replace(p0_pos_m=3.0), truth + jnp.array([*err, 0.0]))
     for k in jax.random.split(jax.random.PRNGKey(5), 3):
         r, hit = _true_scan(truth, q, geom, sens, k)
-        ins = E.ins_update_scan(cfg, ins, r, hit, q, geom)
+        ins = inertial.ins_update_scan(cfg, ins, r, hit, q, geom)
     assert int(ins.n_accepted[4]) == 3
     dx, dy = np.asarray(ins.pos_w - truth)[:2]
     assert abs(dx) < tol_x
@@ -705,16 +714,16 @@ def test_scan_matching_fixes_the_observable_axes(where, err, tol_x, tol_y):
 def test_scan_matching_ignores_returns_from_no_wall_and_the_off_switch():
     """A scan of ground / far returns (no wall near) does not update; use_scan = 0 never does."""
     geom = box_geom()
-    sens = S.SensorsConfig()
-    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    sens = sensors.SensorsConfig()
+    cfg = inertial.matched_estimation_config(sens).replace(use_scan=1.0)
     truth = jnp.array([-30.0, -30.0, 5.0])  # 30+ m from the building: no return within range
-    q = S.quat_from_euler(0.0, 0.0, 0.4)
+    q = rotation.quat_from_euler(0.0, 0.0, 0.4)
     r, hit = _true_scan(truth, q, geom, sens, jax.random.PRNGKey(0))
-    ins = E.ins_update_scan(cfg, E.ins_init(cfg, truth), r, hit, q, geom)
+    ins = inertial.ins_update_scan(cfg, inertial.ins_init(cfg, truth), r, hit, q, geom)
     assert int(ins.n_accepted[4]) == 0 and int(ins.n_rejected[4]) == 0
     near = jnp.array([23.0, 33.0, 5.0])
     r, hit = _true_scan(near, q, geom, sens, jax.random.PRNGKey(1))
-    off = E.ins_update_scan(cfg.replace(use_scan=0.0), E.ins_init(cfg, near + 0.5), r, hit, q, geom)
+    off = inertial.ins_update_scan(cfg.replace(use_scan=0.0), inertial.ins_init(cfg, near + 0.5), r, hit, q, geom)
     assert int(off.n_accepted[4]) == 0
     np.testing.assert_allclose(off.pos_w, near + 0.5)
 
@@ -724,18 +733,18 @@ def test_scan_inlier_fraction_drops_a_scan_mostly_off_the_known_walls():
     wall returns replaced by returns 1.5 m short, as from an unmapped obstacle) is dropped when the
     associated share falls under the fraction; at the default (0) it still updates."""
     geom = box_geom()
-    sens = S.SensorsConfig()
-    cfg = E.matched_estimation_config(sens).replace(use_scan=1.0)
+    sens = sensors.SensorsConfig()
+    cfg = inertial.matched_estimation_config(sens).replace(use_scan=1.0)
     truth = jnp.array([23.0, 33.0, 5.0])
-    q = S.quat_from_euler(0.0, 0.0, 0.4)
+    q = rotation.quat_from_euler(0.0, 0.0, 0.4)
     r, hit = _true_scan(truth, q, geom, sens, jax.random.PRNGKey(2))
     idx = np.nonzero(np.asarray(hit))[0]
     clutter = idx[::2][: (len(idx) * 2) // 3]
     r = r.at[clutter].add(-1.5)
     assert cfg.scan_inlier_frac == 0.0
-    ins0 = E.ins_init(cfg, truth)
-    assert int(E.ins_update_scan(cfg, ins0, r, hit, q, geom).n_accepted[4]) == 1
+    ins0 = inertial.ins_init(cfg, truth)
+    assert int(inertial.ins_update_scan(cfg, ins0, r, hit, q, geom).n_accepted[4]) == 1
     strict = cfg.replace(scan_inlier_frac=0.9)
-    out = E.ins_update_scan(strict, ins0, r, hit, q, geom)
+    out = inertial.ins_update_scan(strict, ins0, r, hit, q, geom)
     assert int(out.n_accepted[4]) == 0 and int(out.n_rejected[4]) == 0
     np.testing.assert_allclose(out.pos_w, truth)

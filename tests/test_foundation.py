@@ -9,29 +9,31 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from uavjax import control, quad, settings, sim
-from uavjax.config import ConfigError, broadcast, stack
-from uavjax.scene import sample_scenes
+from uavjax.core.config import ConfigError, broadcast, stack
+from uavjax.mission import settings
+from uavjax.sim import loop
+from uavjax.vehicle import airframe, control
+from uavjax.world.scene import sample_scenes
 
 
 def _setup(cfg_dict, n_worlds, seed=0):
     cfg = settings.from_mapping(cfg_dict)
     scenes = sample_scenes(jax.random.key(seed), cfg.scene, n_worlds)
-    worlds = sim.build_worlds(cfg, scenes)
+    worlds = loop.build_worlds(cfg, scenes)
     return cfg, scenes, worlds
 
 
 def _hover_wps(home, offset, hover_s=60.0):
     """Take off to ``home + (0,0,2)`` then go to ``home + offset`` and hold there."""
     pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), home + offset])
-    return sim.Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
+    return loop.Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
 
 
 def test_hover_holds_altitude_within_2cm():
     cfg, scenes, worlds = _setup({"sim": {"max_time_s": 19.0}}, 1)
     home = scenes.home_w
-    wps = jax.vmap(lambda h: sim.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
-    st, tr = sim.fly(cfg, broadcast(cfg, 1), worlds, wps, sim.initial_states(worlds, home))
+    wps = jax.vmap(lambda h: loop.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
+    st, tr = loop.fly(cfg, broadcast(cfg, 1), worlds, wps, loop.initial_states(worlds, home))
     t, z = np.asarray(tr.t_s[0]), np.asarray(tr.pos_w[0, :, 2] - home[0, 2])
     hold = (t > 7.9) & (t < 18.1) & np.asarray(tr.valid[0])  # after the climb has settled
     assert hold.sum() >= 50  # 10 s at 5 Hz
@@ -55,8 +57,8 @@ def test_step_response_paper_gains():
     start = jnp.array([0.0, 0.0, 3.0])
     step = jnp.array([5.0, 5.0, 5.0])
     pts = jax.vmap(lambda h: jnp.stack([h + start, h + start + step]))(home)
-    wps = jax.vmap(lambda p: sim.Waypoints.from_list(p, hover_s=jnp.array([4.0, 100.0])))(pts)
-    st, tr = sim.fly(cfg, broadcast(cfg, 1), worlds, wps, sim.initial_states(worlds, home))
+    wps = jax.vmap(lambda p: loop.Waypoints.from_list(p, hover_s=jnp.array([4.0, 100.0])))(pts)
+    st, tr = loop.fly(cfg, broadcast(cfg, 1), worlds, wps, loop.initial_states(worlds, home))
     t = np.asarray(tr.t_s[0])
     pos = np.asarray(tr.pos_w[0] - home[0] - start)
     tgt = np.asarray(tr.target_w[0] - home[0] - start)
@@ -74,10 +76,10 @@ def test_step_response_paper_gains():
 
 
 def test_mjx_matches_mujoco_c_mj_step():
-    m, mx = quad.build_model(0, 0, 0.002)
+    m, mx = airframe.build_model(0, 0, 0.002)
     n = 1000  # 2 s
     t = np.arange(n) * 0.002
-    base = quad.MASS_KG * quad.GRAVITY / 4
+    base = airframe.MASS_KG * airframe.GRAVITY / 4
     cmd = np.stack([base * (1.02 + 0.01 * np.sin(2 * np.pi * t * f)) for f in (1.0, 1.3, 0.7, 1.1)], -1)
     cmd = cmd.astype(np.float32)
     d = mujoco.MjData(m)
@@ -121,8 +123,8 @@ def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
     c0, h0 = scenes.box_center_w[:, 0], scenes.box_half_m[:, 0]
     stand = jnp.stack([c0[:, 0] - h0[:, 0] - 3.0, c0[:, 1], jnp.full((w,), 4.0)], -1)
     pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), stand], 1)
-    wps = jax.vmap(lambda p: sim.Waypoints.from_list(p, hover_s=jnp.array([0.0, 2.0])))(pts)
-    st, tr = sim.fly(cfg, params, worlds, wps, sim.initial_states(worlds, home))
+    wps = jax.vmap(lambda p: loop.Waypoints.from_list(p, hover_s=jnp.array([0.0, 2.0])))(pts)
+    st, tr = loop.fly(cfg, params, worlds, wps, loop.initial_states(worlds, home))
     assert not bool(jnp.any(st.diverged))
     assert bool(jnp.all(st.done))
     pos = st.data.qpos[:, :3]
@@ -136,16 +138,21 @@ def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
     dist = jax.vmap(ray, in_axes=(worlds.in_axes, 0, 0))(worlds.mx, st.data, pos)
     np.testing.assert_allclose(np.asarray(dist), np.asarray(face_x - pos[:, 0]), atol=1e-3)
     assert float(jnp.std(dist)) < 0.1 and float(jnp.ptp(face_x)) > 10.0  # different buildings, same stand-off
-    np.testing.assert_allclose(np.asarray(st.metrics.min_clearance_m), 3.0 - quad.COLLISION_RADIUS_M, atol=0.15)
+    np.testing.assert_allclose(np.asarray(st.metrics.min_clearance_m), 3.0 - airframe.COLLISION_RADIUS_M, atol=0.15)
     # Higher Kp arrives sooner: the fastest third beats the slowest third.
     done_t = np.asarray(st.metrics.done_time_s)
     assert np.mean(done_t[-(w // 3) :]) < np.mean(done_t[: w // 3]) - 0.5
     # The same worlds in a batch of their own (of four: the program test_absurd_gains... flies too).
     idx = jnp.array([0, 41, 90, w - 1])
     sl = lambda x: x[idx]  # noqa: E731
-    four = sim.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
-    st4, _ = sim.fly(cfg, jax.tree_util.tree_map(sl, params), four,
-                     jax.tree_util.tree_map(sl, wps), sim.initial_states(four, home[idx]))
+    four = loop.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
+    st4, _ = loop.fly(
+        cfg,
+        jax.tree_util.tree_map(sl, params),
+        four,
+        jax.tree_util.tree_map(sl, wps),
+        loop.initial_states(four, home[idx]),
+    )
     np.testing.assert_allclose(np.asarray(st4.data.qpos), np.asarray(st.data.qpos[idx]), atol=1e-4)
     np.testing.assert_allclose(np.asarray(st4.metrics.done_time_s), done_t[np.asarray(idx)], atol=1e-6)
 
@@ -159,7 +166,7 @@ def test_absurd_gains_diverge_without_poisoning_neighbours():
     params = stack([cfg, bad, cfg, cfg])
     home = scenes.home_w
     wps = jax.vmap(lambda h: _hover_wps(h, jnp.array([3.0, 0.0, 4.0])))(home)
-    st, tr = sim.fly(cfg, params, worlds, wps, sim.initial_states(worlds, home))
+    st, tr = loop.fly(cfg, params, worlds, wps, loop.initial_states(worlds, home))
     assert np.asarray(st.diverged).tolist() == [False, True, False, False]
     good = np.asarray(st.data.qpos[[0, 2, 3], :3] - home[jnp.array([0, 2, 3])])
     np.testing.assert_allclose(good, [[3.0, 0.0, 4.0]] * 3, atol=0.3)
@@ -187,8 +194,8 @@ def test_bad_config_names_the_field(cfg_dict, field):
 def test_mixer_inverts_allocation():
     wrench = jnp.array([10.0, 0.05, -0.03, 0.01])
     f = control.mix(wrench)
-    np.testing.assert_allclose(np.asarray(quad.mixer_matrix() @ f), np.asarray(wrench), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(airframe.mixer_matrix() @ f), np.asarray(wrench), rtol=1e-5, atol=1e-6)
     # saturation: absurd torque keeps thrusts in range
     f = control.mix(jnp.array([30.0, 5.0, 5.0, 5.0]))
-    assert float(f.min()) >= 0.0 and float(f.max()) <= quad.THRUST_MAX_N + 1e-6
-    assert math.isclose(quad.THRUST_MAX_N, 4.179, rel_tol=1e-3)
+    assert float(f.min()) >= 0.0 and float(f.max()) <= airframe.THRUST_MAX_N + 1e-6
+    assert math.isclose(airframe.THRUST_MAX_N, 4.179, rel_tol=1e-3)

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 from mujoco import mjx
 
-from uavjax import lidar, quad
-from uavjax.config import ConfigError, from_dict
-from uavjax.scene import SceneConfig, sample_scene
+from uavjax.core.config import ConfigError, from_dict
+from uavjax.sensing import lidar
+from uavjax.vehicle import airframe
+from uavjax.world.scene import SceneConfig, sample_scene
 
 # ----------------------------------------------------------------------------- references (float64 numpy)
 
@@ -64,8 +65,8 @@ def _world(seed, n_boxes=3, n_cyls=3):
         obs_cyl_half_h_m=jnp.asarray(rng.uniform(0.5, 4.0, n_cyls), jnp.float32),
         obs_cyl_mask=jnp.ones(n_cyls, bool),
     )
-    m, mx = quad.build_model(n_boxes, n_cyls, 0.002)
-    mxb, axes = quad.world_models(mx, jax.tree_util.tree_map(lambda x: x[None], scene))
+    m, mx = airframe.build_model(n_boxes, n_cyls, 0.002)
+    mxb, axes = airframe.world_models(mx, jax.tree_util.tree_map(lambda x: x[None], scene))
     mx1 = jax.tree_util.tree_map(lambda x, a: x[0] if a == 0 else x, mxb, axes)
     return scene, m, mx1
 
@@ -146,7 +147,7 @@ def test_scan_matches_analytic_ray_box_and_ray_cylinder(seed):
     scene, m, mx = _world(seed)
     geoms = _geoms_np(scene)
     cfg = lidar.LidarConfig(resolution_deg=2.0, max_range_m=30.0)
-    body = quad.quad_body_id(m)
+    body = airframe.quad_body_id(m)
     angles = np.asarray(lidar.beam_angles(cfg), np.float64)
     rng = np.random.default_rng(100 + seed)
     poses = []
@@ -156,7 +157,7 @@ def test_scan_matches_analytic_ray_box_and_ray_cylinder(seed):
             poses.append((p, rng.uniform(-np.pi, np.pi)))
     scan = jax.jit(lambda d, p, y: lidar.true_ranges(cfg, mx, d, p, y, body))
     n_cyl_hits = n_box_hits = 0
-    first_cyl = quad.FIRST_BOX_GEOM + 3 + 3
+    first_cyl = airframe.FIRST_BOX_GEOM + 3 + 3
     for p, yaw in poses:
         d = _data_at(mx, p)
         got, gid = scan(d, jnp.asarray(p, jnp.float32), jnp.float32(yaw))
@@ -170,7 +171,7 @@ def test_scan_matches_analytic_ray_box_and_ray_cylinder(seed):
             srt = np.sort(ts)
             if ref < cfg.max_range_m and srt[1] - srt[0] > 1e-2:
                 n_cyl_hits += gid[k] >= first_cyl
-                n_box_hits += quad.FIRST_BOX_GEOM <= gid[k] < first_cyl
+                n_box_hits += airframe.FIRST_BOX_GEOM <= gid[k] < first_cyl
     assert n_cyl_hits > 20 and n_box_hits > 100  # both kinds of geometry were exercised
 
 
@@ -219,10 +220,10 @@ def test_body_exclude_hides_the_drone_itself():
     cfg = lidar.LidarConfig()
     pos = jnp.array([30.0, 30.0, 2.0])
     own, g_own = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, -1))(d)
-    excl, _ = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, quad.quad_body_id(m)))(d)
+    excl, _ = jax.jit(lambda d: lidar.true_ranges(cfg, mx, d, pos, 0.0, airframe.quad_body_id(m)))(d)
     assert np.all(np.asarray(excl) == cfg.max_range_m)
-    assert np.all(np.asarray(own) <= quad.COLLISION_RADIUS_M + 1e-4)  # its own geoms, from inside
-    assert np.all(m.geom_bodyid[np.asarray(g_own)] == quad.quad_body_id(m))
+    assert np.all(np.asarray(own) <= airframe.COLLISION_RADIUS_M + 1e-4)  # its own geoms, from inside
+    assert np.all(m.geom_bodyid[np.asarray(g_own)] == airframe.quad_body_id(m))
 
 
 # ----------------------------------------------------------------------------- range model
@@ -230,13 +231,13 @@ def test_body_exclude_hides_the_drone_itself():
 
 def test_noise_dropout_and_clamping():
     scene, m, mx = _world(3, n_boxes=1, n_cyls=1)
-    body = quad.quad_body_id(m)
+    body = airframe.quad_body_id(m)
     # A pose 3 m in front of a big obstacle box (moved here), everything else far away.
     scene_box = np.array([40.0, 40.0, 2.0])
     mx = mx.tree_replace(
         {
-            "geom_pos": mx.geom_pos.at[quad.FIRST_BOX_GEOM + 3].set(jnp.asarray(scene_box, jnp.float32)),
-            "geom_size": mx.geom_size.at[quad.FIRST_BOX_GEOM + 3].set(jnp.array([1.0, 20.0, 5.0])),
+            "geom_pos": mx.geom_pos.at[airframe.FIRST_BOX_GEOM + 3].set(jnp.asarray(scene_box, jnp.float32)),
+            "geom_size": mx.geom_size.at[airframe.FIRST_BOX_GEOM + 3].set(jnp.array([1.0, 20.0, 5.0])),
         }
     )
     pos = jnp.array([36.0, 40.0, 2.0])

@@ -4,7 +4,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from uavjax import localise
+from uavjax.perception import localise
 
 
 def test_cluster_weighted_mean_and_weight():

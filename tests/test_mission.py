@@ -7,9 +7,14 @@ import pytest
 from shapely.geometry import Polygon
 from wall_reference import wall_yaw_errors
 
-from uavjax import camera, control, localise, mission, planning, quad, settings, sim
-from uavjax.config import broadcast
-from uavjax.scene import SHAPES, sample_scenes
+from uavjax.core import phases
+from uavjax.core.config import broadcast
+from uavjax.mission import coverage, hooks, pipeline, settings
+from uavjax.perception import localise
+from uavjax.sensing import camera
+from uavjax.sim import loop
+from uavjax.vehicle import airframe, control
+from uavjax.world.scene import SHAPES, sample_scenes
 
 # CI flies 64 worlds (2-core budget); UAVJAX_TEST_WORLDS=256 for the issue's full check.
 N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "64"))
@@ -37,7 +42,7 @@ def truth_run():
     scenes = scenes.replace(crack_mask=scenes.crack_mask.at[:N_EMPTY].set(False))
     params = broadcast(cfg, N_WORLDS)
     before = _rollout_signatures(cfg)
-    metrics, out = mission.run_batch_with_traces(cfg, params, scenes, jax.random.key(4))
+    metrics, out = pipeline.run_batch_with_traces(cfg, params, scenes, jax.random.key(4))
     _SIGNATURES_ADDED["truth_run"] = _rollout_signatures(cfg) - before
     return cfg, scenes, metrics, out
 
@@ -48,7 +53,7 @@ _SIGNATURES_ADDED: dict[str, int] = {}
 def _rollout_signatures(cfg) -> int:
     """How many argument signatures the jitted rollouts of ``cfg.sim`` hold in this process (other
     tests in the same pytest worker may have compiled some for their own world counts)."""
-    return sum(f._cache_size() for k, f in sim._JIT_CACHE.items() if k[0] == cfg.sim)
+    return sum(f._cache_size() for k, f in loop._JIT_CACHE.items() if k[0] == cfg.sim)
 
 
 def test_both_phases_complete_without_collisions(truth_run):
@@ -59,7 +64,7 @@ def test_both_phases_complete_without_collisions(truth_run):
     assert m["min_clearance_m"].min() > 0.5
     assert m["home_error_m"].max() < 0.5
     # Mission time is the flown time of both flights, phase by phase (it double-counted the inspection).
-    flown = sum(m[f"time_{name}_s"] for name in planning.PHASE_NAMES)
+    flown = sum(m[f"time_{name}_s"] for name in phases.PHASE_NAMES)
     np.testing.assert_allclose(m["mission_time_s"], flown, atol=0.5)  # float32 sums of 0.02-s ticks
     assert (m["inspection_time_s"] < m["mission_time_s"]).all()
     # Every world that reported faults flew to them (a world whose cracks all lie on walls no capture
@@ -85,21 +90,34 @@ def test_both_flights_share_one_compiled_rollout(truth_run):
 def test_coverage_reported(truth_run):
     _, _, m, _ = truth_run
     assert np.all((m["coverage"] >= 0) & (m["coverage"] <= 1))
-    print(f"coverage median {np.median(m['coverage']):.3f} min {m['coverage'].min():.3f} "
-          f"unreachable median {np.median(m['unreachable_frac']):.3f}")
+    print(
+        f"coverage median {np.median(m['coverage']):.3f} min {m['coverage'].min():.3f} "
+        f"unreachable median {np.median(m['unreachable_frac']):.3f}"
+    )
 
 
 def _default_camera_coverage(cfg, scenes, caps, every: int = 1):
     """Coverage of the flown captures (true poses) for the default camera and coverage threshold."""
     cam, d = camera.CameraConfig(), settings.from_mapping({}).mission
-    hfov, vfov = jnp.deg2rad(cam.hfov_deg), mission._vfov_rad(cam)
-    assert abs(float(vfov) - float(mission._vfov_rad(cfg.camera))) < 1e-6  # same laps as the flight
+    hfov, vfov = jnp.deg2rad(cam.hfov_deg), hooks._vfov_rad(cam)
+    assert abs(float(vfov) - float(hooks._vfov_rad(cfg.camera))) < 1e-6  # same laps as the flight
 
     def one(scene, c):
         keep = c.mask & (jnp.arange(c.mask.shape[0]) % every == 0)
         yaw = jax.vmap(control.yaw_of)(c.true_quat)
-        return planning.coverage(scene, c.true_pos_w, yaw, keep, hfov, vfov, 0.0, d.coverage_max_gsd_m,
-                                 d.coverage_grid_m, cam.width_px, route_cfg=cfg.route)
+        return coverage.coverage(
+            scene,
+            c.true_pos_w,
+            yaw,
+            keep,
+            hfov,
+            vfov,
+            0.0,
+            d.coverage_max_gsd_m,
+            d.coverage_grid_m,
+            cam.width_px,
+            route_cfg=cfg.route,
+        )
 
     return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(scenes, caps).items()}
 
@@ -118,12 +136,16 @@ def test_coverage_at_the_default_camera(truth_run):
         sel = shape == k
         if sel.any():
             med = {k: np.median(c2[k][sel]) for k in ("coverage", "coverage_reachable", "unreachable_frac")}
-            print(f"{name:>5} n {sel.sum():3d}: coverage median {med['coverage']:.3f} min "
-                  f"{c2['coverage'][sel].min():.3f}, reachable walls {med['coverage_reachable']:.3f}, "
-                  f"unreachable {med['unreachable_frac']:.3f}; at 10 s {np.median(c10['coverage'][sel]):.3f}")
+            print(
+                f"{name:>5} n {sel.sum():3d}: coverage median {med['coverage']:.3f} min "
+                f"{c2['coverage'][sel].min():.3f}, reachable walls {med['coverage_reachable']:.3f}, "
+                f"unreachable {med['unreachable_frac']:.3f}; at 10 s {np.median(c10['coverage'][sel]):.3f}"
+            )
     med2, med10 = np.median(c2["coverage"]), np.median(c10["coverage"])
-    print(f"all: coverage median {med2:.3f} (reachable walls {np.median(c2['coverage_reachable']):.3f}); "
-          f"paper's 10 s interval {med10:.3f} ({med2 - med10:.3f} lower)")
+    print(
+        f"all: coverage median {med2:.3f} (reachable walls {np.median(c2['coverage_reachable']):.3f}); "
+        f"paper's 10 s interval {med10:.3f} ({med2 - med10:.3f} lower)"
+    )
     assert med2 >= 0.9
     assert np.median(c2["coverage_reachable"]) >= 0.95
     assert np.min(c2["coverage"][shape == 0]) >= 0.97
@@ -148,8 +170,10 @@ def test_flown_capture_yaw_faces_the_wall_on_straight_segments(truth_run):
     err, margin, off = (np.concatenate(x) for x in (errs, margins, offs))
     for m_min in (0.1, 0.5, 1.0, 2.0):
         e = err[(margin > m_min) & (off < 0.5)]
-        print(f"flown capture yaw error, nearest wall unique by > {m_min} m, on the laps: n {e.size}, "
-              f"median {np.median(e):.2f} deg, p99 {np.percentile(e, 99):.2f}, max {e.max():.2f}")
+        print(
+            f"flown capture yaw error, nearest wall unique by > {m_min} m, on the laps: n {e.size}, "
+            f"median {np.median(e):.2f} deg, p99 {np.percentile(e, 99):.2f}, max {e.max():.2f}"
+        )
     sel = (margin > 1.0) & (off < 0.5)
     assert sel.sum() > 5 * N_WORLDS and err[sel].max() < 5.0
 
@@ -170,8 +194,10 @@ def test_wall_projection_error_below_pixel_bound(truth_run):
     assert np.nanmedian(err) < tile_m
     # Cracks on wall strips no capture saw sharply cannot be found (coverage < 1 here).
     assert np.nanmean(m["recall"][N_EMPTY:]) > 0.75
-    print(f"truth-mask recall {np.nanmean(m['recall'][N_EMPTY:]):.3f}, wall-projection median error "
-          f"{np.nanmedian(err):.3f} m (bound {bound:.2f} m, tile {tile_m:.2f} m)")
+    print(
+        f"truth-mask recall {np.nanmean(m['recall'][N_EMPTY:]):.3f}, wall-projection median error "
+        f"{np.nanmedian(err):.3f} m (bound {bound:.2f} m, tile {tile_m:.2f} m)"
+    )
 
 
 def test_drone_position_error_is_about_the_standoff(truth_run):
@@ -188,8 +214,9 @@ def test_drone_position_error_is_about_the_standoff(truth_run):
     probs = jnp.max(jnp.asarray(c.probs), axis=1, keepdims=True)
     faults, _, _, fmask, _ = jax.vmap(one)(scenes, probs, c.est_pos_w, c.est_quat, c.mask)
     dist = jax.vmap(localise.fault_crack_distances)(scenes, faults)
-    res = localise.match_metrics(np.asarray(dist), np.asarray(fmask), np.asarray(scenes.crack_mask),
-                                 np.full(N_WORLDS, 2.0 * cfg.route.buffer_m))
+    res = localise.match_metrics(
+        np.asarray(dist), np.asarray(fmask), np.asarray(scenes.crack_mask), np.full(N_WORLDS, 2.0 * cfg.route.buffer_m)
+    )
     med = np.nanmedian(res["loc_err_median_m"])
     assert abs(med - cfg.route.buffer_m) < 1.5, med
     # The mission scores the other method from the same captures beside the configured one.
@@ -208,4 +235,4 @@ def test_world_without_cracks_reports_false_alarms_only(truth_run):
 
 
 def test_hull_radius_used_for_landing():
-    assert settings.from_mapping({}).route.land_alt_m > quad.COLLISION_RADIUS_M
+    assert settings.from_mapping({}).route.land_alt_m > airframe.COLLISION_RADIUS_M

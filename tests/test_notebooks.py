@@ -12,7 +12,7 @@ import pandas as pd
 import pytest
 from nbclient import NotebookClient
 
-from uavjax import results, sweep, viz
+from uavjax.experiments import recording, results, schema
 
 ROOT = Path(__file__).resolve().parents[1]
 NB = ROOT / "notebooks"
@@ -66,7 +66,7 @@ def _small_results(out: Path) -> pd.DataFrame:
             "sensors.imu1.accel_noise_mps2_rthz": sigma,
             "building_height_m": 5.0,
         }
-        | {m: rng.uniform(0, 1, n) for m in sweep.METRICS}
+        | {m: rng.uniform(0, 1, n) for m in schema.METRICS}
         | {"loc_err_median_m": err, "loc_err_p95_m": err * 2, "est_pos_rmse_m": rmse}
         | {"loc_err_median_m_wall_projection": err, "loc_err_median_m_drone_position": err + 4.0}
     )
@@ -106,5 +106,5 @@ def test_one_mission_runs(tmp_path, monkeypatch):
     nb = _execute("one_mission", tmp_path)
     text = _outputs(nb)
     assert "world 1 of" in text and "recorded ticks" in text
-    counts = viz.read_recording(rrd)
+    counts = recording.read_recording(rrd)
     assert counts["/world_0/building"] == 1 and counts["/world_0/drone/true"] > 1

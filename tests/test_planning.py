@@ -15,9 +15,11 @@ import shapely
 from shapely.geometry import LineString, Polygon
 from wall_reference import wall_yaw_errors
 
-from uavjax import planning as pl
-from uavjax import scene as sc
-from uavjax.config import ConfigError, from_dict
+from uavjax.core import phases
+from uavjax.core.config import ConfigError, from_dict
+from uavjax.guidance import planning, visits
+from uavjax.mission import coverage
+from uavjax.world import scene as sc
 
 N_WORLDS = 64
 CAM_A = dict(hfov=math.pi / 2, width=640, height=480)  # the brief's camera
@@ -65,16 +67,18 @@ def np_tree(t):
 
 # One compiled function per static configuration, shared by the tests (compiles dominate the run time).
 _buffer_batch = jax.jit(
-    jax.vmap(pl.buffer_footprint, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4), compiler_options=O0
+    jax.vmap(planning.buffer_footprint, in_axes=(0, 0, None, None, None)), static_argnums=(3, 4), compiler_options=O0
 )
-_plan_batch = jax.jit(jax.vmap(pl.plan_inspection, in_axes=(0, None, None, None)), compiler_options=O0)
-_visits_batch = jax.jit(jax.vmap(pl.plan_fault_visits, in_axes=(0, None, 0, 0, 0)), compiler_options=O0)
-_captures = jax.jit(jax.vmap(pl.nominal_captures, in_axes=(0, 0, None, None)), static_argnums=3, compiler_options=O0)
+_plan_batch = jax.jit(jax.vmap(planning.plan_inspection, in_axes=(0, None, None, None)), compiler_options=O0)
+_visits_batch = jax.jit(jax.vmap(visits.plan_fault_visits, in_axes=(0, None, 0, 0, 0)), compiler_options=O0)
+_captures = jax.jit(
+    jax.vmap(planning.nominal_captures, in_axes=(0, 0, None, None)), static_argnums=3, compiler_options=O0
+)
 FINE = dict(max_points=96 * 1024, max_columns=1024, unreachable=False)  # single captures, 5-10 cm grid
 COARSE = dict(max_points=4096, max_columns=256, n_route_samples=256)  # whole routes, 0.5-1 m grid
-_cov = jax.jit(functools.partial(pl.coverage, **FINE))
+_cov = jax.jit(functools.partial(coverage.coverage, **FINE))
 _cov_batch = jax.jit(  # batched over worlds and cameras (hfov, vfov, max_gsd, width_px per world)
-    jax.vmap(functools.partial(pl.coverage, **COARSE), in_axes=(0, 0, 0, 0, 0, 0, None, 0, None, 0))
+    jax.vmap(functools.partial(coverage.coverage, **COARSE), in_axes=(0, 0, 0, 0, 0, 0, None, 0, None, 0))
 )
 N_CAPTURES = 256
 
@@ -95,7 +99,7 @@ def _court_width(scn, w):
 def test_scene_mix_has_narrow_courts():
     scn = _mixed_scenes()
     widths = np.array([_court_width(scn, w) for w in range(N_WORLDS)])
-    assert (widths < 2 * pl.RouteConfig().buffer_m).sum() >= 3
+    assert (widths < 2 * planning.RouteConfig().buffer_m).sum() >= 3
     assert set(np.asarray(scn.shape).tolist()) == {0, 1, 2, 3}
 
 
@@ -108,18 +112,18 @@ def _plan64(scn_list, cfg, vfov, pitch=0.0):
 # ----------------------------------------------------------------------------- buffered footprint
 
 
-@pytest.mark.parametrize("style", pl.CORNER_STYLES)
+@pytest.mark.parametrize("style", planning.CORNER_STYLES)
 def test_buffer_matches_shapely(style):
     scn = _mixed_scenes()
     cp = 5
     for d in (4.0, 7.5):  # 7.5 m: arms thinner than the buffer, courts filled, overlapping joins
         poly, mask = np_tree(_buffer_batch(scn.fp_xy_w, scn.fp_mask, d, style, cp))
-        assert poly.shape[1] == pl.buffer_size(style, cp)
+        assert poly.shape[1] == planning.buffer_size(style, cp)
         worst_area = worst_haus = 0.0
         for w in range(poly.shape[0]):
             mine = Polygon(poly[w][mask[w]])
             assert mine.is_valid, (style, d, w)
-            ref = footprint(scn, w).buffer(d, join_style=pl.SHAPELY_JOIN[style], quad_segs=cp - 1)
+            ref = footprint(scn, w).buffer(d, join_style=planning.SHAPELY_JOIN[style], quad_segs=cp - 1)
             worst_area = max(worst_area, abs(mine.area - ref.area))
             worst_haus = max(worst_haus, shapely.hausdorff_distance(mine.exterior, ref.exterior, densify=0.05))
         assert worst_area < 0.01 and worst_haus < 0.01, (style, d, worst_area, worst_haus)
@@ -197,10 +201,10 @@ def _yaw_errors_on_straight(pos, yaw, fp):
     return err[straight], straight
 
 
-@pytest.mark.parametrize("style", pl.CORNER_STYLES)
+@pytest.mark.parametrize("style", planning.CORNER_STYLES)
 def test_inspection_route(style):
     scn = _mixed_scenes() if style == "manhattan" else take(_mixed_scenes(), np.arange(40, 56))
-    cfg = pl.RouteConfig(corner_style=style)
+    cfg = planning.RouteConfig(corner_style=style)
     vfov, pitch = vfov_of(CAM_A), math.radians(5.0)
     route = np_tree(_plan_batch(scn, cfg, vfov, pitch))
     assert route.pos_w.shape == (scn.shape.shape[0], cfg.max_waypoints, 3)
@@ -211,9 +215,9 @@ def test_inspection_route(style):
         n = int(route.n[w])
         assert m.sum() == n and m[:n].all()
         ph = route.phase[w][m]
-        assert ph[0] == pl.TAKEOFF and ph[-1] == pl.LAND and (np.diff(ph) >= 0).all()
-        assert set(np.unique(ph)) == {pl.TAKEOFF, pl.INSPECT, pl.RETURN, pl.LAND}
-        assert (route.phase[w][~m] == pl.DONE).all()
+        assert ph[0] == phases.TAKEOFF and ph[-1] == phases.LAND and (np.diff(ph) >= 0).all()
+        assert set(np.unique(ph)) == {phases.TAKEOFF, phases.INSPECT, phases.RETURN, phases.LAND}
+        assert (route.phase[w][~m] == phases.DONE).all()
         pos, fp = _check_route_clearance(scn, route, cfg, w)
         home = np.asarray(scn.home_w[w])
         np.testing.assert_allclose(pos[0], [home[0], home[1], cfg.takeoff_alt_m], atol=1e-4)
@@ -230,7 +234,7 @@ def test_inspection_route(style):
         assert abs(alts[0] - cfg.min_alt_m) < 1e-4
         assert alts[-1] + above >= float(scn.height_m[w]) - 1e-3
         assert (np.diff(alts) <= step + 1e-3).all()
-        ref = fp.buffer(cfg.buffer_m, join_style=pl.SHAPELY_JOIN[style], quad_segs=cfg.corner_points - 1)
+        ref = fp.buffer(cfg.buffer_m, join_style=planning.SHAPELY_JOIN[style], quad_segs=cfg.corner_points - 1)
         for z in (alts[0], alts[-1]):
             lap = pos[cap & (np.abs(pos[:, 2] - z) < 1e-4)]
             ring = Polygon(lap[:, :2])
@@ -253,7 +257,7 @@ def test_inspection_yaw_turns_smoothly():
     waypoint with two distinct nearest wall points (a concave corner, or the notch over a
     filled narrow court), where it takes the mean direction."""
     scn = take(_mixed_scenes(), np.arange(40, 56))
-    cfg = pl.RouteConfig(corner_style="round", spacing_m=1.0)
+    cfg = planning.RouteConfig(corner_style="round", spacing_m=1.0)
     route = np_tree(_plan_batch(scn, cfg, vfov_of(CAM_A), 0.0))
     chord_deg = 90.0 / (cfg.corner_points - 1)
     n_ties = 0
@@ -292,26 +296,26 @@ def _two_nearest_points(xy, fp: Polygon):
 def test_default_waypoints_fit_largest_scenes():
     big = dict(length_m=(40.0, 40.0), width_m=(40.0, 40.0), height_m=(30.0, 30.0), arm_frac=(0.3, 0.3))
     scn = scenes(4, N_WORLDS, **big)
-    cfg = pl.RouteConfig()
+    cfg = planning.RouteConfig()
     for cam in (CAM_A, CAM_B):
         route = _plan_batch(scn, cfg, vfov_of(cam), 0.0)
         assert not bool(route.overflow.any()), int(route.n.max())
         assert not bool(route.laps_capped.any())
     # A narrow camera needs more laps than max_laps on tall buildings: flagged.
     scn = take(_mixed_scenes(), np.arange(40, 56))
-    cfg = pl.RouteConfig(corner_style="round")
+    cfg = planning.RouteConfig(corner_style="round")
     route = np_tree(_plan_batch(scn, cfg, math.radians(10.0), 0.0))
     for w in range(16):
         d, lap = cfg.buffer_m, (1 - cfg.overlap) * 2 * cfg.buffer_m * math.tan(math.radians(5.0))
         need = 1 + math.ceil((float(scn.height_m[w]) - d * math.tan(math.radians(5.0)) - cfg.min_alt_m) / lap - 1e-4)
         assert route.laps_capped[w] == (need > cfg.max_laps) and route.n_laps[w] == min(need, cfg.max_laps)
     assert route.laps_capped.any() and not route.laps_capped.all()
-    dense = pl.RouteConfig(spacing_m=0.05)
+    dense = planning.RouteConfig(spacing_m=0.05)
     route = _plan_batch(scn, dense, vfov_of(CAM_A), 0.0)
     assert bool(route.overflow.all()) and (np.asarray(route.n) == dense.max_waypoints).all()
     assert np.asarray(route.mask).all()
     with pytest.raises(ConfigError, match="max_waypoints"):
-        pl.assert_fits(route)
+        planning.assert_fits(route)
 
 
 # ----------------------------------------------------------------------------- fault visits
@@ -341,10 +345,10 @@ def test_fault_visits_match_networkx():
     faults = np.asarray(scn.crack_center_w + noise)
     fmask = np.ones((8, nf), bool)
     fmask[1, 2] = fmask[3, 0] = fmask[5, 1] = False
-    cfg = pl.RouteConfig(max_faults=nf, corner_style="manhattan")  # exact in shapely (round uses chords)
+    cfg = planning.RouteConfig(max_faults=nf, corner_style="manhattan")  # exact in shapely (round uses chords)
     route = np_tree(_visits_batch(scn, cfg, jnp.asarray(faults), jnp.asarray(fmask), scn.home_w))
     d = s = cfg.buffer_m
-    join = pl.SHAPELY_JOIN[cfg.corner_style]
+    join = planning.SHAPELY_JOIN[cfg.corner_style]
     n_checked_vp = 0
     for w in range(8):
         m = route.mask[w]
@@ -354,8 +358,8 @@ def test_fault_visits_match_networkx():
         fp = footprint(scn, w)
         home = np.asarray(scn.home_w[w])
         assert not route.overflow[w] and not route.fault_skipped[w].any()
-        assert ph[0] == pl.TAKEOFF and ph[-1] == pl.LAND and ph[-2] == pl.RETURN
-        assert set(np.unique(ph[1:-2])) <= {pl.VISIT, pl.RETURN}
+        assert ph[0] == phases.TAKEOFF and ph[-1] == phases.LAND and ph[-2] == phases.RETURN
+        assert set(np.unique(ph[1:-2])) <= {phases.VISIT, phases.RETURN}
         stops = np.nonzero(fi >= 0)[0]
         assert sorted(fi[stops]) == sorted(np.nonzero(fmask[w])[0])
         np.testing.assert_allclose(route.hover_s[w][m][stops], cfg.hover_s)
@@ -427,7 +431,7 @@ def test_tour_order_vs_brute_force():
     """Nearest neighbour + 2-opt vs the optimal closed tour (all permutations) on random points."""
     rng = np.random.default_rng(0)
     nf, trials = 6, 100
-    order = jax.jit(jax.vmap(lambda c, a: pl.tour_order(c, a, nf * nf + 1)), compiler_options=O0)
+    order = jax.jit(jax.vmap(lambda c, a: visits.tour_order(c, a, nf * nf + 1)), compiler_options=O0)
     pts = rng.uniform(0.0, 50.0, (trials, nf + 1, 2))
     cost = np.linalg.norm(pts[:, :, None] - pts[:, None], axis=-1)
     active = rng.uniform(size=(trials, nf)) < 0.8
@@ -514,7 +518,7 @@ def config_stack(cfgs):
 def test_route_coverage_on_rectangle():
     """Default capture interval: coverage >= 0.9 at 2 m/s for both cameras; 10 s leaves gaps."""
     scn = _box_scene("rect", 20.0, 12.0, 10.0)
-    cfg = pl.RouteConfig()
+    cfg = planning.RouteConfig()
     cases = [(CAM_A, cfg.capture_interval_s), (CAM_A, 10.0), (CAM_B, cfg.capture_interval_s), (CAM_B, 10.0)]
     route_a, route_b = (take(_plan64([scn], cfg, vfov_of(cam)), 0) for cam in (CAM_A, CAM_B))
     routes = [route_a, route_a, route_b, route_b]
@@ -584,7 +588,7 @@ def test_unreachable_narrow_u_court():
     # Wide court: only strips next to its two concave corners are out of reach. The nearest route
     # point to a wall point s m from such a corner is the lap's corner vertex (d, d) away from the
     # corner: GSD = ((d - s)^2 + d^2) * pix / d <= max_gsd holds for s >= s*.
-    d = pl.RouteConfig().buffer_m
+    d = planning.RouteConfig().buffer_m
     s_star = d - math.sqrt(max_gsd * d / pix - d * d)
     wide_area = (80.0 + 2 * 16.0) * h
     assert abs(out["unreachable_frac"][1] * wide_area - 4 * s_star * h) <= 4 * 0.5 * h + 1e-3
@@ -593,7 +597,7 @@ def test_unreachable_narrow_u_court():
 
 def test_coverage_vmaps_over_worlds():
     scn = _mixed_scenes()
-    cfg = pl.RouteConfig()
+    cfg = planning.RouteConfig()
     vfov = vfov_of(CAM_B)
     all_routes = _plan_batch(scn, cfg, vfov, 0.0)
     n = np.asarray(all_routes.n)
@@ -631,23 +635,25 @@ def test_coverage_vmaps_over_worlds():
 )
 def test_bad_config_raises(data, field):
     with pytest.raises(ConfigError, match=field):
-        from_dict(pl.RouteConfig, data, "route")
+        from_dict(planning.RouteConfig, data, "route")
     if field != "bogus":
         with pytest.raises(ConfigError, match=f"route.{field}"):
-            from_dict(pl.RouteConfig, data, "route")
+            from_dict(planning.RouteConfig, data, "route")
 
 
 def test_bad_inputs_raise():
     scn = sc.world_slice(_mixed_scenes(), 0)
     with pytest.raises(ConfigError, match="buffer_m"):
-        pl.plan_inspection(scn, pl.RouteConfig(buffer_m=-1.0), 1.0, 0.0)
+        planning.plan_inspection(scn, planning.RouteConfig(buffer_m=-1.0), 1.0, 0.0)
     with pytest.raises(ConfigError, match="capture_interval_s"):
-        pl.RouteConfig(capture_interval_s=0.0).check()
+        planning.RouteConfig(capture_interval_s=0.0).check()
     with pytest.raises(ConfigError, match="corner_style"):
-        pl.buffer_footprint(scn.fp_xy_w, scn.fp_mask, 4.0, "hex")
+        planning.buffer_footprint(scn.fp_xy_w, scn.fp_mask, 4.0, "hex")
     with pytest.raises(ConfigError, match="vfov_rad"):
-        pl.plan_inspection(scn, pl.RouteConfig(), 0.0, 0.0)
+        planning.plan_inspection(scn, planning.RouteConfig(), 0.0, 0.0)
     with pytest.raises(ConfigError, match="mount_pitch_rad"):
-        pl.plan_inspection(scn, pl.RouteConfig(), 1.2, 1.2)
+        planning.plan_inspection(scn, planning.RouteConfig(), 1.2, 1.2)
     with pytest.raises(ConfigError, match="max_faults"):
-        pl.plan_fault_visits(scn, pl.RouteConfig(max_faults=4), jnp.zeros((3, 3)), jnp.ones(3, bool), scn.home_w)
+        visits.plan_fault_visits(
+            scn, planning.RouteConfig(max_faults=4), jnp.zeros((3, 3)), jnp.ones(3, bool), scn.home_w
+        )

@@ -16,18 +16,18 @@ import pandas as pd
 import pytest
 import scipy.stats
 
-from uavjax import results, sweep, viz
-from uavjax.config import ConfigError
-from uavjax.scene import wall_frames
+from uavjax.core.config import ConfigError
+from uavjax.experiments import recording, report, results, runner, schema, sweepfile
+from uavjax.world.scene import wall_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = sorted((ROOT / "tests" / "sweeps_bad").glob("*.toml"))
 
 
-def _plan(sweep_table: dict, **sections) -> sweep.Plan:
+def _plan(sweep_table: dict, **sections) -> sweepfile.Plan:
     raw = dict(sections)
     raw["sweep"] = sweep_table
-    return sweep.parse_sweep(raw)
+    return sweepfile.parse_sweep(raw)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -43,7 +43,7 @@ def test_bad_file_fails_naming_the_field(path: Path):
     expect = re.search(r"# expect: (.*)", path.read_text())
     assert expect, f"{path.name} has no '# expect:' line"
     with pytest.raises(ConfigError) as e:
-        sweep.load_sweep(path)
+        sweepfile.load_sweep(path)
     msg = str(e.value)
     assert expect.group(1) in msg, msg
     assert msg.startswith(str(path)), msg
@@ -54,21 +54,21 @@ def test_bad_file_fails_before_running(tmp_path):
         raise AssertionError("the mission ran for an invalid sweep file")
 
     with pytest.raises(ConfigError, match=r"sweep.axes.control.pid.kp\[2\]"):
-        sweep.run_sweep(ROOT / "tests/sweeps_bad/axis_out_of_range.toml", tmp_path / "out", fn=must_not_run)
+        runner.run_sweep(ROOT / "tests/sweeps_bad/axis_out_of_range.toml", tmp_path / "out", fn=must_not_run)
     assert not (tmp_path / "out" / "chunks").exists()
 
 
 def test_shipped_sweeps_validate():
     files = sorted((ROOT / "sweeps").glob("*.toml"))
-    assert {"default", "pid_gains", "filter_noise", "sensor_suites", "paper"} <= {f.stem for f in files}
+    assert {"pid_gains", "filter_noise", "sensor_suites", "paper"} <= {f.stem for f in files}
     for f in files:
-        plan = sweep.load_sweep(f)
+        plan = sweepfile.load_sweep(f)
         assert plan.n_worlds >= 1
 
 
-def test_builtin_default_is_the_shipped_default():
-    assert (ROOT / "sweeps" / "default.toml").read_bytes() == sweep.BUILTIN.read_bytes()
-    assert sweep.load_sweep(None).n_worlds == sweep.load_sweep(ROOT / "sweeps" / "default.toml").n_worlds
+def test_builtin_default_is_the_file_in_the_package():
+    plan = sweepfile.load_sweep(None)
+    assert plan.source == str(sweepfile.BUILTIN) and plan.n_worlds == sweepfile.load_sweep(sweepfile.BUILTIN).n_worlds
 
 
 def test_setting_values_are_range_checked_per_world():
@@ -101,7 +101,7 @@ def test_grid_expansion_order_and_world_configs():
     np.testing.assert_array_equal(recon, w)
     c = plan.world_config(37)  # setting 37 // 12 = 3 -> kp 2.0, kd 0.1
     assert (c.control.pid.kp, c.control.pid.kd, c.control.max_speed_m_s) == (2.0, 0.1, 3.0)
-    params, _, keys = sweep.world_inputs(plan, np.array([0, 37, 71]))
+    params, _, keys = sweepfile.world_inputs(plan, np.array([0, 37, 71]))
     np.testing.assert_allclose(params.control.pid.kp, [0.5, 2.0, 2.0])
     np.testing.assert_allclose(params.control.pid.kd, [0.1, 0.1, 0.9])
     np.testing.assert_allclose(params.control.max_speed_m_s, [3.0, 3.0, 3.0])
@@ -136,9 +136,9 @@ def test_random_expansion_is_seeded_and_in_bounds():
 
 def test_world_inputs_do_not_depend_on_the_batch():
     plan = _plan({"buildings": 3, "crack_placements": 2, "noise_seeds": 2, "axes": {"control.pid.kp": [0.5, 1.0]}})
-    full_p, full_s, full_k = sweep.world_inputs(plan, np.arange(plan.n_worlds))
+    full_p, full_s, full_k = sweepfile.world_inputs(plan, np.arange(plan.n_worlds))
     sub = np.array([17, 3, 9])
-    p, s, k = sweep.world_inputs(plan, sub)
+    p, s, k = sweepfile.world_inputs(plan, sub)
     np.testing.assert_array_equal(jax.random.key_data(k), jax.random.key_data(full_k)[sub])
     for a, b in zip(jax.tree_util.tree_leaves(s), jax.tree_util.tree_leaves(full_s), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[sub])
@@ -158,12 +158,12 @@ def test_world_inputs_do_not_depend_on_the_batch():
 
 
 def test_place_cracks_lie_on_their_walls_with_length_weighted_walls():
-    cfg = sweep.parse_sweep({"scene": {"n_cracks": 64, "crack_margin_m": 0.5}}).cfg.scene
+    cfg = sweepfile.parse_sweep({"scene": {"n_cracks": 64, "crack_margin_m": 0.5}}).cfg.scene
     n = 64
     kb = jax.random.split(jax.random.key(1), 1)
     kb = jax.numpy.repeat(kb, n, axis=0)  # one building
     kc = jax.random.split(jax.random.key(2), n)
-    sc = sweep.world_scenes(cfg, kb, kc)
+    sc = sweepfile.world_scenes(cfg, kb, kc)
     p0, _, length, tangent, normal, wmask = (np.asarray(x) for x in wall_frames(sc.fp_xy_w[0], sc.fp_mask[0]))
     wall = np.asarray(sc.crack_wall).ravel()
     uv = np.asarray(sc.crack_uv_m).reshape(-1, 2)
@@ -189,8 +189,8 @@ def test_place_cracks_lie_on_their_walls_with_length_weighted_walls():
 def test_building_columns_match_shapely():
     shapely = pytest.importorskip("shapely.geometry")
     plan = _plan({"buildings": 12})
-    _, sc, _ = sweep.world_inputs(plan, np.arange(12))
-    cols = sweep.building_columns(sc)
+    _, sc, _ = sweepfile.world_inputs(plan, np.arange(12))
+    cols = schema.building_columns(sc)
     for i in range(12):
         m = np.asarray(sc.fp_mask[i])
         poly = shapely.Polygon(np.asarray(sc.fp_xy_w[i])[m])
@@ -252,12 +252,12 @@ def test_pick_worlds():
 
 
 def test_auto_chunk_size_divides_the_work_evenly():
-    cfg = sweep.load_sweep(None).cfg
+    cfg = sweepfile.load_sweep(None).cfg
     cpu = jax.devices()[0]
-    assert sweep.auto_chunk_size(cfg, 10, [cpu]) == 10
-    size = sweep.auto_chunk_size(cfg, 1000, [cpu])
-    assert size <= sweep.CPU_CHUNK_CAP and math.ceil(1000 / size) * size - 1000 < math.ceil(1000 / size)
-    assert sweep.auto_chunk_size(cfg, 10, [cpu] * 4) == 12
+    assert runner.auto_chunk_size(cfg, 10, [cpu]) == 10
+    size = runner.auto_chunk_size(cfg, 1000, [cpu])
+    assert size <= runner.CPU_CHUNK_CAP and math.ceil(1000 / size) * size - 1000 < math.ceil(1000 / size)
+    assert runner.auto_chunk_size(cfg, 10, [cpu] * 4) == 12
 
 
 # --------------------------------------------------------------------------------------------------
@@ -293,7 +293,7 @@ def tiny(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiny")
     f = d / "tiny.toml"
     f.write_text(TINY_SWEEP)
-    table = sweep.run_sweep(f, d / "ref", chunk=2, progress=False)
+    table = runner.run_sweep(f, d / "ref", chunk=2, progress=False)
     return f, d / "ref", table
 
 
@@ -302,8 +302,8 @@ def test_tiny_sweep_outputs(tiny):
     assert len(table) == 4 and list(table["world"]) == [0, 1, 2, 3]
     cols = list(table.columns)
     assert cols[:7] == ["world", "seed", "setting", "building", "crack_placement", "noise_seed", "control.pid.kp"]
-    assert cols[7 : 7 + len(sweep.BUILDING_COLUMNS)] == list(sweep.BUILDING_COLUMNS)
-    assert set(sweep.METRICS) <= set(cols)
+    assert cols[7 : 7 + len(schema.BUILDING_COLUMNS)] == list(schema.BUILDING_COLUMNS)
+    assert set(schema.METRICS) <= set(cols)
     np.testing.assert_array_equal(table["control.pid.kp"], [0.5, 0.5, 1.0, 1.0])
     # same building draws for both settings, different buildings within a setting
     np.testing.assert_array_equal(table["building_height_m"][:2], table["building_height_m"][2:])
@@ -322,7 +322,7 @@ def test_tiny_sweep_outputs(tiny):
     assert len(s) == 2 * len(results.metric_columns(table, ["control.pid.kp"]))
     for p in ("loc_err_cdf.png", "rates.png", "loc_err_median_m_vs_control.pid.kp.png"):
         assert (out / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    counts = viz.read_recording(out / "recording.rrd")
+    counts = recording.read_recording(out / "recording.rrd")
     picks = m["recorded"]
     for label in ("best", "median", "worst"):
         w = picks[label]
@@ -342,27 +342,27 @@ def test_resume_after_kill_gives_the_same_table(tiny):
         raise Killed(k)
 
     with pytest.raises(Killed):
-        sweep.run_sweep(f, out, chunk=2, progress=False, on_chunk=kill, recording=False)
-    assert sweep.chunk_path(out, 0).exists() and not sweep.chunk_path(out, 1).exists()
+        runner.run_sweep(f, out, chunk=2, progress=False, on_chunk=kill, recording=False)
+    assert runner.chunk_path(out, 0).exists() and not runner.chunk_path(out, 1).exists()
     assert not (out / "results.parquet").exists()
 
-    from uavjax import mission
+    from uavjax.mission import pipeline
 
     ran = []
 
     def counting(cfg, params, scenes, keys):
         ran.append(1)
-        return mission.run_batch(cfg, params, scenes, keys)
+        return pipeline.run_batch(cfg, params, scenes, keys)
 
-    flown = sweep.run_sweep(f, out, resume=True, progress=False, fn=counting, fly_only=True)
+    flown = runner.run_sweep(f, out, resume=True, progress=False, fn=counting, fly_only=True)
     assert flown is None and len(ran) == 1  # only the unfinished chunk ran again
-    assert sweep.chunk_path(out, 1).exists() and not (out / "results.parquet").exists()
-    assert sweep.read_manifest(out)["status"] == "flown"
-    resumed = sweep.run_sweep(f, out, resume=True, progress=False, fn=counting, recording=False)
+    assert runner.chunk_path(out, 1).exists() and not (out / "results.parquet").exists()
+    assert runner.read_manifest(out)["status"] == "flown"
+    resumed = runner.run_sweep(f, out, resume=True, progress=False, fn=counting, recording=False)
     assert len(ran) == 1  # every chunk was finished: the tables come from the files
     pd.testing.assert_frame_equal(resumed, table)
     with pytest.raises(ConfigError, match="--chunk 4"):
-        sweep.run_sweep(f, out, resume=True, chunk=4, progress=False, recording=False)
+        runner.run_sweep(f, out, resume=True, chunk=4, progress=False, recording=False)
 
 
 def test_four_host_devices_give_the_same_table(tiny):
@@ -400,7 +400,7 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
     f = tmp_path / "tiny.toml"
     f.write_text(TINY_SWEEP)
     kw = dict(chunk=1, progress=False, fn=fake_mission.run_batch, recording=False, make_plots=False)
-    ref = sweep.run_sweep(f, tmp_path / "one", **kw)
+    ref = runner.run_sweep(f, tmp_path / "one", **kw)
     with socket.socket() as s:
         s.bind(("localhost", 0))
         port = s.getsockname()[1]
@@ -418,13 +418,13 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
     ]
     errs = [p.communicate(timeout=300)[1] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], errs[0][-2000:] + errs[1][-2000:]
-    m = sweep.read_manifest(out)
+    m = runner.read_manifest(out)
     assert m["process_count"] == 2 and m["status"] == "done" and m["n_chunks"] == 4
     assert [c["chunk"] for c in m["timings"]["chunks"]] == [0, 2]  # process 0's share
     pd.testing.assert_frame_equal(results.read_table(out), ref)
     assert ref["recall"].nunique() == 4  # the stand-in tells the worlds apart
     with pytest.raises(ConfigError, match="--distributed"):
-        sweep.init_distributed("localhost:1,2")
+        runner.init_distributed("localhost:1,2")
 
 
 def test_report_remakes_summary_and_plots(tiny):
@@ -432,7 +432,7 @@ def test_report_remakes_summary_and_plots(tiny):
     before = pd.read_csv(out / "summary.csv")
     (out / "summary.csv").unlink()
     (out / "plots" / "rates.png").unlink()
-    written = results.report(out)
+    written = report.report(out)
     assert out / "summary.csv" in written and (out / "plots" / "rates.png").exists()
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
 
@@ -440,29 +440,30 @@ def test_report_remakes_summary_and_plots(tiny):
 @pytest.mark.slow
 def test_default_sweep_end_to_end_via_the_cli(tmp_path):
     """``uavjax sweep`` (no file: the built-in default) then ``uavjax report``: every output is valid."""
-    from uavjax import cli, cnn
+    from uavjax.cli import main
+    from uavjax.perception.cnn import network
 
     try:
-        cnn.load_model(None)
+        network.load_model(None)
     except FileNotFoundError as e:
         pytest.skip(f"the default sweep uses the CNN: {e}")
     out = tmp_path / "default"
-    assert cli.main(["sweep", "--out", str(out), "--no-progress"]) == 0
-    plan = sweep.load_sweep(None)
+    assert main.main(["sweep", "--out", str(out), "--no-progress"]) == 0
+    plan = sweepfile.load_sweep(None)
     table = results.read_table(out)
-    assert len(table) == plan.n_worlds and set(sweep.METRICS) <= set(table.columns)
+    assert len(table) == plan.n_worlds and set(schema.METRICS) <= set(table.columns)
     assert table["mission_time_s"].notna().all() and table["coverage"].between(0, 1).all()
-    m = sweep.read_manifest(out)
+    m = runner.read_manifest(out)
     assert m["status"] == "done" and m["sweep_file"].endswith("default_sweep.toml")
     s = pd.read_csv(out / "summary.csv")
     assert set(s["control.pid.kp"]) == {0.5, 1.0}
     pngs = sorted((out / "plots").glob("*.png"))
     assert len(pngs) >= 3 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
-    counts = viz.read_recording(out / "recording.rrd")
-    assert viz.has_blueprint(out / "recording.rrd")
+    counts = recording.read_recording(out / "recording.rrd")
+    assert recording.has_blueprint(out / "recording.rrd")
     for label, w in m["recorded"].items():
         if label != "record":
             assert any(f"{label}" in k and k.endswith(f"_w{w}/drone/true") for k in counts), (label, w)
     (out / "summary.csv").unlink()
-    assert cli.main(["report", str(out)]) == 0
+    assert main.main(["report", str(out)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), s)

@@ -7,7 +7,7 @@ import pandas as pd
 import pytest
 from rerun.chunk import RrdReader
 
-from uavjax import viz
+from uavjax.experiments import recording
 
 
 def _traces(n_worlds=3, n_ticks=25, n_valid=(25, 18, 7)):
@@ -44,9 +44,9 @@ def test_record_sweep_reads_back(tmp_path):
     tr = _traces()
     path = tmp_path / "recording.rrd"
     rows = pd.DataFrame({"world": [4, 9, 1], "loc_err_median_m": [0.1, 0.5, 2.0]})
-    sent = viz.record_sweep(path, tr, ["best_w4", "median_w9", "worst_w1"], rows)
-    counts = viz.read_recording(path)
-    assert viz.has_blueprint(path)
+    sent = recording.record_sweep(path, tr, ["best_w4", "median_w9", "worst_w1"], rows)
+    counts = recording.read_recording(path)
+    assert recording.has_blueprint(path)
     for name, n in (("best_w4", 25), ("median_w9", 18), ("worst_w1", 7)):
         for ent in ("drone/true", "drone/est", "series/pos_err_m", "series/height_m", "series/phase"):
             assert counts[f"/{name}/{ent}"] == n, (name, ent)
@@ -58,7 +58,7 @@ def test_record_sweep_reads_back(tmp_path):
 def test_record_content_matches_the_traces(tmp_path):
     tr = _traces()
     path = tmp_path / "one.rrd"
-    viz.record_mission(path, tr, world=1, metrics={"recall": np.array([0.0, 0.5, 1.0])})
+    recording.record_mission(path, tr, world=1, metrics={"recall": np.array([0.0, 0.5, 1.0])})
     by_entity = {}
     for ch in RrdReader(str(path)).stream().to_chunks():
         by_entity.setdefault(ch.entity_path, []).append(ch.to_record_batch())
@@ -81,7 +81,7 @@ def test_record_content_matches_the_traces(tmp_path):
 
 def test_trace_arrays_skip_missing_fields():
     tr = {"t_s": np.zeros((2, 3)), "pos_w": np.zeros((2, 3, 3)), "valid": np.ones((2, 3), bool)}
-    arr = viz.trace_arrays(tr, 1)
+    arr = recording.trace_arrays(tr, 1)
     assert set(arr) == {"t_s", "pos_w", "valid"}
 
 
@@ -89,7 +89,7 @@ def test_trace_arrays_skip_missing_fields():
 def test_short_or_empty_flights_still_record(tmp_path, n_valid):
     tr = _traces(n_valid=(n_valid, n_valid, n_valid))
     path = tmp_path / "short.rrd"
-    viz.record_mission(path, tr, world=0)
-    counts = viz.read_recording(path)
+    recording.record_mission(path, tr, world=0)
+    counts = recording.read_recording(path)
     assert counts["/world_0/building"] == 1
     assert counts.get("/world_0/drone/true", 0) == n_valid

@@ -18,9 +18,9 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 JAX_COMPILATION_CACHE_DIR=/t
 export XLA_PYTHON_CLIENT_MEM_FRACTION=0.45  # two processes share the GPU
 common=(--steps 400000 --batch 256 --chunk 200 --time-budget-s "$budget" --brick-frac 0.4 --test-tiles 8192 --json)
 cap=$((budget + 120))
-timeout "$cap" python3 -m uavjax.cli cnn train --init models/crack_cnn.npz --lr 5e-4 --seed 21 \
+timeout "$cap" python3 -m uavjax.cli.main cnn train --init uavjax/perception/cnn/crack_cnn.npz --lr 5e-4 --seed 21 \
   --out "$OUT/ft.npz" "${common[@]}" >"$OUT/ft.json" 2>"$OUT/ft.err" &
-timeout "$cap" python3 -m uavjax.cli cnn train --init models/crack_cnn.npz --widths 32,64,128,192 --hidden 128 \
+timeout "$cap" python3 -m uavjax.cli.main cnn train --init uavjax/perception/cnn/crack_cnn.npz --widths 32,64,128,192 --hidden 128 \
   --lr 1e-3 --seed 22 \
   --out "$OUT/big.npz" "${common[@]}" >"$OUT/big.json" 2>"$OUT/big.err" &
 wait

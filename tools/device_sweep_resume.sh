@@ -18,7 +18,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax; print(jax.__version__, jax.devices())"
 mkdir -p "$out"
 t0=$(date +%s)
-timeout --signal=INT "$limit" python3 -m uavjax.cli sweep "$sweep" --out "$out" --chunk "$chunk" --resume --fly-only \
+timeout --signal=INT "$limit" python3 -m uavjax.cli.main sweep "$sweep" --out "$out" --chunk "$chunk" --resume --fly-only \
   2>&1 | grep --line-buffered -v -i warp | tr '\r' '\n' | grep --line-buffered -v '^\s*$' | tail -n 200
 echo "# sweep exit after $(( $(date +%s) - t0 )) s; chunks: $(ls "$out"/chunks 2>/dev/null | wc -l)"
 tar -C "$(dirname "$out")" -czf "${OUT:-/tmp}/sweep.tgz" "$(basename "$out")"

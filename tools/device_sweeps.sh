@@ -11,5 +11,5 @@ python3 -c "import jax; print(jax.__version__, jax.devices())"
 for a in "$@"; do
   echo "# uavjax bench $a"
   # shellcheck disable=SC2086
-  python3 -m uavjax.cli bench $a 2>&1 | grep --line-buffered -v -i warp | tee -a "${OUT:-/tmp}/bench.jsonl"
+  python3 -m uavjax.cli.main bench $a 2>&1 | grep --line-buffered -v -i warp | tee -a "${OUT:-/tmp}/bench.jsonl"
 done

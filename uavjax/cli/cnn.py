@@ -1,0 +1,200 @@
+"""Crack / no-crack CNN on grey image tiles (flax nnx), trained on rendered tiles only.
+
+Model: 4 conv layers (3x3; 16, 32, 64, 96 channels by default, ReLU, 2x2 max-pool
+after the first three), global mean + max pooling, a 64-unit hidden layer and one
+logit; ~91 k parameters, ~6.8 MFLOP per 32 px tile (the sizes are saved with the
+weights; ``cnn train --widths/--hidden`` choose others). Each tile is standardised
+inside the model (``(x - mean) / (std + 0.05)``), so the input is raw grey in
+[0, 1] and brightness / contrast differences between cameras drop out.
+
+Training data: tiles rendered on the fly by :func:`uavjax.camera.render_window`
+on random worlds (:func:`uavjax.scene.sample_scene`) with crack widths drawn
+log-uniformly in 0.3..50 mm, stand-off 0.35..8 m, oblique views, random camera
+FOV, optics blur, noise, exposure, gamma and motion blur, plus flips and
+rotations. A tile is labelled *crack* when its rendered crack coverage sums to
+at least ``LABEL_MIN_COV`` pixels with a peak coverage of at least
+``LABEL_MIN_PEAK``, *clean* when the sum is below ``LABEL_CLEAN_COV``, and
+ambiguous (left out of the loss and the metrics) otherwise.
+
+Inference: :func:`classify_tiles` cuts an image into the centred grid of
+``tile_px`` tiles (see :func:`tile_grid`) and returns crack probabilities; it
+is jittable and ``vmap``-able. Pass either the nnx module or the pair
+``(graphdef, state)`` from :func:`split_model` (a pytree whose graphdef part
+has no leaves, so ``jax.vmap(classify_tiles, in_axes=(None, 0))`` works).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import jax
+
+from uavjax.perception.cnn.dataset import (
+    LABEL_CLEAN_COV,
+    LABEL_MIN_COV,
+    LABEL_MIN_PEAK,
+    REAL_MIN_PX_AT_64,
+    TEST_SEED_OFFSET,
+    real_min_crack_px,
+)
+from uavjax.perception.cnn.evaluation import evaluate_frames, evaluate_real
+from uavjax.perception.cnn.network import DEFAULT_WEIGHTS, HIDDEN, TILE_PX, WIDTHS, load_model
+from uavjax.perception.cnn.training import train
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= v <= 1.0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be in [0, 1], got {text}")
+    return v
+
+
+def _widths(text: str) -> tuple[int, ...]:
+    parts = [t.strip() for t in text.split(",")]
+    if len(parts) != 4 or not all(t.isdigit() and int(t) > 0 for t in parts):
+        raise argparse.ArgumentTypeError(f"4 positive comma-separated ints, got {text!r}")
+    return tuple(map(int, parts))
+
+
+def _cmd_train(args) -> int:
+    try:
+        res = _train_from_args(args)
+    except ValueError as e:  # e.g. --widths narrower than the --init model's, a mismatched --data-cache
+        print(f"uavjax cnn train: error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(res, indent=None if args.json else 2, default=float))
+    return 0
+
+
+def _train_from_args(args) -> dict:
+    return train(
+        steps=args.steps,
+        batch=args.batch,
+        seed=args.seed,
+        lr=args.lr,
+        out=args.out,
+        test_tiles=args.test_tiles,
+        chunk=args.chunk,
+        time_budget_s=args.time_budget_s,
+        data_tiles=args.data_tiles,
+        data_cache=args.data_cache,
+        dump_test=args.dump_test,
+        init=args.init,
+        widths=args.widths,
+        hidden=args.hidden,
+        brick_frac=args.brick_frac,
+    )
+
+
+def _fmt(m: dict) -> str:
+    keys = ("accuracy", "precision", "recall", "f1", "n_crack", "n_clean", "n_ambiguous", "confusion")
+    return "\n".join(f"{k:>12}: {m[k]}" for k in keys if k in m)
+
+
+def _cmd_eval(args) -> int:
+    model = load_model(args.weights)
+    if args.images:
+        if not args.masks:
+            raise SystemExit("cnn eval: --images needs --masks")
+        res = evaluate_real(model, args.images, args.masks, args.tile, args.threshold, args.max_images)
+    else:
+        if args.tile and args.tile != model.tile_px:
+            raise SystemExit(f"cnn eval: rendered evaluation uses the model's tile size ({model.tile_px})")
+        res = evaluate_frames(model, jax.random.PRNGKey(args.seed + TEST_SEED_OFFSET), args.frames, args.threshold)
+    res["weights"] = str(args.weights or DEFAULT_WEIGHTS)
+    print(json.dumps(res, default=float) if args.json else _fmt(res))
+    return 0
+
+
+def register_cli(subparsers) -> argparse.ArgumentParser:
+    """Add the ``cnn`` command (``train``, ``eval``) to an argparse subparsers object."""
+    p = subparsers.add_parser("cnn", help="train / evaluate the crack classifier")
+    sp = p.add_subparsers(dest="cnn_command", required=True)
+    t = sp.add_parser("train", help="train on tiles rendered on the fly; writes one .npz of weights")
+    t.add_argument("--steps", type=int, default=6000, help="optimiser steps (default 6000)")
+    t.add_argument("--batch", type=int, default=256, help="tiles per step (default 256)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--lr", type=float, default=2e-3, help="peak learning rate (AdamW, cosine decay)")
+    t.add_argument("--out", default=str(DEFAULT_WEIGHTS), help="weights file to write (.npz)")
+    t.add_argument("--test-tiles", type=int, default=4096, help="held-out rendered tiles for the final test")
+    t.add_argument("--chunk", type=int, default=50, help="steps per jitted call")
+    t.add_argument(
+        "--data-tiles",
+        type=int,
+        default=0,
+        help="render a fixed set of N tiles first and train on augmented draws from it (CPU mode); "
+        "0 renders every batch afresh (GPU mode)",
+    )
+    t.add_argument("--data-cache", default=None, help="npz file to keep / reuse the rendered --data-tiles set")
+    t.add_argument("--init", default=None, help="start from these weights (fine-tuning) instead of random")
+    t.add_argument("--dump-test", default=None, help="npz file for the held-out tiles' stats and probabilities")
+    t.add_argument("--time-budget-s", type=float, default=None, help="cut the steps to end training within this")
+    t.add_argument(
+        "--widths",
+        type=_widths,
+        default=None,
+        help=f"conv channels, 4 comma-separated ints (default {','.join(map(str, WIDTHS))}); with --init, "
+        "larger ones widen the loaded model keeping its function, default its own",
+    )
+    t.add_argument(
+        "--hidden",
+        type=_positive_int,
+        default=None,
+        help=f"dense layer size (default {HIDDEN}); with --init, a larger one widens the loaded model",
+    )
+    t.add_argument(
+        "--brick-frac",
+        type=_fraction,
+        default=None,
+        help="share of brick worlds in the training tiles, 0..1 (default: the mission's mix, 25%%); "
+        "the held-out test keeps the mission's mix",
+    )
+    t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
+    t.set_defaults(func=_cmd_train)
+    e = sp.add_parser(
+        "eval",
+        help="accuracy on rendered frames or on real photographs",
+        description=(
+            f"Without --images: render fresh frames (default camera, 2-6 m stand-off), cut the centred "
+            f"{TILE_PX} px tile grid and label tiles from the rendered crack coverage (crack: >= "
+            f"{LABEL_MIN_COV:g} px covered and a pixel >= {LABEL_MIN_PEAK:.0%} covered; clean: < "
+            f"{LABEL_CLEAN_COV:g} px; else ambiguous, left out). With --images DIR --masks DIR: real "
+            "photographs (any format opencv reads, converted to grey with BGR2GRAY), masks are same-stem "
+            "PNGs (non-zero = crack); tiles of --tile px are cut on the centred grid and resized to the "
+            f"model's tile size; a tile is 'crack' when its mask has >= ceil({REAL_MIN_PX_AT_64} * tile / 64) "
+            f"crack pixels ({real_min_crack_px(64)} at 64 px, {real_min_crack_px(32)} at 32 px), 'clean' "
+            "when it has none; tiles in between are ambiguous and left out."
+        ),
+    )
+    e.add_argument("--images", help="folder of real photographs")
+    e.add_argument("--masks", help="folder of same-stem PNG masks (non-zero = crack)")
+    e.add_argument("--tile", type=int, default=None, help="tile size cut from the photographs, px (default: model's)")
+    e.add_argument("--weights", default=None, help=f"weights file (default {DEFAULT_WEIGHTS})")
+    e.add_argument("--threshold", type=float, default=0.5, help="probability threshold for 'crack'")
+    e.add_argument("--frames", type=int, default=32, help="rendered frames when evaluating without --images")
+    e.add_argument("--max-images", type=int, default=None, help="use only the first N photographs")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=_cmd_eval)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="uavjax")
+    register_cli(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)

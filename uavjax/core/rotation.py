@@ -1,0 +1,102 @@
+"""Sensor models: two IMUs, magnetometer, barometer, GPS with multipath, laser range.
+
+Every function here is a pure single-world JAX function (``vmap`` over worlds;
+a sweep over noise settings is a ``vmap`` over a batched :class:`SensorsConfig`).
+
+Frames and conventions: world ``w`` is z-up (MuJoCo), body ``b`` is x forward,
+y left, z up; quaternions are MuJoCo's ``(w, x, y, z)``, body-to-world, so
+``v_w = R(q) @ v_b``. Both IMUs' axes are aligned with the body axes; only
+their mount points (lever arms from the centre of mass) differ.
+
+Multi-rate: the simulation calls :func:`sensors_step` once per control tick
+(period ``dt``). The IMUs and the magnetometer (when its rate is not lower) are
+sampled every call; slower sensors are flagged by ``*_due`` booleans in
+:class:`Readings` computed from the tick counter and their static rates. Every
+reading is computed every tick (it is cheap, and under ``vmap`` a branch would
+cost as much); the consumer (the estimator) uses a reading only where its
+``due`` flag is set.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+# --------------------------------------------------------------------------- quaternion helpers
+
+
+def quat_mul(a: jax.Array, b: jax.Array) -> jax.Array:
+    """Hamilton product ``a * b`` of ``(..., 4)`` quaternions ``(w, x, y, z)``."""
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
+    return jnp.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def quat_conj(q: jax.Array) -> jax.Array:
+    """Conjugate (inverse of a unit quaternion), ``(..., 4)``."""
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_normalize(q: jax.Array) -> jax.Array:
+    """Unit quaternion with non-negative ``w`` (one of the two equivalent signs)."""
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    return jnp.where(q[..., :1] < 0, -q, q)
+
+
+def quat_to_rotmat(q: jax.Array) -> jax.Array:
+    """Rotation matrix ``(3, 3)`` of a quaternion ``(4,)`` (normalised first)."""
+    q = q / jnp.linalg.norm(q)
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def quat_from_rotvec(v: jax.Array) -> jax.Array:
+    """Quaternion of the rotation by angle ``|v|`` about ``v`` (rad), ``(3,) -> (4,)``."""
+    angle = jnp.sqrt(jnp.sum(v * v) + jnp.finfo(v.dtype).tiny)
+    half_sinc = 0.5 * jnp.sinc(angle / (2 * jnp.pi))  # sin(angle/2) / angle
+    return jnp.concatenate([jnp.cos(0.5 * angle)[None], half_sinc * v])
+
+
+def quat_from_euler(roll: jax.Array, pitch: jax.Array, yaw: jax.Array) -> jax.Array:
+    """Quaternion of intrinsic z-y'-x'' (yaw, pitch, roll) Euler angles in rad: ``Rz Ry Rx``."""
+    cr, sr = jnp.cos(0.5 * roll), jnp.sin(0.5 * roll)
+    cp, sp = jnp.cos(0.5 * pitch), jnp.sin(0.5 * pitch)
+    cy, sy = jnp.cos(0.5 * yaw), jnp.sin(0.5 * yaw)
+    return jnp.stack(
+        [
+            cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy,
+        ],
+        axis=-1,
+    )
+
+
+def euler_from_quat(q: jax.Array) -> jax.Array:
+    """``(roll, pitch, yaw)`` rad, ``(3,)``, of a quaternion (inverse of :func:`quat_from_euler`)."""
+    q = q / jnp.linalg.norm(q)
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    roll = jnp.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = jnp.arcsin(jnp.clip(2 * (w * y - z * x), -1.0, 1.0))
+    yaw = jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return jnp.stack([roll, pitch, yaw])
+
+
+def wrap_angle(a: jax.Array) -> jax.Array:
+    """Angle wrapped to ``(-pi, pi]``."""
+    return jnp.arctan2(jnp.sin(a), jnp.cos(a))

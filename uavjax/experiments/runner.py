@@ -1,0 +1,541 @@
+"""Sweeps: a TOML file expanded into worlds, run in chunks sharded over devices.
+
+A sweep file holds a mission config (any section of :class:`uavjax.settings.Config`
+by its own name, e.g. ``[control.pid] kp = 1.0``) and a ``[sweep]`` table::
+
+    [sweep]
+    seed = 0                 # every key below derives from it
+    buildings = 4            # building draws (footprint, size)
+    crack_placements = 2     # crack draws on each building
+    noise_seeds = 2          # sensor / process noise draws
+    mode = "grid"            # "grid" | "random"
+    samples = 16             # settings drawn in random mode
+    rank_by = "loc_err_median_m"   # picks the best / median / worst worlds to record
+    record = [0, 5]          # more worlds to record (indices)
+
+    [sweep.axes]             # dotted paths of per-world fields
+    "control.pid.kp" = [0.5, 1.0, 2.0]            # grid (or random choice) values
+    "control.pid.kd" = {uniform = [0.1, 1.0]}     # random mode only
+    "control.pid.ki" = {log_uniform = [1e-5, 1e-2]}
+
+Worlds are settings x buildings x crack placements x noise seeds, in that
+order (world ``i`` = ``((s * B + b) * C + c) * N + n``). Each world has its own
+validated :class:`Config`, a building key ``fold_in(k_b, b)``, a crack key
+``fold_in(fold_in(k_c, b), c)`` and a noise key ``fold_in(fold_in(fold_in(k_n, b), c), n)``
+where ``k_b, k_c, k_n`` derive from ``seed``. So noise draws are shared across
+settings (paired comparisons), and no world's randomness depends on its
+chunk or device: every world gets the same inputs for any chunk size and
+device count. The results are then bit-identical for the same chunk size and
+device count (so ``--resume`` reproduces an uninterrupted run exactly) and
+equal up to float32 rounding otherwise (XLA compiles a different program per
+batch shape and partitioning; measured on CPU: <= 1e-5 relative over a 6 s
+flight, chaotic flights may amplify it).
+
+Everything is validated before anything runs; errors are
+:class:`uavjax.config.ConfigError` naming the dotted path.
+
+Running (:func:`run_sweep`) writes into ``DIR``::
+
+    manifest.json          config, expanded axes, versions, devices, chunk size, timings
+    chunks/chunk_00000.npz one per finished chunk (written atomically; --resume skips them)
+    results.parquet/.csv   one row per world
+    summary.csv            per setting and metric: mean, median, p95, bootstrap 95% CIs
+    plots/*.png            see :mod:`uavjax.results`
+    recording.rrd          rerun recording of the best, median and worst worlds
+
+Each chunk is padded to the chunk size (a multiple of the local device
+count, so one compiled program serves every chunk), its world axis sharded
+over a 1-D mesh of the local devices with ``NamedSharding``, and the padding
+dropped after.
+
+Multi-host: ``uavjax sweep FILE --out DIR --distributed [HOST:PORT,N,I]`` in
+every process (:func:`init_distributed`: ``jax.distributed.initialize()``
+with the coordinator address, process count and this process's id given, or
+without them from the cluster environment, e.g. SLURM), with ``DIR`` on a
+shared file system; from Python, call :func:`init_distributed` before
+:func:`run_sweep`. Each
+process then runs chunks ``k`` with ``k % process_count == process_index`` on
+its own local devices (the chunks are independent; no collective crosses
+hosts), a barrier waits for all, and process 0 assembles the results,
+summary, plots and recording. ``--resume`` works the same way.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from uavjax.core import config as cfgmod
+from uavjax.core.config import ConfigError
+from uavjax.experiments.schema import METRICS, building_columns
+from uavjax.experiments.sweepfile import Plan, _check_worlds, _setting_params, load_sweep, versions, world_inputs
+from uavjax.mission import pipeline
+from uavjax.mission.settings import Config
+
+CPU_CHUNK_CAP = 256  # worlds per chunk on CPU: bounds the work lost on a kill
+GPU_CHUNK_CAP_PER_DEVICE = 65536
+
+
+# --------------------------------------------------------------------------------------------------
+# Chunks
+
+
+def init_distributed(spec: str = "auto") -> None:
+    """``jax.distributed.initialize`` for a multi-process sweep.
+
+    ``spec``: ``"auto"`` (coordinator, process count and id from the cluster
+    environment) or ``"HOST:PORT,N,I"`` (coordinator address, N processes,
+    this one's id I). CPU processes synchronise through gloo.
+    """
+    kw = {}
+    if spec != "auto":
+        parts = spec.split(",")
+        try:
+            addr, n, i = parts[0], int(parts[1]), int(parts[2])
+        except (IndexError, ValueError):
+            raise ConfigError(f"--distributed: expected HOST:PORT,N,I, got {spec!r}") from None
+        if len(parts) != 3 or ":" not in addr or n < 1 or not 0 <= i < n:
+            raise ConfigError(f"--distributed: expected HOST:PORT,N,I with 0 <= I < N, got {spec!r}")
+        kw = dict(coordinator_address=addr, num_processes=n, process_id=i)
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(**kw)
+
+
+def _local_devices() -> list:
+    return list(jax.local_devices())
+
+
+def estimate_world_bytes(cfg: Config) -> int:
+    """Rough device memory one world needs during a mission (bytes).
+
+    The trajectory records (``n_slow`` rows of ~64 floats, kept for the
+    traces) plus a fixed allowance for the MJX model/data fields, sensor
+    and estimator state and the loop's temporaries, times a safety factor 4.
+    """
+    sim = cfg.sim
+    n_slow = int(math.ceil(sim.max_time_s * sim.slow_hz))
+    return 4 * (4 * n_slow * 64 + 256 * 1024)
+
+
+def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None) -> int:
+    """Worlds per chunk: fits half the device memory, capped, a multiple of the device count.
+
+    On CPU the cap is ``CPU_CHUNK_CAP`` (compute, not memory, is the limit there).
+
+    The chunks are then made equal so the padding of the last one is small.
+    """
+    devices = _local_devices() if devices is None else list(devices)
+    n_dev = len(devices)
+    dev = devices[0]
+    per_world = estimate_world_bytes(cfg)
+    stats = None
+    try:
+        stats = dev.memory_stats()
+    except Exception:  # noqa: BLE001 - backends without memory stats
+        stats = None
+    if stats and stats.get("bytes_limit"):
+        per_dev = int(0.5 * stats["bytes_limit"] // per_world)
+        cap = n_dev * max(1, min(per_dev, GPU_CHUNK_CAP_PER_DEVICE))
+    else:
+        try:
+            ram = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        except (ValueError, OSError):
+            ram = 8 << 30
+        cap = max(1, int(0.25 * ram // per_world))
+        if dev.platform == "cpu":
+            cap = min(cap, CPU_CHUNK_CAP)
+    cap = max(n_dev, cap // n_dev * n_dev)
+    n_chunks = max(1, math.ceil(n_worlds / cap))
+    size = math.ceil(n_worlds / n_chunks)
+    return math.ceil(size / n_dev) * n_dev
+
+
+def chunk_path(out_dir: Path, k: int) -> Path:
+    return Path(out_dir) / "chunks" / f"chunk_{k:05d}.npz"
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, mode) as fh:
+        write(fh)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    _atomic_write(path, lambda fh: json.dump(obj, fh, indent=2, default=str), mode="w")
+
+
+def _load_chunk(path: Path, worlds: np.ndarray) -> dict[str, np.ndarray] | None:
+    """A finished chunk's columns, or ``None`` if missing or not the expected worlds."""
+    if not path.exists():
+        return None
+    try:
+        with np.load(path, allow_pickle=True) as z:
+            cols = {k: z[k] for k in z.files}
+    except Exception:  # noqa: BLE001 - a corrupt file is redone
+        return None
+    if "world" not in cols or not np.array_equal(cols["world"], worlds):
+        return None
+    return cols
+
+
+def _shard(tree, sharding):
+    return jax.tree_util.tree_map(lambda x: jax.device_put(x, sharding), tree)
+
+
+def _padded_size(n: int, n_dev: int, size: int | None) -> int:
+    size = math.ceil(n / n_dev) * n_dev if size is None else size
+    if size % n_dev or size < n:
+        raise ValueError(f"batch size {size} must be >= {n} worlds and a multiple of {n_dev} devices")
+    return size
+
+
+def _trim(tree, size: int, n: int):
+    """Drop the padding worlds of every ``(size, ...)`` leaf."""
+    return jax.tree_util.tree_map(lambda x: x[:n] if np.ndim(x) and np.shape(x)[0] == size else x, tree)
+
+
+def fly_worlds(
+    plan: Plan,
+    worlds: Sequence[int],
+    size: int | None = None,
+    devices=None,
+    traces: bool = False,
+    fn: Callable | None = None,
+    setting_params=None,
+):
+    """Fly sweep worlds (indices ``worlds`` (n,)) exactly as the sweep does.
+
+    The batch is padded to ``size`` worlds (default: ``n`` rounded up to the
+    device count; a size used before reuses its compiled program) by
+    repeating the last world, sharded over ``devices`` (default: the local
+    devices) along the world axis, and the padding dropped after.
+
+    Returns:
+      ``(metrics, scenes)`` or, with ``traces``, ``(metrics, traces, scenes)``:
+      ``mission.run_batch`` (or ``run_batch_with_traces``) output of the
+      ``n`` worlds and their batched scenes (host arrays).
+    """
+    if fn is None:
+        fn = pipeline.run_batch_with_traces if traces else pipeline.run_batch
+    devices = _local_devices() if devices is None else list(devices)
+    worlds = np.asarray(worlds, np.int64)
+    n = len(worlds)
+    size = _padded_size(n, len(devices), size)
+    padded = np.concatenate([worlds, np.full(size - n, worlds[-1], np.int64)])
+    params, scenes, keys = world_inputs(plan, padded, setting_params)
+    mesh = jax.sharding.Mesh(np.asarray(devices), ("world",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("world"))
+    out = fn(plan.cfg, *_shard((params, scenes, keys), sharding))
+    scenes = _trim(jax.device_get(scenes), size, n)
+    if traces:
+        metrics, tr = out
+        return _trim(dict(metrics), size, n), _trim(tr, size, n), scenes
+    return _trim(dict(out), size, n), scenes
+
+
+def run_chunk(
+    plan: Plan, worlds: np.ndarray, size: int, devices=None, setting_params=None, fn=None, traces: bool = False
+):
+    """Run world indices ``worlds`` (n,) padded to ``size`` worlds, sharded over ``devices``.
+
+    Returns the chunk's columns: ``world``, the building columns and every
+    metric column of ``mission.run_batch``, each ``(n,)`` (a column of shape
+    ``(n, k)`` becomes ``name[0]`` ... ``name[k-1]``); with ``traces``
+    (``fn`` is then a ``run_batch_with_traces``), ``(columns, traces)``.
+    """
+    n = len(worlds)
+    if traces:
+        out, tr, scenes = fly_worlds(plan, worlds, size, devices, True, fn, setting_params)
+    else:
+        out, scenes = fly_worlds(plan, worlds, size, devices, fn=fn, setting_params=setting_params)
+    missing = [m for m in METRICS if m not in out]
+    if missing:
+        raise RuntimeError(f"mission.run_batch returned no column {missing}")
+    cols = {"world": np.asarray(worlds, np.int64)}
+    cols.update(building_columns(scenes))
+    for k, v in out.items():
+        v = np.asarray(v)
+        if v.shape[:1] != (n,):
+            raise RuntimeError(f"mission.run_batch column {k!r} has shape {v.shape}, expected ({size}, ...)")
+        if v.ndim == 1:
+            cols[k] = v
+        else:
+            flat = v.reshape(n, -1)
+            for j in range(flat.shape[1]):
+                cols[f"{k}[{j}]"] = flat[:, j]
+    return (cols, tr) if traces else cols
+
+
+# --------------------------------------------------------------------------------------------------
+# The runner
+
+
+def _manifest(plan: Plan, chunk: int, n_chunks: int, devices) -> dict[str, Any]:
+    return {
+        "sweep_file": str(Path(plan.source).resolve()) if Path(plan.source).exists() else plan.source,
+        "sweep_sha256": plan.text_sha256,
+        "fingerprint": plan.fingerprint(),
+        "sweep": plan.to_json(),
+        "config": cfgmod.to_dict(plan.cfg),
+        "raw": plan.raw,
+        "axes": [a.to_json() for a in plan.axes],
+        "settings": plan.settings,
+        "seed": plan.seed,
+        "n_worlds": plan.n_worlds,
+        "chunk_size": chunk,
+        "n_chunks": n_chunks,
+        "versions": versions(),
+        "devices": [str(d) for d in devices],
+        "platform": devices[0].platform,
+        "process_count": jax.process_count(),
+        "argv": sys.argv,
+        "status": "running",
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "timings": {"chunks": []},
+    }
+
+
+def read_manifest(out_dir: str | Path) -> dict[str, Any]:
+    p = Path(out_dir) / "manifest.json"
+    if not p.exists():
+        raise ConfigError(f"{out_dir}: no manifest.json (not a sweep output directory)")
+    return json.loads(p.read_text())
+
+
+def _clear_outputs(out: Path) -> None:
+    for name in ("results.parquet", "results.csv", "summary.csv", "recording.rrd", "manifest.json"):
+        (out / name).unlink(missing_ok=True)
+    for sub in ("chunks", "plots"):
+        if (out / sub).is_dir():
+            shutil.rmtree(out / sub)
+
+
+def run_sweep(
+    path: str | Path | None,
+    out_dir: str | Path,
+    resume: bool = False,
+    chunk: int | None = None,
+    record: Sequence[int] = (),
+    progress: bool = True,
+    on_chunk: Callable[[int], None] | None = None,
+    fn: Callable | None = None,
+    traces_fn: Callable | None = None,
+    make_plots: bool = True,
+    recording: bool = True,
+    fly_only: bool = False,
+):
+    """Run a sweep file (``None``: the built-in default) into ``out_dir``.
+
+    Args:
+      path: sweep TOML file.
+      out_dir: output directory (created). Without ``resume`` its old
+        outputs are removed first.
+      resume: keep the chunks a previous run of the same file finished.
+      chunk: worlds per chunk (default: :func:`auto_chunk_size`); rounded up
+        to a multiple of the local device count.
+      record: world indices to add to the rerun recording.
+      progress: show a tqdm bar (worlds/s, ETA).
+      on_chunk: called with the chunk index after each chunk is written.
+      fn: ``run_batch`` replacement (default ``uavjax.mission.run_batch``).
+      traces_fn: ``run_batch_with_traces`` replacement (default from ``uavjax.mission``).
+      make_plots: write the plots.
+      recording: write ``recording.rrd`` (re-flies the picked worlds with traces).
+      fly_only: fly and write the chunks, then stop (no tables, plots or recording, so no
+        pandas/pyarrow/rerun needed: for a GPU machine without them; a later ``resume`` run
+        elsewhere finds every chunk finished and writes the outputs).
+
+    Returns:
+      The results table (``pandas.DataFrame``, one row per world); ``None`` with ``fly_only``.
+    """
+    from tqdm.auto import tqdm
+
+    t_start = time.perf_counter()
+    plan = load_sweep(path)
+    out = Path(out_dir)
+    record = _check_worlds(list(record), plan.n_worlds, "--record")
+    devices = _local_devices()
+    n_dev = len(devices)
+    pid, n_proc = jax.process_index(), jax.process_count()
+
+    old = None
+    if resume and (out / "manifest.json").exists():
+        old = read_manifest(out)
+        if old.get("fingerprint") != plan.fingerprint():
+            raise ConfigError(
+                f"{out}: --resume needs the same sweep file as the interrupted run "
+                f"({old.get('sweep_file')}); start a fresh output directory"
+            )
+        if chunk is not None and math.ceil(chunk / n_dev) * n_dev != old["chunk_size"]:
+            raise ConfigError(f"--chunk {chunk}: the interrupted run used chunks of {old['chunk_size']} worlds")
+        chunk = old["chunk_size"]
+    elif not resume and pid == 0:
+        _clear_outputs(out)
+    if chunk is None:
+        chunk = auto_chunk_size(plan.cfg, plan.n_worlds, devices)
+    elif chunk < 1:
+        raise ConfigError(f"--chunk: must be >= 1, got {chunk}")
+    chunk = math.ceil(chunk / n_dev) * n_dev
+    n_chunks = math.ceil(plan.n_worlds / chunk)
+    (out / "chunks").mkdir(parents=True, exist_ok=True)
+
+    manifest = _manifest(plan, chunk, n_chunks, devices)
+    if old is not None:
+        manifest["started"] = old.get("started", manifest["started"])
+        manifest["timings"] = old.get("timings", manifest["timings"])
+        manifest["resumed"] = old.get("resumed", 0) + 1
+    if pid == 0:
+        _write_json(out / "manifest.json", manifest)
+
+    sp = _setting_params(plan)
+    mine = [k for k in range(n_chunks) if k % n_proc == pid]
+    todo, done_worlds = [], 0
+    for k in mine:
+        worlds = np.arange(k * chunk, min((k + 1) * chunk, plan.n_worlds))
+        if resume and _load_chunk(chunk_path(out, k), worlds) is not None:
+            done_worlds += len(worlds)
+        else:
+            todo.append((k, worlds))
+    total = sum(len(w) for _, w in todo) + done_worlds
+    # Small sweeps keep every world's traces, so the recording needs no second flight.
+    keep_traces = recording and plan.n_worlds <= RECORD_REUSE_MAX and (fn is None) == (traces_fn is None)
+    cached: list[tuple[np.ndarray, Any]] = []
+    bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
+    timings = manifest["timings"]
+    try:
+        for k, worlds in todo:
+            t0 = time.perf_counter()
+            if keep_traces:
+                cols, tr = run_chunk(plan, worlds, chunk, devices, sp, traces_fn, traces=True)
+                cached.append((worlds, tr))
+            else:
+                cols = run_chunk(plan, worlds, chunk, devices, sp, fn)
+            _atomic_write(chunk_path(out, k), lambda fh, cols=cols: np.savez(fh, **cols))
+            dt = time.perf_counter() - t0
+            timings["chunks"].append(
+                {"chunk": k, "worlds": int(len(worlds)), "wall_s": dt, "process": pid, "compiles": k == todo[0][0]}
+            )
+            bar.update(len(worlds))
+            bar.set_postfix(chunk=f"{k + 1}/{n_chunks}")
+            if pid == 0:
+                _write_json(out / "manifest.json", manifest)
+            if on_chunk is not None:
+                on_chunk(k)
+    finally:
+        bar.close()
+
+    if n_proc > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices("uavjax-sweep-chunks")
+        if pid != 0:
+            return None
+    if fly_only:
+        manifest.update(status="flown")
+        _write_json(out / "manifest.json", manifest)
+        return None
+
+    # Imported here, not at the top: they need pandas / matplotlib, which a --fly-only machine may lack.
+    from uavjax.experiments import plots, results
+
+    cols = [
+        _load_chunk(chunk_path(out, k), np.arange(k * chunk, min((k + 1) * chunk, plan.n_worlds)))
+        for k in range(n_chunks)
+    ]
+    if any(c is None for c in cols):
+        raise RuntimeError(f"{out}: chunk files are missing after the run")
+    table = results.build_table(plan, cols)
+    results.write_table(table, out)
+    summary = results.summarize(table, [a.path for a in plan.axes], seed=plan.seed)
+    results.write_summary(summary, out)
+    if make_plots:
+        axes = [a.to_json() for a in plan.axes]
+        plots.make_plots(table, summary, axes, out / "plots", mode=plan.mode, seed=plan.seed)
+
+    rec_worlds = list(dict.fromkeys(list(plan.record) + list(record)))
+    picks = results.pick_worlds(table, plan.rank_by)
+    t_rec = time.perf_counter()
+    if recording:
+        _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn, chunk, cached)
+    t_end = time.perf_counter()
+
+    steady = [c for c in timings["chunks"] if not c.get("compiles")]
+    run_s = sum(c["wall_s"] for c in timings["chunks"])
+    timings.update(
+        total_s=t_end - t_start,
+        chunks_s=run_s,
+        record_s=t_end - t_rec,
+        worlds_per_s=plan.n_worlds / run_s if run_s > 0 else None,
+        worlds_per_s_without_compile=(
+            sum(c["worlds"] for c in steady) / sum(c["wall_s"] for c in steady) if steady else None
+        ),
+    )
+    manifest.update(
+        status="done", finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), recorded=picks | {"record": rec_worlds}
+    )
+    _write_json(out / "manifest.json", manifest)
+    return table
+
+
+def _concat(trees: list):
+    """Concatenate batched pytrees along the world axis (0-d leaves are taken from the first)."""
+    if len(trees) == 1:
+        return trees[0]
+
+    def cat(*xs):
+        if not np.ndim(xs[0]):
+            return xs[0]
+        return jnp.concatenate(xs) if isinstance(xs[0], jax.Array) else np.concatenate(xs)  # PRNG keys stay jax
+
+    return jax.tree_util.tree_map(cat, *trees)
+
+
+RECORD_REUSE_MAX = 64  # pad the recording batch to the chunk size up to this size (reuses its compile)
+
+
+def _record(
+    plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn, chunk: int, cached=()
+) -> None:
+    """Write the rerun recording of the picked worlds (their kept traces, else re-flown with traces)."""
+    from uavjax.experiments import recording  # needs rerun-sdk, which a --fly-only machine may lack
+
+    labels: dict[int, list[str]] = {}
+    for name, w in picks.items():
+        labels.setdefault(int(w), []).append(name)
+    for w in extra:
+        labels.setdefault(int(w), []).append("requested")
+    worlds = np.asarray(list(labels), np.int64)
+    if len(worlds) == 0:
+        return
+    have = np.concatenate([w for w, _ in cached]) if cached else np.zeros(0, np.int64)
+    if np.isin(worlds, have).all():
+        pos = {int(w): i for i, w in enumerate(have)}
+        traces = _concat([tr for _, tr in cached])
+        idx = np.asarray([pos[int(w)] for w in worlds])
+        traces = jax.tree_util.tree_map(lambda x: x[idx] if np.ndim(x) else x, traces)
+        metrics = None
+    elif chunk <= RECORD_REUSE_MAX:  # pieces of the chunk size: the sweep's compiled program serves
+        pieces = [
+            fly_worlds(plan, worlds[i : i + chunk], chunk, traces=True, fn=traces_fn)
+            for i in range(0, len(worlds), chunk)
+        ]
+        metrics, traces = (_concat([p[j] for p in pieces]) for j in (0, 1))
+    else:
+        metrics, traces, _ = fly_worlds(plan, worlds, traces=True, fn=traces_fn)
+    rows = table.set_index("world").loc[worlds].reset_index()
+    names = [f"{'_'.join(labels[int(w)])}_w{int(w)}" for w in worlds]
+    recording.record_sweep(path, traces, names, rows, rank_by=plan.rank_by, metrics=metrics)

@@ -1,0 +1,528 @@
+"""Route planning: buffered footprint, inspection laps, fault visits, wall coverage.
+
+Everything here is a pure single-world JAX function (``jax.vmap`` it over
+worlds) with static shapes: variable-length results are padded and masked.
+
+Buffered footprint
+  The outward offset of the footprint polygon by ``buffer_m``. Convex corners
+  get a join: ``"manhattan"`` (the paper's L1 offset; a chamfer, shapely's
+  ``join_style="bevel"``), ``"square"`` (L-inf; a mitre) or ``"round"``
+  (``corner_points`` points on the arc, shapely's ``quad_segs =
+  corner_points - 1``). It is computed as GEOS does: the raw offset curve
+  (offset edges, joins, and a detour through the vertex at concave corners)
+  is cut at its self-intersections, and a piece is dropped when a point just
+  outside it (on its exterior, right-hand side) lies in the union of the
+  footprint, the edge bands and the corner pieces; collinear overlaps (two
+  mitres over a narrow court) are kept once. So narrow courts (a U court
+  narrower than two buffers) fill in. The L1 chamfer passes a convex corner
+  at d / sqrt(2) (2.83 m for d = 4 m) in Euclidean distance; "square" and
+  "round" keep d (round: less the chord sagitta, d (1 - cos(45 deg / (n - 1)))).
+
+Inspection route (:func:`plan_inspection`)
+  Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
+  the buffered polygon nearest home); fly laps counter-clockwise around the
+  buffered polygon at altitudes ``min_alt_m ... H - d tan(vfov/2 - pitch)``
+  (the last lap's image reaches the roof line), spaced by at most
+  ``(1 - overlap)`` times the image's vertical footprint on the wall at the
+  stand-off ``d``; climb at the lap start; fly back above home; land. Every
+  leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
+  camera) faces the nearest wall point, so it turns smoothly along chamfers
+  and arcs; at a concave corner vertex it takes the bisector.
+
+Fault visits (:func:`plan_fault_visits`)
+  Viewpoints at ``fault_standoff_m`` along the nearest wall's outward normal
+  (pushed out to the stand-off polygon if a second wall is closer), joined
+  by shortest paths on the visibility graph of the buffered polygon's
+  vertices, start and viewpoints (edges must not enter the footprint
+  buffered by ``min(buffer, standoff) - 1 cm``); all-pairs shortest paths by
+  Floyd-Warshall; order nearest-neighbour then 2-opt; altitude linear in the
+  path length along each leg; hover ``hover_s`` at each viewpoint.
+
+Coverage (:func:`coverage`)
+  Fraction of the wall area (footprint walls x height, on a grid) seen by at
+  least one capture: inside the pinhole frustum, facing the camera, not
+  occluded by the building's boxes, and with a ground sampling distance
+  ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
+  ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
+  a head-on GSD equals ``uavjax.camera.gsd_m``).
+
+Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
+4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
+(18.75 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px; 27 mm/px for
+256 px / 60 deg, head-on 18 mm/px) each capture images a wall disc of radius
+~2.8 m sharply; captures 4 m apart and laps 2.4-4.2 m apart (overlap 0.3)
+then cover the walls of a 20 x 12 x 10 m block to 0.96 / 0.95, against 0.40 /
+0.35 at 10 s (tests/test_planning.py). A max GSD of 5 mm/px is out of reach
+at a 4 m stand-off with these cameras (640 px / 90 deg needs <= 1.6 m).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from uavjax.core.config import ConfigError, param
+from uavjax.core.geometry import _cross, _dot, closest_on_polygon, point_in_polygon
+from uavjax.core.phases import DONE, INSPECT, LAND, RETURN, TAKEOFF
+from uavjax.world.scene import Scene, wall_frames
+
+CORNER_STYLES = ("manhattan", "square", "round")
+CAPTURE_MODES = ("time", "distance")
+SHAPELY_JOIN = {"manhattan": "bevel", "square": "mitre", "round": "round"}
+
+_PROBE_M = 1e-3  # a raw offset piece is kept iff the point this far to its right is outside the buffer
+_SPLIT_EPS_M = 1e-4  # self-intersections this close to a segment end are ignored
+_MAX_SPLITS = 8  # split points kept per raw offset segment (<= 4 seen for rect/L/T/U, buffers 0.5-20 m)
+_TIE_M = 1e-3  # nearest-wall ties (concave corners) within this distance are averaged
+
+
+@struct.dataclass
+class RouteConfig:
+    """Inspection and fault-visit route parameters (per-world floats unless static)."""
+
+    buffer_m: float = param(4.0, lo=0.0, lo_open=True, doc="stand-off of the inspection laps from the wall, m")
+    # Default "round": the paper's Manhattan chamfer passes convex corners at buffer/sqrt(2)
+    # (2.83 m for 4 m), inside the 3 m avoidance threshold; arcs keep the full buffer.
+    corner_style: str = param(
+        "round", choices=CORNER_STYLES, static=True, doc="convex-corner join: L1 chamfer (paper), L-inf mitre, arc"
+    )
+    corner_points: int = param(5, lo=2, hi=64, static=True, doc="points per rounded corner (round style)")
+    spacing_m: float = param(2.0, lo=0.0, lo_open=True, doc="max distance between consecutive waypoints, m")
+    min_alt_m: float = param(1.5, lo=0.0, lo_open=True, doc="altitude of the first lap, m")
+    overlap: float = param(0.3, lo=0.0, hi=0.9, doc="vertical image overlap between laps, fraction")
+    max_waypoints: int = param(2048, lo=4, hi=1 << 20, static=True, doc="padded waypoint count")
+    max_laps: int = param(16, lo=1, hi=256, static=True, doc="max inspection laps")
+    takeoff_alt_m: float = param(2.0, lo=0.0, lo_open=True, doc="take-off / return altitude above home, m")
+    land_alt_m: float = param(
+        0.45, lo=0.0, doc="height of the final landing waypoint above home, m (hull rests at 0.35)"
+    )
+    fault_standoff_m: float = param(0.0, lo=0.0, doc="fault viewpoint distance from the wall, m (0: buffer_m)")
+    hover_s: float = param(2.0, lo=0.0, doc="hover time at each fault viewpoint, s")
+    max_faults: int = param(16, lo=1, hi=256, static=True, doc="fault slots of a fault-visit route")
+    capture_mode: str = param("time", choices=CAPTURE_MODES, static=True, doc="capture by time or by distance")
+    capture_interval_s: float = param(2.0, lo=0.0, lo_open=True, doc="time between captures, s (paper: 10)")
+    capture_spacing_m: float = param(4.0, lo=0.0, lo_open=True, doc="distance between captures, m")
+
+    def check(self, path: str = "") -> None:
+        """Validate concrete values (traced leaves are skipped); raises ConfigError naming the field."""
+        p = f"{path}." if path else ""
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            meta = f.metadata
+            where = f"{p}{f.name}"
+            if meta.get("choices") is not None:
+                if v not in meta["choices"]:
+                    raise ConfigError(f"{where}: {v!r} is not one of {list(meta['choices'])}")
+                continue
+            if isinstance(v, jax.core.Tracer):
+                continue
+            if meta.get("static") and isinstance(f.default, int):
+                if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                    raise ConfigError(f"{where}: expected an integer, got {v!r}")
+            try:
+                arr = np.asarray(v, dtype=np.float64)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"{where}: expected a number, got {v!r}") from e
+            if not np.all(np.isfinite(arr)):
+                raise ConfigError(f"{where}: must be finite, got {v!r}")
+            lo, hi = meta.get("lo"), meta.get("hi")
+            if lo is not None and np.any(arr <= lo if meta.get("lo_open") else arr < lo):
+                raise ConfigError(f"{where}: must be {'>' if meta.get('lo_open') else '>='} {lo}, got {v!r}")
+            if hi is not None and np.any(arr > hi):
+                raise ConfigError(f"{where}: must be <= {hi}, got {v!r}")
+
+
+@struct.dataclass
+class Route:
+    """A padded waypoint route of one world (batched: leading ``(W,)`` axis)."""
+
+    pos_w: jax.Array  # (N, 3) m, waypoints (padding repeats the last one)
+    yaw_rad: jax.Array  # (N,) rad, body (= camera) yaw at the waypoint
+    phase: jax.Array  # (N,) int32, TAKEOFF / INSPECT / RETURN / VISIT / LAND (DONE on padding)
+    capture: jax.Array  # (N,) bool, inspection-lap waypoints (and fault viewpoints)
+    hover_s: jax.Array  # (N,) s, hover time at the waypoint (fault viewpoints)
+    fault_index: jax.Array  # (N,) int32, fault seen from this viewpoint, -1 elsewhere
+    mask: jax.Array  # (N,) bool, valid waypoints
+    n: jax.Array  # () int32, number of valid waypoints
+    overflow: jax.Array  # () bool, the route needed more than N waypoints (it is truncated)
+    n_laps: jax.Array  # () int32, inspection laps (0 for a fault-visit route)
+    laps_capped: jax.Array  # () bool, more than max_laps laps were needed (the roof line is not reached)
+    fault_skipped: jax.Array  # (max_faults,) bool, faults with no collision-free path (visits only)
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _check_style(corner_style: str, corner_points: int) -> None:
+    if corner_style not in CORNER_STYLES:
+        raise ConfigError(f"corner_style: {corner_style!r} is not one of {list(CORNER_STYLES)}")
+    if not isinstance(corner_points, int) or corner_points < 2:
+        raise ConfigError(f"corner_points: must be an integer >= 2, got {corner_points!r}")
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_camera(vfov_rad, mount_pitch_rad) -> None:
+    if _concrete(vfov_rad):
+        v = np.asarray(vfov_rad, np.float64)
+        if not np.all((v > 0) & (v < math.pi)):
+            raise ConfigError(f"vfov_rad: must be in (0, pi), got {vfov_rad!r}")
+        if _concrete(mount_pitch_rad):
+            t = np.asarray(mount_pitch_rad, np.float64)
+            if not np.all(np.abs(t) + v / 2 < math.pi / 2):
+                raise ConfigError(
+                    f"mount_pitch_rad: |pitch| + vfov/2 must be < 90 deg (the image must cut the wall), "
+                    f"got pitch {mount_pitch_rad!r}, vfov {vfov_rad!r}"
+                )
+
+
+def facing_yaw(xy: jax.Array, fp_xy_w: jax.Array, fp_mask: jax.Array) -> jax.Array:
+    """Yaw (rad) at points ``xy (..., 2)`` facing the nearest footprint wall point.
+
+    Exact ties (a concave corner's two walls) within 1 mm are averaged (the bisector).
+    """
+    a, _, length, tangent, _, m = wall_frames(fp_xy_w, fp_mask)
+    rel = xy[..., None, :] - a
+    u = jnp.clip(_dot(rel, tangent), 0.0, length)
+    c = a + u[..., None] * tangent
+    vec = c - xy[..., None, :]
+    dist = jnp.where(m, jnp.linalg.norm(vec, axis=-1), jnp.inf)
+    w = (dist <= jnp.min(dist, axis=-1, keepdims=True) + _TIE_M) & m
+    unit = vec / jnp.maximum(dist, 1e-9)[..., None]
+    s = jnp.sum(jnp.where(w[..., None], unit, 0.0), axis=-2)
+    return jnp.arctan2(s[..., 1], s[..., 0])
+
+
+# ----------------------------------------------------------------------------- buffered footprint
+
+
+def _join_segments(corner_style: str, corner_points: int) -> int:
+    return max(corner_points - 1, 2) if corner_style == "round" else 2
+
+
+def buffer_size(corner_style: str, corner_points: int = 5, n_verts: int = 8) -> int:
+    """Static vertex count ``P`` of :func:`buffer_footprint`'s padded output."""
+    _check_style(corner_style, corner_points)
+    return n_verts * (_join_segments(corner_style, corner_points) + 2)
+
+
+def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan", corner_points: int = 5):
+    """Outward offset of a CCW footprint polygon.
+
+    Args:
+      fp_xy_w: (V, 2) m, CCW polygon padded by repeating the last valid vertex.
+      fp_mask: (V,) bool.
+      buffer_m: () m, offset distance (> 0).
+      corner_style: "manhattan" (chamfer = shapely bevel), "square" (mitre), "round".
+      corner_points: points per rounded corner (arc end points included).
+
+    Returns:
+      poly_xy (P, 2) m, CCW, padded by repeating the last valid vertex; poly_mask (P,) bool.
+      ``P = buffer_size(corner_style, corner_points, V)``. The vertices include the
+      (collinear) ends of mitre and chamfer segments, so yaw can turn along them.
+
+    At most ``_MAX_SPLITS`` self-intersections are kept per raw offset segment
+    (rect / L / T / U footprints need <= 4 for buffers of 0.5-20 m).
+    """
+    _check_style(corner_style, corner_points)
+    fp = jnp.asarray(fp_xy_w, jnp.float32)
+    fmask = jnp.asarray(fp_mask, bool)
+    d = jnp.asarray(buffer_m, jnp.float32)
+    nv = fp.shape[0]
+    nj = _join_segments(corner_style, corner_points)
+    p0, p1, length, tang, nrm, emask = wall_frames(fp, fmask)
+    n = jnp.sum(fmask)
+    idx = jnp.arange(nv)
+    prev = jnp.where(idx == 0, n - 1, idx - 1)
+    na, nb, ta, tb = nrm[prev], nrm, tang[prev], tang
+    turn_s = _cross(ta, tb)
+    turn_c = _dot(ta, tb)
+    convex = turn_s > 1e-6
+    concave = turn_s < -1e-6
+    vmask = fmask & emask & emask[prev]
+    a0 = fp + d * na
+    a1 = fp + d * nb
+    k = jnp.arange(nj + 1)[None, :, None]  # (1, J+1, 1)
+    if corner_style == "manhattan":
+        conv = jnp.where(k == 0, a0[:, None], a1[:, None])
+    elif corner_style == "square":
+        mitre = fp + d * (na + nb) / jnp.maximum(1.0 + _dot(na, nb), 1e-6)[:, None]
+        conv = jnp.where(k == 0, a0[:, None], jnp.where(k == 1, mitre[:, None], a1[:, None]))
+    else:
+        steps = corner_points - 1
+        kk = jnp.minimum(jnp.arange(nj + 1), steps)
+        ang = jnp.arctan2(na[:, 1], na[:, 0])[:, None] + jnp.arctan2(turn_s, turn_c)[:, None] * kk / steps
+        conv = fp[:, None] + d * jnp.stack([jnp.cos(ang), jnp.sin(ang)], axis=-1)
+        conv = jnp.where(k == 0, a0[:, None], jnp.where((kk == steps)[None, :, None], a1[:, None], conv))
+    conc = jnp.where(k == 0, a0[:, None], jnp.where(k == 1, fp[:, None], a1[:, None]))
+    flat = jnp.where(k == 0, a0[:, None], a1[:, None])
+    join = jnp.where(convex[:, None, None], conv, jnp.where(concave[:, None, None], conc, flat))
+    pts = jnp.concatenate([join, (p1 + d * nb)[:, None]], axis=1)  # (V, J+2, 2)
+    sa = pts[:, :-1].reshape(-1, 2)
+    sb = pts[:, 1:].reshape(-1, 2)
+    r = sb - sa
+    rlen = jnp.linalg.norm(r, axis=-1)
+    smask = jnp.repeat(vmask, nj + 1) & (rlen > 1e-7)
+    ns = sa.shape[0]
+
+    # Self-intersections: split parameters along every raw segment. Collinear
+    # same-direction overlaps (e.g. two mitres over a narrow court) split at the
+    # other segment's end points, and the copy with the higher index is dropped.
+    w = sa[None, :, :] - sa[:, None, :]  # (a, b, 2): start_b - start_a
+    den = _cross(r[:, None, :], r[None, :, :])
+    den_s = jnp.where(jnp.abs(den) < 1e-12, 1e-12, den)
+    t = _cross(w, r[None, :, :]) / den_s
+    u = _cross(w, r[:, None, :]) / den_s
+    la, lb = rlen[:, None], rlen[None, :]
+    pair = smask[:, None] & smask[None, :] & ~jnp.eye(ns, dtype=bool)
+    parallel = jnp.abs(den) <= 1e-9 * la * lb
+
+    def interior(tt, ll):
+        return (tt * ll > _SPLIT_EPS_M) & ((1 - tt) * ll > _SPLIT_EPS_M)
+
+    crossing = pair & ~parallel & interior(t, la) & (u * lb > -_SPLIT_EPS_M) & ((1 - u) * lb > -_SPLIT_EPS_M)
+    w_end = w + r[None, :, :]  # end_b - start_a
+    off = jnp.maximum(jnp.abs(_cross(r[:, None, :], w)), jnp.abs(_cross(r[:, None, :], w_end))) / la
+    same = pair & parallel & (off < _SPLIT_EPS_M) & (_dot(r[:, None, :], r[None, :, :]) > 0)
+    rr = jnp.maximum(la**2, 1e-18)
+    tb0 = _dot(w, r[:, None, :]) / rr
+    tb1 = _dot(w_end, r[:, None, :]) / rr
+    cand = jnp.concatenate(
+        [
+            jnp.where(crossing, t, jnp.where(same & interior(tb0, la), tb0, 1.0)),
+            jnp.where(same & interior(tb1, la), tb1, 1.0),
+        ],
+        axis=1,
+    )
+    ts = jnp.sort(cand, axis=1)[:, : min(cand.shape[1], _MAX_SPLITS)]
+    bounds = jnp.concatenate([jnp.zeros((ns, 1)), ts, jnp.ones((ns, 1))], axis=1)  # (S, splits + 2)
+    t0, t1 = bounds[:, :-1], bounds[:, 1:]
+    start = sa[:, None] + t0[..., None] * r[:, None]
+    mid = sa[:, None] + (0.5 * (t0 + t1))[..., None] * r[:, None]
+    sub_len = (t1 - t0) * rlen[:, None]
+    # A piece of a lies on an earlier same-direction collinear b iff its mid parameter is inside b's span.
+    tm = (0.5 * (t0 + t1))[:, :, None]  # (a, piece, 1)
+    margin = (_SPLIT_EPS_M / la)[:, :, None].swapaxes(1, 2)  # (a, 1, 1)
+    earlier = jnp.arange(ns)[None, :] < jnp.arange(ns)[:, None]  # (a, b): b < a
+    over = (same & earlier)[:, None, :] & (tm > tb0[:, None, :] + margin) & (tm < tb1[:, None, :] - margin)
+    dup = jnp.any(over, axis=-1)
+    keep = smask[:, None] & (sub_len > _SPLIT_EPS_M) & ~dup
+
+    # Keep a piece iff a point just outside it (to its right, the exterior side of a CCW
+    # boundary) is outside footprint U edge bands U convex-corner pieces: a piece inside
+    # the union, even on a seam between two of its parts, fails that test.
+    piece = jnp.concatenate([fp[:, None], join], axis=1)  # (V, J+2, 2), convex, CCW
+    right = jnp.stack([r[:, 1], -r[:, 0]], axis=-1) / jnp.maximum(rlen, 1e-9)[:, None]
+    probe = (mid + _PROBE_M * right[:, None]).reshape(-1, 2)
+    grow = 0.5 * _PROBE_M
+    inside = point_in_polygon(probe, fp, fmask)
+    rel = probe[:, None, :] - p0[None]
+    along = _dot(rel, tang[None])
+    perp = _dot(rel, nrm[None])
+    in_band = emask & (along > -grow) & (along < length + grow) & (jnp.abs(perp) < d + grow)
+    c0, c1 = piece, jnp.roll(piece, -1, axis=1)
+    ce = c1 - c0
+    celen = jnp.linalg.norm(ce, axis=-1)
+    sd = _cross(ce[None], probe[:, None, None, :] - c0[None]) / jnp.maximum(celen, 1e-9)[None]
+    sd = jnp.where(celen[None] > 1e-7, sd, jnp.inf)
+    in_piece = (vmask & convex)[None] & (jnp.min(sd, axis=-1) > -grow)
+    inside = inside | jnp.any(in_band, axis=-1) | jnp.any(in_piece, axis=-1)
+    keep = keep.reshape(-1) & ~inside
+
+    npts = buffer_size(corner_style, corner_points, nv)
+    count = jnp.sum(keep)
+    slot = jnp.where(keep, jnp.cumsum(keep) - 1, npts)
+    out = jnp.zeros((npts, 2), jnp.float32).at[slot].set(start.reshape(-1, 2), mode="drop")
+    valid = jnp.arange(npts) < count
+    out = jnp.where(valid[:, None], out, out[jnp.clip(count - 1, 0, npts - 1)])
+    return out, valid
+
+
+# ----------------------------------------------------------------------------- route assembly
+
+
+def _bucket_of(first, n_out: int):
+    """Bucket of each output slot ``k < n_out``: the last bucket ``j`` with ``first[j] <= k``.
+
+    ``first (K,)`` int32 must be non-decreasing (buckets of zero size share their
+    successor's start). A scatter-max and a running max: O(K + n_out) memory,
+    unlike a search that compares every slot with every bucket.
+    """
+    marks = jnp.full(n_out, -1, jnp.int32).at[first].max(jnp.arange(first.shape[0], dtype=jnp.int32), mode="drop")
+    return jnp.maximum(jax.lax.cummax(marks, axis=0), 0)
+
+
+def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int):
+    """Densify a padded polyline of key points into ``n_max`` waypoints.
+
+    Each valid leg gets ``ceil(length / spacing)`` pieces; a zero-length leg is
+    dropped unless its start point carries a hover, a fault or a phase change.
+    Interior points take the phase of the leg's end and capture only where both
+    ends capture. Returns the route fields (without yaw) and the overflow flag.
+    """
+    order = jnp.argsort(~kp_valid, stable=True)
+    pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
+    hover, fault = kp_hover[order], kp_fault[order]
+    nk = jnp.sum(kp_valid)
+    i = jnp.arange(pos.shape[0])
+    nxt = jnp.minimum(i + 1, nk - 1)
+    seg = pos[nxt] - pos
+    ln = jnp.linalg.norm(seg, axis=-1)
+    sticky = (hover > 0) | (fault >= 0) | (phase[nxt] != phase)
+    pieces = jnp.ceil(ln / spacing_m - 1e-5).astype(jnp.int32)
+    nsub = jnp.where(ln > 1e-3, jnp.maximum(pieces, 1), sticky.astype(jnp.int32))
+    nsub = jnp.where(i < nk - 1, nsub, (i == nk - 1).astype(jnp.int32))
+    cum = jnp.cumsum(nsub)
+    total = cum[-1]
+    n_valid = jnp.minimum(total, n_max)
+    k = jnp.minimum(jnp.arange(n_max), n_valid - 1)
+    j = _bucket_of(cum - nsub, n_max)[k]
+    first = cum[j] - nsub[j]
+    frac = (k - first) / jnp.maximum(nsub[j], 1)
+    wp = pos[j] + frac[:, None] * seg[j]
+    at_key = k == first
+    jn = nxt[j]
+    mask = jnp.arange(n_max) < n_valid
+    phase_w = jnp.where(at_key, phase[j], phase[jn])
+    cap_w = jnp.where(at_key, cap[j], cap[j] & cap[jn])
+    return dict(
+        pos_w=wp,
+        phase=jnp.where(mask, phase_w, DONE).astype(jnp.int32),
+        capture=mask & cap_w,
+        hover_s=jnp.where(mask & at_key, hover[j], 0.0),
+        fault_index=jnp.where(mask & at_key, fault[j], -1).astype(jnp.int32),
+        mask=mask,
+        n=n_valid.astype(jnp.int32),
+        overflow=total > n_max,
+    )
+
+
+def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
+    """Inspection lap altitudes.
+
+    The image of a camera at stand-off ``d = buffer_m`` spans the wall from
+    ``z - d tan(pitch + vfov/2)`` to ``z + d tan(vfov/2 - pitch)``; laps are
+    spaced evenly from ``min_alt_m`` to the altitude whose image top is the
+    roof line, at most ``(1 - overlap)`` times that span apart.
+
+    Returns:
+      alt_m (max_laps,) m (padding repeats the last lap); n_laps () int32; capped () bool
+      (more than ``max_laps`` laps needed: they are spread over the same span, further apart).
+    """
+    d = cfg.buffer_m
+    half = 0.5 * vfov_rad
+    lim = 0.5 * jnp.pi - 1e-3
+    below = d * jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim))
+    above = d * jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
+    step = jnp.maximum((1.0 - cfg.overlap) * (below + above), 1e-3)
+    z0 = jnp.asarray(cfg.min_alt_m, jnp.float32)
+    z_top = jnp.maximum(height_m - above, z0)
+    need = 1 + jnp.ceil((z_top - z0) / step - 1e-4).astype(jnp.int32)
+    n_laps = jnp.clip(need, 1, cfg.max_laps)
+    lap = jnp.minimum(jnp.arange(cfg.max_laps), n_laps - 1)
+    alt = z0 + (z_top - z0) * lap / jnp.maximum(n_laps - 1, 1)
+    return alt, n_laps, need > cfg.max_laps
+
+
+def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> Route:
+    """Inspection route of one world: take-off, laps around the buffered footprint, return, land.
+
+    Args:
+      scene: one world's :class:`uavjax.scene.Scene`.
+      cfg: route parameters.
+      vfov_rad: () camera vertical field of view, rad.
+      mount_pitch_rad: () camera pitch below body +x, rad (positive = down).
+
+    Returns:
+      :class:`Route` with ``cfg.max_waypoints`` slots.
+    """
+    cfg.check()
+    _check_camera(vfov_rad, mount_pitch_rad)
+    poly, pmask = buffer_footprint(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.corner_style, cfg.corner_points)
+    npoly = poly.shape[0]
+    n = jnp.sum(pmask)
+    home = jnp.asarray(scene.home_w, jnp.float32)
+    q, e, _ = closest_on_polygon(home[:2], poly, pmask)
+    k = jnp.arange(npoly + 2)
+    ring = poly[(e + k) % n]
+    lap_xy = jnp.where(((k == 0) | (k == n + 1))[:, None], q, ring)
+    lap_ok = k <= n + 1
+    alt, n_laps, capped = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
+    nl = cfg.max_laps
+    laps = jnp.concatenate(
+        [jnp.broadcast_to(lap_xy, (nl, npoly + 2, 2)), jnp.broadcast_to(alt[:, None, None], (nl, npoly + 2, 1))],
+        axis=-1,
+    ).reshape(-1, 3)
+    laps_ok = ((jnp.arange(nl) < n_laps)[:, None] & lap_ok[None]).reshape(-1)
+    up = jnp.array([home[0], home[1], cfg.takeoff_alt_m])
+    down = jnp.array([home[0], home[1], cfg.land_alt_m])
+    kp = jnp.concatenate([up[None], laps, up[None], down[None]])
+    nkl = laps.shape[0]
+    valid = jnp.concatenate([jnp.ones(1, bool), laps_ok, jnp.ones(2, bool)])
+    phase = jnp.concatenate([jnp.full(1, TAKEOFF), jnp.full(nkl, INSPECT), jnp.array([RETURN, LAND])]).astype(jnp.int32)
+    cap = jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)])
+    f = _assemble(
+        kp, valid, phase, cap, jnp.zeros(kp.shape[0]), jnp.full(kp.shape[0], -1), cfg.spacing_m, cfg.max_waypoints
+    )
+    yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
+    return Route(
+        yaw_rad=yaw,
+        n_laps=n_laps.astype(jnp.int32),
+        laps_capped=capped,
+        fault_skipped=jnp.zeros(cfg.max_faults, bool),
+        **f,
+    )
+
+
+def assert_fits(route: Route, path: str = "max_waypoints") -> None:
+    """Host-side check: raise ConfigError if any (batched) route overflowed its waypoint slots."""
+    over = np.asarray(route.overflow)
+    if np.any(over):
+        raise ConfigError(
+            f"{path}: {int(over.sum())} route(s) need more than {route.mask.shape[-1]} waypoints; "
+            f"raise {path} or spacing_m"
+        )
+
+
+# ----------------------------------------------------------------------------- captures and coverage
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def nominal_captures(route: Route, cfg: RouteConfig, speed_mps, max_captures: int):
+    """Ideal capture poses: flying the capture legs at constant ``speed_mps``.
+
+    Captures every ``speed * capture_interval_s`` (mode "time") or
+    ``capture_spacing_m`` (mode "distance") of path length along consecutive
+    capture waypoints (laps and climbs), starting at the first one.
+
+    Returns:
+      pos_w (T, 3), yaw_rad (T,), mask (T,) bool, overflow () bool.
+    """
+    if cfg.capture_mode == "time":
+        gap = speed_mps * cfg.capture_interval_s
+    else:
+        gap = jnp.asarray(cfg.capture_spacing_m, jnp.float32)
+    p = route.pos_w
+    seg = p[1:] - p[:-1]
+    leg = route.capture[:-1] & route.capture[1:] & route.mask[1:]
+    ln = jnp.where(leg, jnp.linalg.norm(seg, axis=-1), 0.0)
+    cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(ln)])
+    total = cum[-1]
+    s = jnp.arange(max_captures) * gap
+    mask = s < total
+    first = jnp.ceil(cum[:-1] / gap).astype(jnp.int32)  # first capture at or after each leg's start
+    j = jnp.minimum(_bucket_of(first, max_captures), p.shape[0] - 2)
+    t = jnp.clip((s - cum[j]) / jnp.maximum(ln[j], 1e-9), 0.0, 1.0)
+    pos = p[j] + t[:, None] * seg[j]
+    yaw = _wrap(route.yaw_rad[j] + t * _wrap(route.yaw_rad[j + 1] - route.yaw_rad[j]))
+    return pos, yaw, mask, total >= max_captures * gap

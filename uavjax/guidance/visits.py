@@ -1,0 +1,315 @@
+"""Route planning: buffered footprint, inspection laps, fault visits, wall coverage.
+
+Everything here is a pure single-world JAX function (``jax.vmap`` it over
+worlds) with static shapes: variable-length results are padded and masked.
+
+Buffered footprint
+  The outward offset of the footprint polygon by ``buffer_m``. Convex corners
+  get a join: ``"manhattan"`` (the paper's L1 offset; a chamfer, shapely's
+  ``join_style="bevel"``), ``"square"`` (L-inf; a mitre) or ``"round"``
+  (``corner_points`` points on the arc, shapely's ``quad_segs =
+  corner_points - 1``). It is computed as GEOS does: the raw offset curve
+  (offset edges, joins, and a detour through the vertex at concave corners)
+  is cut at its self-intersections, and a piece is dropped when a point just
+  outside it (on its exterior, right-hand side) lies in the union of the
+  footprint, the edge bands and the corner pieces; collinear overlaps (two
+  mitres over a narrow court) are kept once. So narrow courts (a U court
+  narrower than two buffers) fill in. The L1 chamfer passes a convex corner
+  at d / sqrt(2) (2.83 m for d = 4 m) in Euclidean distance; "square" and
+  "round" keep d (round: less the chord sagitta, d (1 - cos(45 deg / (n - 1)))).
+
+Inspection route (:func:`plan_inspection`)
+  Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
+  the buffered polygon nearest home); fly laps counter-clockwise around the
+  buffered polygon at altitudes ``min_alt_m ... H - d tan(vfov/2 - pitch)``
+  (the last lap's image reaches the roof line), spaced by at most
+  ``(1 - overlap)`` times the image's vertical footprint on the wall at the
+  stand-off ``d``; climb at the lap start; fly back above home; land. Every
+  leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
+  camera) faces the nearest wall point, so it turns smoothly along chamfers
+  and arcs; at a concave corner vertex it takes the bisector.
+
+Fault visits (:func:`plan_fault_visits`)
+  Viewpoints at ``fault_standoff_m`` along the nearest wall's outward normal
+  (pushed out to the stand-off polygon if a second wall is closer), joined
+  by shortest paths on the visibility graph of the buffered polygon's
+  vertices, start and viewpoints (edges must not enter the footprint
+  buffered by ``min(buffer, standoff) - 1 cm``); all-pairs shortest paths by
+  Floyd-Warshall; order nearest-neighbour then 2-opt; altitude linear in the
+  path length along each leg; hover ``hover_s`` at each viewpoint.
+
+Coverage (:func:`coverage`)
+  Fraction of the wall area (footprint walls x height, on a grid) seen by at
+  least one capture: inside the pinhole frustum, facing the camera, not
+  occluded by the building's boxes, and with a ground sampling distance
+  ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
+  ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
+  a head-on GSD equals ``uavjax.camera.gsd_m``).
+
+Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
+4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
+(18.75 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px; 27 mm/px for
+256 px / 60 deg, head-on 18 mm/px) each capture images a wall disc of radius
+~2.8 m sharply; captures 4 m apart and laps 2.4-4.2 m apart (overlap 0.3)
+then cover the walls of a 20 x 12 x 10 m block to 0.96 / 0.95, against 0.40 /
+0.35 at 10 s (tests/test_planning.py). A max GSD of 5 mm/px is out of reach
+at a 4 m stand-off with these cameras (640 px / 90 deg needs <= 1.6 m).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from uavjax.core.config import ConfigError
+from uavjax.core.geometry import _cross, closest_on_polygon, point_in_polygon
+from uavjax.core.phases import LAND, RETURN, TAKEOFF, VISIT
+from uavjax.guidance.planning import Route, RouteConfig, _assemble, buffer_footprint, facing_yaw
+from uavjax.world.scene import Scene, wall_frames
+
+_VIS_EPS_M = 0.01  # visibility obstacle = footprint buffered by clearance minus this
+
+
+# ----------------------------------------------------------------------------- fault visits
+
+
+def segment_blocked(a, b, poly_xy, poly_mask, n_samples: int = 4):
+    """Whether segments ``a -> b`` (..., 2) enter the interior of a padded polygon; (...,) bool.
+
+    A proper crossing of any polygon edge, or one of ``n_samples`` points along
+    the segment inside the polygon (catches passing exactly through a vertex).
+    """
+    q0, q1, _, _, _, qm = wall_frames(poly_xy, poly_mask)
+    a_, b_ = a[..., None, :], b[..., None, :]
+    ab = b_ - a_
+    o1 = _cross(ab, q0 - a_)
+    o2 = _cross(ab, q1 - a_)
+    o3 = _cross(q1 - q0, a_ - q0)
+    o4 = _cross(q1 - q0, b_ - q0)
+    crosses = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
+    ts = (jnp.arange(n_samples) + 0.5) / n_samples
+    samples = a[..., None, :] + ts[:, None] * (b - a)[..., None, :]
+    inside = jnp.any(point_in_polygon(samples, poly_xy, poly_mask), axis=-1)
+    return crosses | inside
+
+
+def shortest_paths(weights: jax.Array):
+    """Floyd-Warshall on a dense ``(M, M)`` weight matrix (``inf`` = no edge).
+
+    Returns:
+      dist (M, M); next_hop (M, M) int32 (first node after ``i`` on the way to ``j``, -1 if none).
+    """
+    m = weights.shape[0]
+    nxt = jnp.where(jnp.isfinite(weights), jnp.arange(m, dtype=jnp.int32)[None, :], -1)
+
+    def body(kk, carry):
+        dist, hop = carry
+        via = dist[:, kk][:, None] + dist[kk, :][None, :]
+        better = via < dist
+        return jnp.where(better, via, dist), jnp.where(better, hop[:, kk][:, None], hop)
+
+    return jax.lax.fori_loop(0, m, body, (weights, nxt))
+
+
+def _path_nodes(hop, u, v, m: int):
+    """Nodes (m,) of the path u -> v from a next-hop matrix, and their validity (m,)."""
+
+    def step(cur, _):
+        nx = jnp.where(cur == v, v, hop[jnp.maximum(cur, 0), v])
+        nx = jnp.where(nx < 0, v, nx)
+        return nx, nx
+
+    _, rest = jax.lax.scan(step, u, None, length=m - 1)
+    path = jnp.concatenate([jnp.atleast_1d(u), rest])
+    hits = jnp.cumsum(path == v)
+    valid = (hits == 0) | ((path == v) & (hits == 1))
+    return path, valid
+
+
+def tour_order(cost, active, n_iter: int):
+    """Closed tour from node 0 over the active nodes ``1..F``: nearest neighbour, then 2-opt.
+
+    Args:
+      cost: (F+1, F+1) symmetric leg costs (node 0 = start and end).
+      active: (F,) bool, nodes ``1..F`` to visit.
+      n_iter: max 2-opt moves (best improvement first).
+
+    Returns:
+      seq (F+2,) int32 node indices ``[0, v1, .., vk, 0, 0, ..]``; k () int32.
+    """
+    nf = active.shape[0]
+
+    def nn_step(i, carry):
+        cur, seen, seq = carry
+        c = jnp.where(active & ~seen, cost[cur, 1:], jnp.inf)
+        best = jnp.argmin(c)
+        ok = jnp.isfinite(c[best])
+        seq = seq.at[i + 1].set(jnp.where(ok, best + 1, 0))
+        seen = seen.at[best].set(seen[best] | ok)
+        return jnp.where(ok, best + 1, cur), seen, seq
+
+    _, _, seq = jax.lax.fori_loop(0, nf, nn_step, (0, jnp.zeros(nf, bool), jnp.zeros(nf + 2, jnp.int32)))
+    k = jnp.sum(active)
+    pos = jnp.arange(nf + 2)
+
+    def two_opt(carry):
+        seq, _, it = carry
+        s = seq
+        sp, sn = jnp.roll(s, 1), jnp.roll(s, -1)
+        i, j = pos[:, None], pos[None, :]
+        delta = (
+            cost[sp[:, None], s[None, :]] + cost[s[:, None], sn[None, :]] - cost[sp, s][:, None] - cost[s, sn][None, :]
+        )
+        ok = (i >= 1) & (i < j) & (j <= k)
+        delta = jnp.where(ok, delta, jnp.inf)
+        flat = jnp.argmin(delta)
+        bi, bj = flat // (nf + 2), flat % (nf + 2)
+        improve = delta[bi, bj] < -1e-6
+        rev = jnp.where((pos >= bi) & (pos <= bj), bi + bj - pos, pos)
+        seq = jnp.where(improve, s[rev], s)
+        return seq, improve, it + 1
+
+    seq, _, _ = jax.lax.while_loop(lambda c: c[1] & (c[2] < n_iter), two_opt, (seq, jnp.array(True), 0))
+    return seq, k
+
+
+def _viewpoints(fp_xy_w, fp_mask, faults_w, standoff_m, stand_xy, stand_mask, mount_pitch_rad, min_alt_m):
+    faults_w = jnp.asarray(faults_w, jnp.float32)
+    fxy = faults_w[:, :2]
+    proj, wall, _ = closest_on_polygon(fxy, fp_xy_w, fp_mask)
+    _, _, _, _, nrm, _ = wall_frames(fp_xy_w, fp_mask)
+    vp = proj + standoff_m * nrm[wall]
+    on_b, _, dist_b = closest_on_polygon(vp, stand_xy, stand_mask)
+    inside = point_in_polygon(vp, stand_xy, stand_mask) & (dist_b > 1e-3)
+    vp = jnp.where(inside[:, None], on_b, vp)
+    vec = fxy - vp
+    yaw = jnp.arctan2(vec[:, 1], vec[:, 0])
+    z = jnp.maximum(faults_w[:, 2] + jnp.linalg.norm(vec, axis=-1) * jnp.tan(mount_pitch_rad), min_alt_m)
+    return jnp.concatenate([vp, z[:, None]], axis=-1), yaw
+
+
+def fault_viewpoints(
+    scene: Scene, faults_w, standoff_m, corner_style="manhattan", corner_points=5, mount_pitch_rad=0.0, min_alt_m=0.0
+):
+    """Stand-off viewpoints facing faults.
+
+    The viewpoint is the fault's nearest wall point moved ``standoff_m`` along that
+    wall's outward normal; if another wall is closer than the stand-off (near a
+    concave corner) it moves to the nearest point of the stand-off polygon. Its
+    altitude puts the fault on the optical axis, at least ``min_alt_m``.
+
+    Returns:
+      pos_w (F, 3) m; yaw_rad (F,) facing the fault.
+    """
+    bs, bsm = buffer_footprint(scene.fp_xy_w, scene.fp_mask, standoff_m, corner_style, corner_points)
+    return _viewpoints(scene.fp_xy_w, scene.fp_mask, faults_w, standoff_m, bs, bsm, mount_pitch_rad, min_alt_m)
+
+
+def _clearances(cfg: RouteConfig):
+    """Stand-off of the fault viewpoints and clearance of the visibility obstacle, m."""
+    standoff = jnp.where(cfg.fault_standoff_m > 0, cfg.fault_standoff_m, cfg.buffer_m)
+    clear = jnp.maximum(jnp.minimum(cfg.buffer_m, standoff) - _VIS_EPS_M, 1e-3)
+    return standoff, clear
+
+
+def _visibility(nodes_xy, nodes_mask, obst_xy, obst_mask):
+    a = jnp.broadcast_to(nodes_xy[:, None], (nodes_xy.shape[0],) * 2 + (2,))
+    b = jnp.swapaxes(a, 0, 1)
+    blocked = segment_blocked(a, b, obst_xy, obst_mask)
+    ok = nodes_mask[:, None] & nodes_mask[None, :] & ~blocked
+    w = jnp.where(ok, jnp.linalg.norm(a - b, axis=-1), jnp.inf)
+    return jnp.where(jnp.eye(w.shape[0], dtype=bool), 0.0, w)
+
+
+def visibility_graph(scene: Scene, cfg: RouteConfig, nodes_xy, nodes_mask):
+    """Edge weights (M, M) m between nodes whose segment stays out of the clearance polygon.
+
+    The clearance polygon is the footprint buffered by ``min(buffer, standoff) - 1 cm``.
+    Invalid pairs are ``inf``; the diagonal is 0.
+    """
+    _, clear = _clearances(cfg)
+    obst, om = buffer_footprint(scene.fp_xy_w, scene.fp_mask, clear, cfg.corner_style, cfg.corner_points)
+    return _visibility(nodes_xy, nodes_mask, obst, om)
+
+
+def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, start_w, mount_pitch_rad=0.0) -> Route:
+    """Second flight: from ``start_w`` to a viewpoint facing each fault, then home and land.
+
+    Args:
+      scene: one world's scene.
+      cfg: route parameters (``max_faults`` must equal ``F``).
+      faults_w: (F, 3) m, fault positions (e.g. estimated crack centres).
+      fault_mask: (F,) bool.
+      start_w: (3,) m, start (home on the ground); the route returns above it.
+      mount_pitch_rad: camera pitch (positive down), to put the fault on the optical axis.
+
+    Returns:
+      :class:`Route`; ``phase`` VISIT on the legs to the viewpoints, ``hover_s`` and
+      ``fault_index`` at the viewpoints (which are also ``capture``), RETURN, LAND.
+    """
+    cfg.check()
+    nf = faults_w.shape[0]
+    if nf != cfg.max_faults:
+        raise ConfigError(f"max_faults: faults_w has {nf} slots but max_faults is {cfg.max_faults}")
+    standoff, clear = _clearances(cfg)
+    start_w = jnp.asarray(start_w, jnp.float32)
+    fault_mask = jnp.asarray(fault_mask, bool)
+    # Route polygon (graph nodes), stand-off polygon (viewpoints), obstacle: one vmapped buffer.
+    dists = jnp.stack([jnp.asarray(cfg.buffer_m, jnp.float32), standoff, clear])
+    polys, pmasks = jax.vmap(buffer_footprint, in_axes=(None, None, 0, None, None))(
+        scene.fp_xy_w, scene.fp_mask, dists, cfg.corner_style, cfg.corner_points
+    )
+    vp, vp_yaw = _viewpoints(
+        scene.fp_xy_w, scene.fp_mask, faults_w, standoff, polys[1], pmasks[1], mount_pitch_rad, cfg.min_alt_m
+    )
+    xy = jnp.concatenate([start_w[None, :2], vp[:, :2], polys[0]])
+    ok = jnp.concatenate([jnp.ones(1, bool), fault_mask, pmasks[0]])
+    m = xy.shape[0]
+    dist, hop = shortest_paths(_visibility(xy, ok, polys[2], pmasks[2]))
+
+    z0 = jnp.maximum(start_w[2], cfg.takeoff_alt_m)
+    z_home = jnp.asarray(cfg.takeoff_alt_m, jnp.float32)
+    z_stop = jnp.concatenate([z0[None], vp[:, 2]])
+    dxy = dist[: nf + 1, : nf + 1]
+    cost = jnp.sqrt(dxy**2 + (z_stop[:, None] - z_stop[None, :]) ** 2)
+    reachable = fault_mask & jnp.isfinite(dist[0, 1 : nf + 1])
+    seq, k = tour_order(cost, reachable, n_iter=nf * nf + 1)
+
+    legs = jnp.arange(nf + 1)
+    u_node, v_node = seq[legs], seq[legs + 1]
+    leg_ok = legs <= k
+    paths, pvalid = jax.vmap(lambda u, v: _path_nodes(hop, u, v, m))(u_node, v_node)  # (L, M)
+    pxy = xy[paths]
+    step = jnp.linalg.norm(jnp.diff(pxy, axis=1), axis=-1) * pvalid[:, 1:]
+    along = jnp.concatenate([jnp.zeros((nf + 1, 1)), jnp.cumsum(step, axis=1)], axis=1)
+    # Altitude linear in the path length (a vertical leg, e.g. two faults seen from one point, at its end).
+    frac = jnp.where(along[:, -1:] > 1e-6, along / jnp.maximum(along[:, -1:], 1e-9), jnp.arange(m)[None] >= 1)
+    za = z_stop[u_node]
+    zb = jnp.where(legs == k, z_home, z_stop[v_node])
+    pz = za[:, None] + (zb - za)[:, None] * frac
+    last = jnp.arange(m)[None, :] == jnp.sum(pvalid, axis=1, keepdims=True) - 1
+    is_vp = last & (legs < k)[:, None]
+    kp_leg = jnp.concatenate([pxy, pz[..., None]], axis=-1)[:, 1:]
+    kp_ok = (pvalid & leg_ok[:, None])[:, 1:]
+    kp_phase = jnp.where((legs < k)[:, None], VISIT, RETURN) * jnp.ones((1, m - 1), jnp.int32)
+    kp_fault = jnp.where(is_vp, v_node[:, None] - 1, -1)[:, 1:]
+    kp_hover = jnp.where(is_vp, cfg.hover_s, 0.0)[:, 1:]
+
+    take = jnp.array([start_w[0], start_w[1], z0])
+    land = jnp.array([start_w[0], start_w[1], cfg.land_alt_m])
+    kp = jnp.concatenate([take[None], kp_leg.reshape(-1, 3), land[None]])
+    valid = jnp.concatenate([jnp.ones(1, bool), kp_ok.reshape(-1), jnp.ones(1, bool)])
+    phase = jnp.concatenate([jnp.full(1, TAKEOFF), kp_phase.reshape(-1), jnp.full(1, LAND)]).astype(jnp.int32)
+    fault = jnp.concatenate([jnp.full(1, -1), kp_fault.reshape(-1), jnp.full(1, -1)]).astype(jnp.int32)
+    hover = jnp.concatenate([jnp.zeros(1), kp_hover.reshape(-1), jnp.zeros(1)])
+    f = _assemble(kp, valid, phase, fault >= 0, hover, fault, cfg.spacing_m, cfg.max_waypoints)
+    f["capture"] = f["fault_index"] >= 0
+    yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
+    yaw = jnp.where(f["fault_index"] >= 0, vp_yaw[jnp.maximum(f["fault_index"], 0)], yaw)
+    return Route(
+        yaw_rad=yaw,
+        n_laps=jnp.zeros((), jnp.int32),
+        laps_capped=jnp.zeros((), bool),
+        fault_skipped=fault_mask & ~reachable,
+        **f,
+    )

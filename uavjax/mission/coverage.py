@@ -1,0 +1,255 @@
+"""Route planning: buffered footprint, inspection laps, fault visits, wall coverage.
+
+Everything here is a pure single-world JAX function (``jax.vmap`` it over
+worlds) with static shapes: variable-length results are padded and masked.
+
+Buffered footprint
+  The outward offset of the footprint polygon by ``buffer_m``. Convex corners
+  get a join: ``"manhattan"`` (the paper's L1 offset; a chamfer, shapely's
+  ``join_style="bevel"``), ``"square"`` (L-inf; a mitre) or ``"round"``
+  (``corner_points`` points on the arc, shapely's ``quad_segs =
+  corner_points - 1``). It is computed as GEOS does: the raw offset curve
+  (offset edges, joins, and a detour through the vertex at concave corners)
+  is cut at its self-intersections, and a piece is dropped when a point just
+  outside it (on its exterior, right-hand side) lies in the union of the
+  footprint, the edge bands and the corner pieces; collinear overlaps (two
+  mitres over a narrow court) are kept once. So narrow courts (a U court
+  narrower than two buffers) fill in. The L1 chamfer passes a convex corner
+  at d / sqrt(2) (2.83 m for d = 4 m) in Euclidean distance; "square" and
+  "round" keep d (round: less the chord sagitta, d (1 - cos(45 deg / (n - 1)))).
+
+Inspection route (:func:`plan_inspection`)
+  Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
+  the buffered polygon nearest home); fly laps counter-clockwise around the
+  buffered polygon at altitudes ``min_alt_m ... H - d tan(vfov/2 - pitch)``
+  (the last lap's image reaches the roof line), spaced by at most
+  ``(1 - overlap)`` times the image's vertical footprint on the wall at the
+  stand-off ``d``; climb at the lap start; fly back above home; land. Every
+  leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
+  camera) faces the nearest wall point, so it turns smoothly along chamfers
+  and arcs; at a concave corner vertex it takes the bisector.
+
+Fault visits (:func:`plan_fault_visits`)
+  Viewpoints at ``fault_standoff_m`` along the nearest wall's outward normal
+  (pushed out to the stand-off polygon if a second wall is closer), joined
+  by shortest paths on the visibility graph of the buffered polygon's
+  vertices, start and viewpoints (edges must not enter the footprint
+  buffered by ``min(buffer, standoff) - 1 cm``); all-pairs shortest paths by
+  Floyd-Warshall; order nearest-neighbour then 2-opt; altitude linear in the
+  path length along each leg; hover ``hover_s`` at each viewpoint.
+
+Coverage (:func:`coverage`)
+  Fraction of the wall area (footprint walls x height, on a grid) seen by at
+  least one capture: inside the pinhole frustum, facing the camera, not
+  occluded by the building's boxes, and with a ground sampling distance
+  ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
+  ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
+  a head-on GSD equals ``uavjax.camera.gsd_m``).
+
+Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
+4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
+(18.75 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px; 27 mm/px for
+256 px / 60 deg, head-on 18 mm/px) each capture images a wall disc of radius
+~2.8 m sharply; captures 4 m apart and laps 2.4-4.2 m apart (overlap 0.3)
+then cover the walls of a 20 x 12 x 10 m block to 0.96 / 0.95, against 0.40 /
+0.35 at 10 s (tests/test_planning.py). A max GSD of 5 mm/px is out of reach
+at a 4 m stand-off with these cameras (640 px / 90 deg needs <= 1.6 m).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from uavjax.core.geometry import _cross, _dot
+from uavjax.guidance.planning import RouteConfig, buffer_footprint, facing_yaw
+from uavjax.world.scene import Scene, wall_frames
+
+
+def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1024):
+    """Cells of the footprint walls (every wall split into ``ceil(len / grid)`` columns x ``ceil(H / grid)`` rows).
+
+    Returns a dict: ``point_w (G,3)`` cell centres, ``normal_w (G,3)``, ``area_m2 (G,)``,
+    ``column (G,)`` int32, ``mask (G,)``; ``col_xy (C,2)``, ``col_normal (C,2)``,
+    ``col_width_m (C,)``, ``col_mask (C,)``; ``overflow`` () bool (grid larger than the static sizes).
+    """
+    p0, _, length, tang, nrm, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    nu = jnp.where(wm, jnp.maximum(jnp.ceil(length / grid_m - 1e-5), 1), 0).astype(jnp.int32)
+    nv = jnp.maximum(jnp.ceil(scene.height_m / grid_m - 1e-5), 1).astype(jnp.int32)
+    cum = jnp.cumsum(nu)
+    ncol = cum[-1]
+    col = jnp.arange(max_columns)
+    e = jnp.clip(jnp.searchsorted(cum, col, side="right", method="compare_all"), 0, p0.shape[0] - 1)
+    width = length[e] / jnp.maximum(nu[e], 1)
+    u = (col - (cum[e] - nu[e]) + 0.5) * width
+    col_xy = p0[e] + u[:, None] * tang[e]
+    col_mask = col < ncol
+    g = jnp.arange(max_points)
+    gc = jnp.minimum(g // nv, max_columns - 1)
+    dh = scene.height_m / nv
+    z = (g % nv + 0.5) * dh
+    point = jnp.concatenate([col_xy[gc], z[:, None]], axis=-1)
+    normal = jnp.concatenate([nrm[e][gc], jnp.zeros((max_points, 1))], axis=-1)
+    mask = (g < ncol * nv) & col_mask[gc]
+    return dict(
+        point_w=point,
+        normal_w=normal,
+        area_m2=jnp.where(mask, width[gc] * dh, 0.0),
+        column=gc.astype(jnp.int32),
+        mask=mask,
+        col_xy=col_xy,
+        col_normal=nrm[e],
+        col_width_m=jnp.where(col_mask, width, 0.0),
+        col_mask=col_mask,
+        overflow=(ncol > max_columns) | (ncol * nv > max_points),
+    )
+
+
+def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
+    """Grid points (G,) seen by one capture at ``cam (3,)`` with body yaw ``yaw``."""
+    cy, sy, cp, sp = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch)
+    fwd = jnp.stack([cy * cp, sy * cp, -sp])
+    left = jnp.stack([-sy, cy, 0.0 * cy])
+    up = jnp.stack([cy * sp, sy * sp, cp])
+    r = grid["point_w"] - cam
+    x, y, z = r @ fwd, r @ left, r @ up
+    frustum = (x > 1e-3) & (jnp.abs(y) <= x * jnp.tan(0.5 * hfov)) & (jnp.abs(z) <= x * jnp.tan(0.5 * vfov))
+    rng = jnp.linalg.norm(r, axis=-1)
+    cos_inc = -_dot(r, grid["normal_w"]) / jnp.maximum(rng, 1e-9)
+    sharp = (cos_inc > 1e-6) & (rng * pix <= max_gsd * cos_inc)
+    center, half, bmask = boxes
+    rs = jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)[:, None, :]
+    t1 = (center - half - cam)[None] / rs
+    t2 = (center + half - cam)[None] / rs
+    tin = jnp.max(jnp.minimum(t1, t2), axis=-1)
+    tout = jnp.min(jnp.maximum(t1, t2), axis=-1)
+    t_end = (1.0 - 0.01 / jnp.maximum(rng, 1e-3))[:, None]
+    occluded = jnp.any(bmask & (tout > jnp.maximum(tin, 0.0)) & (tin < t_end), axis=-1)
+    return grid["mask"] & frustum & sharp & ~occluded
+
+
+def _reachable_columns(scene, grid, route_cfg, hfov, vfov, pitch, pix, max_gsd, n_samples: int, chunk: int):
+    """Wall columns (C,) visible from some point of the buffered lap polygon (horizontal view, planned yaw)."""
+    poly, pm = buffer_footprint(
+        scene.fp_xy_w, scene.fp_mask, route_cfg.buffer_m, route_cfg.corner_style, route_cfg.corner_points
+    )
+    a, _, length, tang, _, em = wall_frames(poly, pm)
+    ln = jnp.where(em, length, 0.0)
+    cum = jnp.cumsum(ln)
+    s = (jnp.arange(n_samples) + 0.5) / n_samples * cum[-1]
+    e = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all"), 0, poly.shape[0] - 1)
+    samples = jnp.concatenate([a[e] + (s - (cum[e] - ln[e]))[:, None] * tang[e], poly])
+    yaw = facing_yaw(samples, scene.fp_xy_w, scene.fp_mask)
+    look = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
+    elev = jnp.maximum(jnp.abs(pitch) - 0.5 * vfov, 0.0)
+    col, cn = grid["col_xy"], grid["col_normal"]
+    q0, q1, _, _, _, qm = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    total = samples.shape[0]
+    pad = (-total) % chunk
+    samples = jnp.concatenate([samples, jnp.repeat(samples[-1:], pad, axis=0)]).reshape(-1, chunk, 2)
+    look = jnp.concatenate([look, jnp.repeat(look[-1:], pad, axis=0)]).reshape(-1, chunk, 2)
+
+    def body(seen, xs):
+        sp, lk = xs
+        rel = col[None] - sp[:, None]  # (c, C, 2)
+        rng = jnp.linalg.norm(rel, axis=-1)
+        cos_inc = -_dot(rel, cn[None]) / jnp.maximum(rng, 1e-9) * jnp.cos(elev)
+        in_fov = _dot(rel, lk[:, None]) >= rng * jnp.cos(0.5 * hfov)
+        sharp = (cos_inc > 1e-6) & (rng / jnp.cos(elev) * pix <= max_gsd * cos_inc)
+        a_, b_ = sp[:, None, None, :], col[None, :, None, :]
+        ab = b_ - a_
+        o1, o2 = _cross(ab, q0 - a_), _cross(ab, q1 - a_)
+        o3, o4 = _cross(q1 - q0, a_ - q0), _cross(q1 - q0, b_ - q0)
+        blocked = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
+        return seen | jnp.any(in_fov & sharp & ~blocked, axis=0), None
+
+    seen, _ = jax.lax.scan(body, jnp.zeros(col.shape[0], bool), (samples, look))
+    return seen & grid["col_mask"]
+
+
+def coverage(
+    scene: Scene,
+    cap_pos_w,
+    cap_yaw_rad,
+    cap_mask,
+    hfov_rad,
+    vfov_rad,
+    mount_pitch_rad,
+    max_gsd_m,
+    grid_m,
+    width_px,
+    *,
+    route_cfg: RouteConfig | None = None,
+    max_points: int = 8192,
+    max_columns: int = 1024,
+    chunk: int = 4,
+    n_route_samples: int = 512,
+    unreachable: bool = True,
+    return_grid: bool = False,
+) -> dict:
+    """Fraction of the building's wall area seen sharply by at least one capture.
+
+    Args:
+      scene: one world's scene.
+      cap_pos_w (T, 3) m, cap_yaw_rad (T,) rad, cap_mask (T,) bool: capture poses (TRUE poses).
+      hfov_rad, vfov_rad: camera fields of view; mount_pitch_rad: camera pitch (positive down).
+      max_gsd_m: max ground sampling distance, m/px (``range * pixel_angle / cos(incidence)``).
+      grid_m: wall grid cell size, m. width_px: image width, px (pixel angle ``2 tan(hfov/2) / width_px``).
+      route_cfg: the route's config, for ``unreachable_frac`` (default ``RouteConfig()``).
+      max_points, max_columns: static grid sizes (``overflow`` says if they were too small).
+      chunk: captures (and route samples) per scan step (memory ~ chunk x max_points per world).
+      n_route_samples: points sampled along the buffered lap polygon for ``unreachable_frac``.
+      unreachable: compute ``unreachable_frac`` (else it is NaN).
+      return_grid: also return the grid and the per-cell ``seen`` mask.
+
+    Returns:
+      dict: ``coverage`` (), ``seen_area_m2`` (), ``wall_area_m2`` (), ``unreachable_frac`` ()
+      (fraction of the wall area that no point of the buffered lap polygon sees sharply,
+      horizontally, within the planned yaw's hfov: a bound the captures cannot beat),
+      ``coverage_reachable`` () (the seen fraction of the wall area the lap polygon can see),
+      ``overflow`` (); with ``return_grid`` also ``seen`` (G,) and ``grid`` (see :func:`wall_grid`).
+    """
+    route_cfg = RouteConfig() if route_cfg is None else route_cfg
+    grid = wall_grid(scene, grid_m, max_points, max_columns)
+    pix = 2.0 * jnp.tan(0.5 * hfov_rad) / width_px
+    boxes = (scene.box_center_w, scene.box_half_m, scene.box_mask)
+    cap_pos_w = jnp.asarray(cap_pos_w, jnp.float32)
+    ncap = cap_pos_w.shape[0]
+    pad = (-ncap) % chunk
+    cpos = jnp.concatenate([cap_pos_w, jnp.zeros((pad, 3))]).reshape(-1, chunk, 3)
+    cyaw = jnp.concatenate([jnp.asarray(cap_yaw_rad, jnp.float32), jnp.zeros(pad)]).reshape(-1, chunk)
+    cmask = jnp.concatenate([jnp.asarray(cap_mask, bool), jnp.zeros(pad, bool)]).reshape(-1, chunk)
+
+    def body(seen, xs):
+        pos, yaw, ok = xs
+        vis = jax.vmap(lambda c, y: _seen_by(c, y, grid, boxes, hfov_rad, vfov_rad, mount_pitch_rad, pix, max_gsd_m))(
+            pos, yaw
+        )
+        return seen | jnp.any(vis & ok[:, None], axis=0), None
+
+    seen, _ = jax.lax.scan(body, jnp.zeros(max_points, bool), (cpos, cyaw, cmask))
+    area = grid["area_m2"]
+    wall_area = jnp.sum(area)
+    seen_area = jnp.sum(jnp.where(seen, area, 0.0))
+    if unreachable:
+        reach = _reachable_columns(
+            scene, grid, route_cfg, hfov_rad, vfov_rad, mount_pitch_rad, pix, max_gsd_m, n_route_samples, chunk
+        )
+        reach_cell = grid["mask"] & reach[grid["column"]]
+        unreach = jnp.sum(jnp.where(grid["mask"] & ~reach_cell, area, 0.0))
+        seen_reach = jnp.sum(jnp.where(seen & reach_cell, area, 0.0))
+        cov_reach = seen_reach / jnp.maximum(wall_area - unreach, 1e-9)
+    else:
+        unreach = cov_reach = jnp.full((), jnp.nan)
+    out = dict(
+        coverage=seen_area / jnp.maximum(wall_area, 1e-9),
+        seen_area_m2=seen_area,
+        wall_area_m2=wall_area,
+        unreachable_frac=unreach / jnp.maximum(wall_area, 1e-9),
+        coverage_reachable=cov_reach,
+        overflow=grid["overflow"],
+    )
+    if return_grid:
+        out["seen"] = seen
+        out["grid"] = grid
+    return out

@@ -1,0 +1,236 @@
+"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
+
+    route (planning.plan_inspection)                          per world
+    phase 1: take off -> inspection laps -> home -> land        sim rollout with
+             sensors -> CF + KF -> PID on the estimate          Hooks.nav
+             camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
+             stored with the ESTIMATED pose
+    detections -> points -> faults (localise)
+    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
+             re-imaging each fault at its stand-off viewpoint -> refined faults
+    metrics: coverage, matching to true cracks, estimation errors, flight stats
+
+Everything up to the matching is one jitted function of batched inputs
+(``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+
+from uavjax.estimation import estimator
+from uavjax.guidance import avoid, planning
+from uavjax.mission.types import Captures, EstBundle, MissionConfig
+from uavjax.perception.cnn import network
+from uavjax.sensing import camera, sensors
+from uavjax.sim import loop
+from uavjax.vehicle import airframe
+from uavjax.world.scene import Scene
+
+
+def to_waypoints(route: planning.Route) -> loop.Waypoints:
+    return loop.Waypoints(
+        pos_w=route.pos_w, yaw_rad=route.yaw_rad, hover_s=route.hover_s, phase=route.phase, mask=route.mask
+    )
+
+
+def _true_state(d, acc_mean) -> sensors.TrueState:
+    """Truth for the sensors; accelerations are the means over the last tick (IMU delta-velocity)."""
+    return sensors.TrueState(
+        pos_w=d.qpos[0:3],
+        vel_w=d.qvel[0:3],
+        quat_wxyz=d.qpos[3:7],
+        angvel_b=d.qvel[3:6],
+        acc_w=acc_mean[0:3],
+        angacc_b=acc_mean[3:6],
+    )
+
+
+def _init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> EstBundle:
+    """Sensor and estimator state at the start; ``cfg_align_s`` (static) of at-rest alignment first."""
+    k_bias, k_meas, k_run = jax.random.split(key, 3)
+    geom = sensors.building_geom(scene)
+    sstate = sensors.init_sensor_state(k_bias, params.sensors)
+    truth = _true_state(d, jnp.zeros(6))
+    dt_c = 1.0 / params.sim.ctrl_hz
+    n_align = max(1, round(cfg_align_s * params.sim.ctrl_hz))
+
+    def tick(ss, k):  # the drone at rest on the ground before the mission clock starts
+        return sensors.sensors_step(jax.random.fold_in(k_meas, k), params.sensors, ss, truth, geom, k, dt_c)
+
+    sstate, rds = jax.lax.scan(tick, sstate, jnp.arange(n_align))
+    readings = jax.tree_util.tree_map(lambda a: jnp.mean(a.astype(jnp.float32), axis=0), rds)
+    gyro_bias = None
+    if n_align > 1:  # at rest the true rate is zero: the mean fused gyro is its bias
+        gyro_bias, _ = sensors.fuse_imus(params.sensors, readings.gyro_b, readings.accel_b)
+    est = estimator.estimator_init(params.sensors, params.estimation, readings, d.qpos[0:3], gyro_bias_b=gyro_bias)
+    z = jnp.zeros(())
+    return EstBundle(
+        sens=sstate,
+        est=est,
+        geom=geom,
+        key=k_run,
+        est_pos_w=d.qpos[0:3],
+        nav_pos_w=d.qpos[0:3],
+        nav_quat=d.qpos[3:7],
+        err_sq_sum=z,
+        err_max_m=z,
+        nees_sum=z,
+        att_err_max_rad=z,
+        n=z,
+    )
+
+
+def make_hooks(cfg) -> loop.Hooks:
+    """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
+
+    Whether a rollout is the inspection or the revisit is a runtime flag of the
+    capture buffer (``Captures.revisit``), so both phases share one compiled loop.
+    """
+    mc: MissionConfig = cfg.mission
+    dt_c = 1.0 / cfg.sim.ctrl_hz
+    if mc.classifier == "cnn":
+        model = _model(mc.weights)
+        gdef, state = network.split_model(model)
+        tile_px = model.tile_px
+    else:
+        gdef = state = None
+        tile_px = network.TILE_PX
+
+    def nav(params, b: EstBundle, d, tick, acc_mean):
+        key, k = jax.random.split(b.key)
+        truth = _true_state(d, acc_mean)
+        sstate, readings = sensors.sensors_step(k, params.sensors, b.sens, truth, b.geom, tick, dt_c)
+        est = estimator.estimator_step(params.sensors, params.estimation, b.est, readings, b.geom, dt_c)
+        err = estimator.position_error_m(est.pos_w, truth.pos_w)
+        x_true = estimator.true_ins_vector(params.sensors, b.sens, truth.pos_w, truth.vel_w)
+        nees = estimator.ins_nees(est.ins, x_true, "pos")
+        att = estimator.attitude_error_rad(est.quat_wxyz, truth.quat_wxyz)
+        if mc.nav_source == "estimate":
+            nv = loop.Nav(pos_w=est.pos_w, vel_w=est.vel_w, quat_wxyz=est.quat_wxyz, angvel_b=truth.angvel_b)
+        else:
+            nv = loop.truth_nav(d)
+        b = b.replace(
+            sens=sstate,
+            est=est,
+            key=key,
+            est_pos_w=est.pos_w,
+            nav_pos_w=nv.pos_w,
+            nav_quat=nv.quat_wxyz,
+            err_sq_sum=b.err_sq_sum + err**2,
+            err_max_m=jnp.maximum(b.err_max_m, err),
+            nees_sum=b.nees_sum + nees,
+            att_err_max_rad=jnp.maximum(b.att_err_max_rad, att),
+            n=b.n + 1,
+        )
+        return nv, b
+
+    def detect(params, scene, pos_w, quat, vel_w, key):
+        image, crack_cov, _, _ = camera.render(params.camera, scene, pos_w, quat, vel_w, key)
+        if mc.classifier == "cnn":
+            return network.classify_tiles((gdef, state), image, tile_px).reshape(-1)
+        tiles = network.cut_tiles(crack_cov, tile_px)
+        frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
+        return (frac > params.mission.mask_tile_frac).astype(jnp.float32)
+
+    def slow(params, mx, s: loop.SimState, wps: loop.Waypoints, axis=None):
+        c: Captures = s.aux
+        d = s.data
+        i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
+        pos = d.qpos[0:3]
+        rc = params.route
+        if rc.capture_mode == "time":
+            due_lap = s.t_s - c.last_t_s >= rc.capture_interval_s - 1e-3
+        else:
+            due_lap = jnp.linalg.norm(pos - c.last_pos_w) >= rc.capture_spacing_m
+        due_lap = due_lap & c.wp_capture[i]
+        vp = c.wp_fault[i]
+        due_vp = (vp >= 0) & (jnp.linalg.norm(pos - wps.pos_w[i]) < params.mission.revisit_radius_m)
+        due = jnp.where(c.revisit, due_vp, due_lap)
+        fault = jnp.where(c.revisit, vp, -1).astype(jnp.int32)
+        due = due & ~s.done & ~s.diverged
+        key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
+        # Render and classify only at ticks where some world captures: batched, every world renders
+        # then (vmap), but the fault-visit transits and the ticks after all are done cost nothing.
+        any_due = due if axis is None else jax.lax.psum(due.astype(jnp.int32), axis) > 0
+        probs = jax.lax.cond(
+            any_due,
+            lambda: detect(params, c.scene, pos, d.qpos[3:7], d.qvel[0:3], key),
+            lambda: jnp.zeros_like(c.probs[0]),
+        )
+        # The pose the drone believes (the estimate; the truth under the truth switch).
+        est_pos = s.est.nav_pos_w if s.est is not None else pos
+        est_q = s.est.nav_quat if s.est is not None else d.qpos[3:7]
+        m = c.mask.shape[0]
+        slot = jnp.where(c.revisit, jnp.maximum(fault, 0), c.n)
+        fits = slot < m
+        w = due & fits
+        put = lambda buf, v: buf.at[jnp.minimum(slot, m - 1)].set(jnp.where(w, v, buf[jnp.minimum(slot, m - 1)]))  # noqa: E731
+        c = c.replace(
+            n=c.n + (w & ~c.revisit).astype(jnp.int32),
+            overflow=c.overflow + (due & ~fits).astype(jnp.int32),
+            t_s=put(c.t_s, s.t_s),
+            true_pos_w=put(c.true_pos_w, pos),
+            true_quat=put(c.true_quat, d.qpos[3:7]),
+            est_pos_w=put(c.est_pos_w, est_pos),
+            est_quat=put(c.est_quat, est_q),
+            probs=put(c.probs, probs),
+            mask=put(c.mask, True),
+            fault=put(c.fault, fault),
+            last_t_s=jnp.where(due, s.t_s, c.last_t_s),
+            last_pos_w=jnp.where(due, pos, c.last_pos_w),
+        )
+        return s.replace(aux=c)
+
+    if cfg.avoid.law == "off":
+        return loop.Hooks(nav=nav, slow=slow)
+    m_single, _ = airframe.build_model(0, 0, cfg.sim.dt_s)
+    mid, avoid_fn = avoid.make_hooks(cfg.lidar, airframe.quad_body_id(m_single))
+    return loop.Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
+
+
+_HOOKS: dict = {}
+
+
+def _hooks(cfg):
+    key = jax.tree_util.tree_structure(cfg)
+    if key not in _HOOKS:
+        _HOOKS[key] = make_hooks(cfg)
+    return _HOOKS[key]
+
+
+@lru_cache(maxsize=8)
+def _model(weights: str):
+    """The CNN of ``weights`` ('' = default), loaded once per process.
+
+    Loaded eagerly even when first asked for inside a jit trace, so the cached arrays are concrete.
+    """
+    with jax.ensure_compile_time_eval():
+        return network.load_model(weights or None)
+
+
+def n_tiles(cfg) -> tuple[int, int]:
+    """Tiles per image and the tile size (px) of the configured detector."""
+    tile = _model(cfg.mission.weights).tile_px if cfg.mission.classifier == "cnn" else network.TILE_PX
+    nh, nw, _, _ = network.tile_grid(cfg.camera.height_px, cfg.camera.width_px, tile)
+    return nh * nw, tile
+
+
+def _vfov_rad(cam_cfg):
+    f = camera.focal_px(cam_cfg)
+    return 2.0 * jnp.arctan(0.5 * cam_cfg.height_px / f)
+
+
+def _centers(cfg):
+    nt, tile = n_tiles(cfg)
+    return jnp.asarray(network.tile_centers_px(cfg.camera.height_px, cfg.camera.width_px, tile).reshape(-1, 2)), nt
+
+
+def _camera_angles(params):
+    pitch = jax.vmap(lambda p: jnp.deg2rad(p.camera.mount_pitch_deg))(params)
+    vfov = jax.vmap(lambda p: _vfov_rad(p.camera))(params)
+    hfov = jax.vmap(lambda p: jnp.deg2rad(p.camera.hfov_deg))(params)
+    return hfov, vfov, pitch

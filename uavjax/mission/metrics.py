@@ -1,0 +1,107 @@
+"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
+
+    route (planning.plan_inspection)                          per world
+    phase 1: take off -> inspection laps -> home -> land        sim rollout with
+             sensors -> CF + KF -> PID on the estimate          Hooks.nav
+             camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
+             stored with the ESTIMATED pose
+    detections -> points -> faults (localise)
+    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
+             re-imaging each fault at its stand-off viewpoint -> refined faults
+    metrics: coverage, matching to true cracks, estimation errors, flight stats
+
+Everything up to the matching is one jitted function of batched inputs
+(``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
+"""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from uavjax.core import phases
+from uavjax.guidance import avoid
+from uavjax.mission.types import EstBundle
+from uavjax.perception import localise
+
+
+def _np(x):
+    return np.asarray(jax.device_get(x))
+
+
+def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
+    """Per-world metric columns (W,) from :func:`simulate`'s output (host side)."""
+    s1, final = out["state1"], out["final"]
+    m = final.metrics
+    b: EstBundle = final.est
+    scenes = out["scenes"]
+    gate = _np(params.localise.gate_m)
+    cmask = _np(scenes.crack_mask)
+    fmask = _np(out["fault_mask"])
+    cols: dict[str, np.ndarray] = {}
+    before = localise.match_metrics(_np(out["dist_fc"]), fmask, cmask, gate)
+    after = (
+        localise.match_metrics(_np(out["dist_fc_refined"]), fmask, cmask, gate) if "dist_fc_refined" in out else before
+    )
+    for k in (
+        "recall",
+        "precision",
+        "false_alarms",
+        "loc_err_median_m",
+        "loc_err_p95_m",
+        "loc_err_max_m",
+        "n_faults",
+        "n_matched",
+    ):
+        cols[k] = before[k]
+        cols[f"{k}_revisit"] = after[k]
+    method, other = cfg.localise.method, localise.other_method(cfg.localise.method)
+    gate_o = _np(params.localise.other_gate_m)
+    by_other = localise.match_metrics(_np(out["dist_fc_other"]), _np(out["fault_mask_other"]), cmask, gate_o)
+    for k in ("recall", "precision", "false_alarms", "loc_err_median_m", "loc_err_p95_m"):
+        cols[f"{k}_{method}"] = before[k]
+        cols[f"{k}_{other}"] = by_other[k]
+    cols["coverage"] = _np(out["coverage"])
+    cols["unreachable_frac"] = _np(out["unreachable_frac"])
+    cols["coverage_reachable"] = _np(out["coverage_reachable"])
+    cols["collisions"] = _np(m.collisions)
+    cols["min_clearance_m"] = _np(m.min_clearance_m)
+    av = final.avoid
+    if av is not None:
+        cols["collisions"] = cols["collisions"] + _np(av.mover_contacts)
+        cols["mover_collisions"] = _np(av.mover_contacts)
+        cols["min_clearance_m"] = np.minimum(cols["min_clearance_m"], _np(av.mover_clearance_m))
+        cols["time_avoiding_s"] = _np(av.avoid.time_avoiding_s)
+        cols["avoid_engagements"] = _np(av.avoid.engagements)
+    tr = out["traj1"]
+    r = out["routes"]
+    dev_max, dev_mean = avoid.deviation_summary_batch(tr.pos_w, tr.valid, r.pos_w, r.mask)
+    cols["route_dev_max_m"] = _np(dev_max)
+    cols["route_dev_mean_m"] = _np(dev_mean)
+    t1 = _np(s1.metrics.done_time_s)
+    # The fault-visit flight's clock goes on from the inspection flight's end (which ran idle up to one
+    # slow tick after its done time): its flown time is its done time minus that start.
+    t2 = _np(m.done_time_s) - _np(s1.t_s) if "state2" in out else np.zeros_like(t1)
+    cols["inspection_time_s"] = t1
+    cols["mission_time_s"] = t1 + t2
+    cols["finished"] = np.isfinite(t1 + t2)
+    cols["path_length_m"] = _np(m.path_length_m)
+    cols["energy_j"] = _np(m.energy_j)
+    n = np.maximum(_np(b.n), 1)
+    cols["est_pos_rmse_m"] = np.sqrt(_np(b.err_sq_sum) / n)
+    cols["est_pos_max_m"] = _np(b.err_max_m)
+    cols["nees_mean"] = _np(b.nees_sum) / n
+    cols["att_err_max_deg"] = np.rad2deg(_np(b.att_err_max_rad))
+    cols["est_resets"] = _np(b.est.ins.n_resets)
+    s1_err = np.linalg.norm(_np(s1.est.est.pos_w) - _np(s1.data.qpos[:, :3]), axis=-1)
+    cols["est_pos_err_end_inspection_m"] = s1_err
+    cols["diverged"] = _np(final.diverged)
+    home = _np(scenes.home_w)
+    cols["home_error_m"] = np.linalg.norm(_np(final.data.qpos[:, :2]) - home[:, :2], axis=-1)
+    for k, name in enumerate(phases.PHASE_NAMES):
+        cols[f"time_{name}_s"] = _np(m.phase_time_s[:, k])
+    cols["n_captures"] = _np(out["caps1"].n)
+    cols["capture_overflow"] = _np(out["caps1"].overflow)
+    cols["route_overflow"] = _np(out["routes"].overflow)
+    cols["n_laps"] = _np(out["routes"].n_laps)
+    return cols

@@ -1,0 +1,106 @@
+"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
+
+    route (planning.plan_inspection)                          per world
+    phase 1: take off -> inspection laps -> home -> land        sim rollout with
+             sensors -> CF + KF -> PID on the estimate          Hooks.nav
+             camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
+             stored with the ESTIMATED pose
+    detections -> points -> faults (localise)
+    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
+             re-imaging each fault at its stand-off viewpoint -> refined faults
+    metrics: coverage, matching to true cracks, estimation errors, flight stats
+
+Everything up to the matching is one jitted function of batched inputs
+(``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from uavjax.core.config import param
+from uavjax.estimation import estimator
+from uavjax.guidance import planning
+from uavjax.sensing import sensors
+from uavjax.world.scene import Scene
+
+NAV_SOURCES = ("estimate", "truth")
+CLASSIFIERS = ("cnn", "truth_mask")
+
+
+@struct.dataclass
+class MissionConfig:
+    nav_source: str = param("estimate", choices=NAV_SOURCES, static=True, doc="what the controller flies on")
+    classifier: str = param("cnn", choices=CLASSIFIERS, static=True, doc="crack detector: the CNN or the true mask")
+    visit_faults: bool = param(True, static=True, doc="fly the second (fault-visit) phase")
+    max_captures: int = param(256, lo=1, hi=1 << 16, static=True, doc="capture buffer slots per world")
+    mask_tile_frac: float = param(0.002, lo=0.0, hi=1.0, doc="truth_mask detector: crack pixel fraction of a tile")
+    revisit_radius_m: float = param(
+        0.6, lo=0.0, lo_open=True, doc="distance to a viewpoint that triggers re-imaging, m"
+    )
+    coverage_max_gsd_m: float = param(0.025, lo=0.0, lo_open=True, doc="sharpest GSD that counts as covered, m/px")
+    coverage_grid_m: float = param(0.5, lo=0.05, doc="wall grid cell for coverage, m")
+    weights: str = param("", static=True, doc="CNN weights file ('' = the shipped uavjax/perception/cnn/crack_cnn.npz)")
+
+
+@struct.dataclass
+class EstBundle:
+    """Sensor + estimator state of one world, with running error statistics."""
+
+    sens: sensors.SensorState
+    est: estimator.EstimatorState
+    geom: sensors.BuildingGeom
+    key: jax.Array
+    est_pos_w: jax.Array  # (3,) estimated position at the last tick
+    nav_pos_w: jax.Array  # (3,) position the controller used (the estimate, or the truth when flying on truth)
+    nav_quat: jax.Array  # (4,) attitude the controller used
+    err_sq_sum: jax.Array  # () sum of squared position errors, m^2
+    err_max_m: jax.Array  # ()
+    nees_sum: jax.Array  # () position NEES summed over ticks
+    att_err_max_rad: jax.Array  # ()
+    n: jax.Array  # () ticks
+
+
+@struct.dataclass
+class Captures:
+    """Capture buffer of one world (padded; ``n`` used, ``overflow`` dropped)."""
+
+    n: jax.Array  # () int32
+    overflow: jax.Array  # () int32 captures that did not fit
+    t_s: jax.Array  # (M,)
+    true_pos_w: jax.Array  # (M, 3)
+    true_quat: jax.Array  # (M, 4)
+    est_pos_w: jax.Array  # (M, 3)
+    est_quat: jax.Array  # (M, 4)
+    probs: jax.Array  # (M, T) tile crack probabilities
+    mask: jax.Array  # (M,) bool
+    fault: jax.Array  # (M,) int32 fault re-imaged (-1: inspection capture)
+    last_t_s: jax.Array  # () time of the last capture
+    last_pos_w: jax.Array  # (3,) true position at the last capture
+    scene: Scene
+    wp_capture: jax.Array  # (N,) bool, capture waypoints of the route
+    wp_fault: jax.Array  # (N,) int32, fault index of viewpoint waypoints
+    revisit: jax.Array  # () bool: fault-visit phase (slot = fault index) instead of inspection
+
+
+def _empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, revisit: bool) -> Captures:
+    return Captures(
+        n=jnp.array(0, jnp.int32),
+        overflow=jnp.array(0, jnp.int32),
+        t_s=jnp.zeros(m),
+        true_pos_w=jnp.zeros((m, 3)),
+        true_quat=jnp.zeros((m, 4)).at[:, 0].set(1.0),
+        est_pos_w=jnp.zeros((m, 3)),
+        est_quat=jnp.zeros((m, 4)).at[:, 0].set(1.0),
+        probs=jnp.zeros((m, n_tiles)),
+        mask=jnp.zeros(m, bool),
+        fault=jnp.full(m, -1, jnp.int32),
+        last_t_s=jnp.array(-1e9),
+        last_pos_w=jnp.full(3, 1e9),
+        scene=scene,
+        wp_capture=route.capture,
+        wp_fault=route.fault_index,
+        revisit=jnp.array(revisit),
+    )

@@ -1,0 +1,181 @@
+"""Fault localisation: detections -> points -> clustered faults -> matched to the truth.
+
+Two methods (``LocaliseConfig.method``):
+
+* ``drone_position`` (the paper's): a capture with any tile over the threshold
+  reports the UAV's ESTIMATED position at that moment as the fault.
+* ``wall_projection``: each detected tile's centre is back-projected through the
+  camera model from the ESTIMATED pose and intersected with the known building
+  (its boxes), giving a point on the wall.
+
+Points are merged into at most ``F`` faults by greedy leader clustering (the
+most confident unassigned point seeds a cluster of every unassigned point
+within ``cluster_radius_m``; the fault is their confidence-weighted mean).
+Matching to the true cracks (optimal assignment within ``gate_m``, on the
+distance from the fault to the crack polyline) runs on the host with SciPy.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+from scipy.optimize import linear_sum_assignment
+
+from uavjax.core.config import param
+from uavjax.sensing import camera
+from uavjax.world import facade
+from uavjax.world.scene import Scene
+
+METHODS = ("drone_position", "wall_projection")
+
+
+@struct.dataclass
+class LocaliseConfig:
+    method: str = param("wall_projection", choices=METHODS, static=True, doc="how a detection becomes a point")
+    # 0.9: at 0.5 the shipped CNN reports ~1.8 false tiles per rendered frame (models/MODEL_CARD.md).
+    threshold: float = param(0.9, lo=0.0, hi=1.0, doc="tile crack probability that counts as a detection")
+    cluster_radius_m: float = param(2.0, lo=0.0, lo_open=True, doc="detections closer than this merge, m")
+    gate_m: float = param(1.5, lo=0.0, lo_open=True, doc="max fault-to-crack distance of a match, m")
+    # The other method is scored too, from the same captures (columns ``<metric>_<method>``, before
+    # the revisit); drone_position reports the drone, ~route.buffer_m (4 m) off the wall.
+    other_gate_m: float = param(6.0, lo=0.0, lo_open=True, doc="gate_m of the other method's columns, m")
+    min_votes: float = param(1.0, lo=1.0, doc="detections a cluster needs to become a fault")
+    refine_radius_m: float = param(1.0, lo=0.0, lo_open=True, doc="revisit detections this close refine a fault, m")
+
+
+def other_method(method: str) -> str:
+    """The localisation method that is not ``method``."""
+    return next(m for m in METHODS if m != method)
+
+
+def tile_rays(cam_cfg, pos_w, quat_wxyz, centers_px):
+    """World ray directions (N, 3) through tile centres ``centers_px (N, 2)`` from a pose."""
+    return camera.pixel_ray(cam_cfg, pos_w, quat_wxyz, centers_px[:, 0], centers_px[:, 1])
+
+
+def project_to_building(scene: Scene, origin_w, dir_w):
+    """Hit points (N, 3) of rays on the known building walls and whether they hit one (N,)."""
+    bare = scene.replace(
+        obs_box_mask=jnp.zeros_like(scene.obs_box_mask), obs_cyl_mask=jnp.zeros_like(scene.obs_cyl_mask)
+    )
+    hit = camera.raycast(bare, origin_w, dir_w)
+    return hit.point_w, hit.code >= 0
+
+
+def detection_points(cfg: LocaliseConfig, cam_cfg, scene: Scene, probs, est_pos_w, est_quat, cap_mask, centers_px):
+    """Candidate fault points of one world's captures.
+
+    Args:
+      probs: (M, T) tile crack probabilities of M captures with T tiles each.
+      est_pos_w (M, 3), est_quat (M, 4): ESTIMATED poses at the captures.
+      cap_mask: (M,) valid captures.
+      centers_px: (T, 2) tile centres, px.
+
+    Returns:
+      points_w (M*T, 3), weight (M*T,) (the probability, 0 where no detection).
+    """
+    det = (probs > cfg.threshold) & cap_mask[:, None]
+    if cfg.method == "drone_position":
+        any_det = jnp.any(det, axis=1)
+        pts = jnp.repeat(est_pos_w[:, None, :], probs.shape[1], axis=1)
+        w = jnp.where(any_det, jnp.max(jnp.where(det, probs, 0.0), axis=1), 0.0)
+        # One point per capture: keep it on the first tile, zero weight on the others.
+        first = jnp.arange(probs.shape[1]) == 0
+        w = jnp.where(first[None, :], w[:, None], 0.0)
+        return pts.reshape(-1, 3), w.reshape(-1)
+    dirs = jax.vmap(lambda p, q: tile_rays(cam_cfg, p, q, centers_px))(est_pos_w, est_quat)  # (M,T,3)
+    pts, ok = jax.vmap(lambda o, d: project_to_building(scene, o, d))(est_pos_w, dirs)
+    w = jnp.where(det & ok, probs, 0.0)
+    return pts.reshape(-1, 3), w.reshape(-1)
+
+
+def cluster(points_w, weight, radius_m, n_faults: int, min_votes):
+    """Greedy leader clustering of weighted points into at most ``n_faults`` faults.
+
+    Returns:
+      faults_w (F, 3), confidence (F,) (max member weight), votes (F,), mask (F,),
+      weight (F,) (summed member weight, what :func:`refine` pools the revisit with).
+    """
+
+    def body(free, _):
+        w_free = jnp.where(free, weight, 0.0)
+        seed = jnp.argmax(w_free)
+        ok = w_free[seed] > 0
+        near = free & (weight > 0) & (jnp.linalg.norm(points_w - points_w[seed], axis=-1) <= radius_m)
+        wm = jnp.where(near, weight, 0.0)
+        center = jnp.sum(wm[:, None] * points_w, 0) / jnp.maximum(jnp.sum(wm), 1e-12)
+        votes = jnp.sum(near)
+        return free & ~near, (center, jnp.max(wm), votes, ok & (votes >= min_votes), jnp.sum(wm))
+
+    _, (faults, conf, votes, mask, wsum) = jax.lax.scan(body, weight > 0, None, n_faults)
+    return faults, conf, votes, mask, wsum
+
+
+def refine(cfg: LocaliseConfig, faults_w, fault_mask, fault_weight, points_w, weight, owner):
+    """Refine each fault with its revisit detections, pooled with the inspection's.
+
+    ``owner (P,)`` is the fault index each revisit point belongs to (-1: none);
+    ``fault_weight (F,)`` the summed weight of the inspection detections behind each
+    fault (:func:`cluster`). A fault with revisit points within ``refine_radius_m``
+    moves to the weighted mean of all its detections, inspection and revisit alike;
+    otherwise it stays. (Moving to the revisit points alone made the error worse:
+    their poses come from one hover, so their estimate errors do not average out.)
+    """
+    f = faults_w.shape[0]
+    own = owner[None, :] == jnp.arange(f)[:, None]  # (F,P)
+    near = jnp.linalg.norm(points_w[None] - faults_w[:, None], axis=-1) <= cfg.refine_radius_m
+    wm = jnp.where(own & near, weight[None], 0.0)
+    tot = jnp.sum(wm, 1)
+    w0 = jnp.where(fault_mask, fault_weight, 0.0)
+    pooled = w0[:, None] * faults_w + jnp.sum(wm[..., None] * points_w[None], 1)
+    new = pooled / jnp.maximum(w0 + tot, 1e-12)[:, None]
+    return jnp.where(((tot > 0) & fault_mask)[:, None], new, faults_w)
+
+
+def fault_crack_distances(scene: Scene, faults_w):
+    """(F, C) distance (m) from each fault to each true crack polyline (inf for absent cracks)."""
+    pts, valid = facade.crack_polyline_w(scene)
+    if pts.shape[0] == 0:
+        return jnp.zeros((faults_w.shape[0], 0))
+    d = jax.vmap(lambda p: jax.vmap(lambda c, v: facade.point_polyline_distance(p, c, v))(pts, valid))(faults_w)
+    return jnp.where(scene.crack_mask[None, :], d, jnp.inf)
+
+
+def match_metrics(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.ndarray, gate_m: np.ndarray) -> dict:
+    """Per-world match metrics from batched distances ``(W, F, C)`` (host side, SciPy).
+
+    Returns columns (W,): recall, precision, false_alarms, n_faults, n_matched,
+    loc_err_median_m, loc_err_p95_m, loc_err_max_m (NaN where undefined).
+    """
+    w = dist_fc.shape[0]
+    out = {k: np.full(w, np.nan) for k in ("recall", "precision", "loc_err_median_m", "loc_err_p95_m", "loc_err_max_m")}
+    out["false_alarms"] = np.zeros(w, np.int64)
+    out["n_faults"] = np.zeros(w, np.int64)
+    out["n_matched"] = np.zeros(w, np.int64)
+    gate = np.broadcast_to(np.asarray(gate_m, float), (w,))
+    for i in range(w):
+        fi = np.nonzero(fault_mask[i])[0]
+        ci = np.nonzero(crack_mask[i])[0]
+        nf, nc = len(fi), len(ci)
+        matched = np.zeros(0)
+        if nf and nc:
+            cost = dist_fc[i][np.ix_(fi, ci)]
+            big = 1e6
+            c = np.where(np.isfinite(cost) & (cost <= gate[i]), cost, big)
+            r, k = linear_sum_assignment(c)
+            good = c[r, k] < big
+            matched = cost[r[good], k[good]]
+        out["n_faults"][i] = nf
+        out["n_matched"][i] = len(matched)
+        out["false_alarms"][i] = nf - len(matched)
+        if nc:
+            out["recall"][i] = len(matched) / nc
+        if nf:
+            out["precision"][i] = len(matched) / nf
+        if len(matched):
+            out["loc_err_median_m"][i] = np.median(matched)
+            out["loc_err_p95_m"][i] = np.percentile(matched, 95)
+            out["loc_err_max_m"][i] = np.max(matched)
+    return out

@@ -1,0 +1,534 @@
+"""The batched closed loop: ``lax`` loops over steps, ``vmap`` over worlds.
+
+Three nested rates, by construction rather than by branching:
+
+    slow tick  (``slow_hz``, e.g. 2 Hz): record the trajectory; camera captures
+      control tick (``ctrl_hz``, e.g. 50 Hz): navigation state, waypoint follower,
+                    position PID, velocity loop
+        physics step (``1/dt_s``, e.g. 500 Hz): attitude + rate loops, mixer,
+                    drag, ``mjx.step``
+
+The slow-tick loop is a ``lax.while_loop`` that stops when every world is done
+(or at ``max_time_s``); a world that is done idles with its motors off. A
+world whose state goes non-finite (or leaves the flight envelope) is frozen at
+its last good state and flagged ``diverged``; no operation mixes worlds, so it
+cannot poison the others.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from uavjax.core.config import ConfigError, param
+from uavjax.core.phases import LAND
+from uavjax.vehicle import airframe, control
+
+FLOOR = airframe.FLOOR_GEOM
+
+
+@struct.dataclass
+class SimConfig:
+    """Loop rates and horizon (static: they set shapes and compiled code)."""
+
+    dt_s: float = param(0.002, lo=1e-4, hi=0.01, static=True, doc="physics step, s (500 Hz)")
+    ctrl_hz: float = param(50.0, lo=1.0, static=True, doc="outer control rate, Hz")
+    slow_hz: float = param(0.5, lo=0.01, static=True, doc="camera tick rate, Hz (captures happen on these ticks)")
+    record_hz: float = param(10.0, lo=0.01, static=True, doc="trajectory record / lidar scan rate, Hz")
+    max_time_s: float = param(600.0, lo=0.0, lo_open=True, static=True, doc="mission horizon, s")
+    contacts: bool = param(True, static=True, doc="MJX contact dynamics on (collisions are physical)")
+
+    def check(self, path: str = "") -> None:
+        p = f"{path}." if path else ""
+        sub = 1.0 / (self.ctrl_hz * self.dt_s)
+        if abs(sub - round(sub)) > 1e-6:
+            raise ConfigError(f"{p}ctrl_hz: 1/(ctrl_hz*dt_s) must be an integer, got {sub:g}")
+        per = self.ctrl_hz / self.record_hz
+        if abs(per - round(per)) > 1e-6:
+            raise ConfigError(f"{p}record_hz: ctrl_hz/record_hz must be an integer, got {per:g}")
+        per = self.record_hz / self.slow_hz
+        if abs(per - round(per)) > 1e-6:
+            raise ConfigError(f"{p}slow_hz: record_hz/slow_hz must be an integer, got {per:g}")
+
+    @property
+    def n_sub(self) -> int:
+        return round(1.0 / (self.ctrl_hz * self.dt_s))
+
+    @property
+    def n_ctrl_per_slow(self) -> int:
+        return round(self.ctrl_hz / self.slow_hz)
+
+    @property
+    def n_rec_per_slow(self) -> int:
+        return round(self.record_hz / self.slow_hz)
+
+    @property
+    def n_slow(self) -> int:
+        return int(-(-self.max_time_s * self.slow_hz // 1))
+
+
+@struct.dataclass
+class FollowConfig:
+    """Waypoint follower (per world)."""
+
+    accept_m: float = param(
+        2.0, lo=0.0, lo_open=True, doc="pass-through waypoint acceptance radius (carrot distance), m"
+    )
+    precise_m: float = param(0.15, lo=0.0, lo_open=True, doc="acceptance radius at hover/final waypoints, m")
+    hover_m: float = param(
+        0.5,
+        lo=0.0,
+        lo_open=True,
+        doc="acceptance radius at hover waypoints (fault viewpoints), m; hover time accumulates while inside",
+    )
+    precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
+    land_radius_m: float = param(
+        0.3, lo=0.0, lo_open=True, doc="landing: descend only within this horizontal distance of the pad, m"
+    )
+    touchdown_m: float = param(
+        0.1,
+        lo=0.0,
+        lo_open=True,
+        doc="landing: landed (motors off) once this close above the final waypoint's height and slow, m",
+    )
+    max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
+    max_range_m: float = param(2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m")
+    max_angvel_rad_s: float = param(40.0, lo=0.0, lo_open=True, doc="body rate that flags divergence, rad/s")
+
+
+@struct.dataclass
+class Waypoints:
+    """A padded waypoint list for one world (leading ``(W,)`` axis when batched)."""
+
+    pos_w: jax.Array  # (N, 3) m
+    yaw_rad: jax.Array  # (N,) rad, camera (body +x) heading
+    hover_s: jax.Array  # (N,) s, hold time at the waypoint (0: pass through)
+    phase: jax.Array  # (N,) int32, mission phase label
+    mask: jax.Array  # (N,) bool
+
+    @classmethod
+    def from_list(cls, pos_w, yaw_rad=None, hover_s=None, phase=None, n_max=None):
+        pos_w = jnp.asarray(pos_w, jnp.float32)
+        n = pos_w.shape[0]
+        n_max = n if n_max is None else n_max
+        pad = lambda a, v: jnp.concatenate([a, jnp.full((n_max - n,) + a.shape[1:], v, a.dtype)])  # noqa: E731
+        yaw = jnp.zeros(n) if yaw_rad is None else jnp.asarray(yaw_rad, jnp.float32)
+        hov = jnp.zeros(n) if hover_s is None else jnp.asarray(hover_s, jnp.float32)
+        ph = jnp.ones(n, jnp.int32) if phase is None else jnp.asarray(phase, jnp.int32)
+        return cls(
+            pos_w=pad(pos_w, 0.0),
+            yaw_rad=pad(yaw, 0.0),
+            hover_s=pad(hov, 0.0),
+            phase=pad(ph, 0),
+            mask=pad(jnp.ones(n, bool), False),
+        )
+
+
+@struct.dataclass
+class Nav:
+    """What the controller believes (truth or the estimator's output)."""
+
+    pos_w: jax.Array  # (3,) m
+    vel_w: jax.Array  # (3,) m/s
+    quat_wxyz: jax.Array  # (4,) body->world
+    angvel_b: jax.Array  # (3,) rad/s
+
+
+@struct.dataclass
+class Metrics:
+    """Per-world accumulators."""
+
+    path_length_m: jax.Array  # ()
+    energy_j: jax.Array  # ()
+    collisions: jax.Array  # () int32, contact onsets with anything but the floor
+    in_contact: jax.Array  # () bool
+    min_clearance_m: jax.Array  # () hull surface to nearest building/obstacle geom
+    phase_time_s: jax.Array  # (6,) time spent in each phase label
+    done_time_s: jax.Array  # () time the last waypoint was reached (inf if never)
+
+
+@struct.dataclass
+class SimState:
+    data: mjx.Data
+    ctrl: control.ControlState
+    wp_idx: jax.Array  # () int32
+    hold_s: jax.Array  # () time held at the current waypoint
+    t_s: jax.Array  # ()
+    done: jax.Array  # () bool
+    diverged: jax.Array  # () bool
+    metrics: Metrics
+    tick: jax.Array  # () int32, control ticks since the start
+    acc_mean: jax.Array  # (6,) mean qacc (linear world, angular body) over the last control tick
+    est: Any = None  # estimator state (Hooks.nav), if any
+    avoid: Any = None  # avoidance / lidar state (Hooks.avoid, Hooks.mid), if any
+    aux: Any = None  # slow-stage state (Hooks.slow: capture buffer), if any
+
+
+@struct.dataclass
+class Trajectory:
+    """Downsampled record (one row per slow tick)."""
+
+    t_s: jax.Array  # (T,)
+    pos_w: jax.Array  # (T, 3)
+    vel_w: jax.Array  # (T, 3)
+    quat_wxyz: jax.Array  # (T, 4)
+    target_w: jax.Array  # (T, 3)
+    est_pos_w: jax.Array  # (T, 3) position the drone believed (truth when flying on truth)
+    phase: jax.Array  # (T,) int32
+    valid: jax.Array  # (T,) bool (False after the loop stopped)
+
+
+def truth_nav(d: mjx.Data) -> Nav:
+    return Nav(pos_w=d.qpos[0:3], vel_w=d.qvel[0:3], quat_wxyz=d.qpos[3:7], angvel_b=d.qvel[3:6])
+
+
+def init_state(mx: mjx.Model, home_w: jax.Array) -> SimState:
+    """A world at rest on the ground at ``home_w`` (3,)."""
+    d = mjx.make_data(mx)
+    qpos = d.qpos.at[0:3].set(home_w + jnp.array([0.0, 0.0, airframe.COLLISION_RADIUS_M]))
+    d = d.replace(qpos=qpos)
+    inf = jnp.array(jnp.inf)
+    return SimState(
+        data=d,
+        ctrl=control.ControlState.zeros(),
+        wp_idx=jnp.array(0, jnp.int32),
+        hold_s=jnp.array(0.0),
+        t_s=jnp.array(0.0),
+        done=jnp.array(False),
+        diverged=jnp.array(False),
+        metrics=Metrics(
+            path_length_m=jnp.array(0.0),
+            energy_j=jnp.array(0.0),
+            collisions=jnp.array(0, jnp.int32),
+            in_contact=jnp.array(False),
+            min_clearance_m=inf,
+            phase_time_s=jnp.zeros(6),
+            done_time_s=inf,
+        ),
+        tick=jnp.array(0, jnp.int32),
+        acc_mean=jnp.zeros(6),
+    )
+
+
+def _box_sdf(p, center, half):
+    q = jnp.abs(p - center) - half
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+
+
+def clearance_m(mx: mjx.Model, pos_w: jax.Array, n_boxes: int, n_cyls: int) -> jax.Array:
+    """Hull-surface distance (m) from the drone at ``pos_w`` to the nearest static geom (not the floor)."""
+    first = airframe.FIRST_BOX_GEOM
+    nb = n_boxes
+    pos, size = mx.geom_pos, mx.geom_size
+    d_box = _box_sdf(pos_w, pos[first : first + nb], size[first : first + nb])
+    dist = jnp.min(d_box) if nb else jnp.inf
+    if n_cyls:
+        c0 = first + nb
+        cp, cs = pos[c0 : c0 + n_cyls], size[c0 : c0 + n_cyls]
+        radial = jnp.linalg.norm(pos_w[:2] - cp[:, :2], axis=-1) - cs[:, 0]
+        axial = jnp.abs(pos_w[2] - cp[:, 2]) - cs[:, 1]
+        q = jnp.stack([radial, axial], -1)
+        d_cyl = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+        dist = jnp.minimum(dist, jnp.min(d_cyl))
+    return dist - airframe.COLLISION_RADIUS_M
+
+
+def hull_contact(d: mjx.Data, hull_geom: int) -> jax.Array:
+    """True when the hull touches any geom other than the floor."""
+    c = d._impl.contact
+    if c.dist.shape[0] == 0:
+        return jnp.array(False)
+    g1, g2 = c.geom[:, 0], c.geom[:, 1]
+    other = jnp.where(g1 == hull_geom, g2, g1)
+    touch = ((g1 == hull_geom) | (g2 == hull_geom)) & (other != FLOOR) & (c.dist < 0)
+    return jnp.any(touch)
+
+
+def physics_step(mx: mjx.Model, d: mjx.Data, thrust_n: jax.Array, drag_n_s_m: jax.Array, body: int):
+    """Apply rotor commands (4,) N and linear drag, advance one ``mjx.step``."""
+    drag_f = -drag_n_s_m * d.qvel[0:3]
+    xfrc = d.xfrc_applied.at[body, 0:3].set(drag_f)
+    return mjx.step(mx, d.replace(ctrl=thrust_n, xfrc_applied=xfrc))
+
+
+def _finite_tree(tree) -> jax.Array:
+    leaves = [
+        jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return jnp.all(jnp.stack(leaves))
+
+
+@struct.dataclass
+class Hooks:
+    """Optional stages plugged into the loop (all static Python callables; None = absent).
+
+    nav(params, state, d, tick, acc_mean) -> (Nav, state)     at every control tick (estimator); acc_mean (6,)
+                                                             is qacc averaged over the last tick (what an IMU's
+                                                             delta-velocity output reports, free of aliasing)
+    avoid(params, state, nav, vel_sp_w, target_w, dt) -> (vel_sp_w, state, skip)   at every control tick;
+                                                             skip () bool: the pass-through target is blocked,
+                                                             go on to the next waypoint
+    mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
+    slow(params, mx, s: SimState, wps, axis) -> SimState     at every slow tick (e.g. camera capture); axis: the
+                                                             vmapped worlds' axis name (None unbatched), for
+                                                             skipping work no world needs this tick
+    """
+
+    nav: Any = struct.field(pytree_node=False, default=None)
+    avoid: Any = struct.field(pytree_node=False, default=None)
+    mid: Any = struct.field(pytree_node=False, default=None)
+    slow: Any = struct.field(pytree_node=False, default=None)
+
+
+def _attitude_for_inner(q_true0, q_nav, q_true):
+    """Attitude the inner loop sees: the truth carrying the tick's estimation error.
+
+    Between control ticks the estimate is propagated by the (here ideal) gyro, so
+    its error w.r.t. the truth stays the one of the last estimator update.
+    """
+    r_err = control.quat_to_rot(q_true0).T @ control.quat_to_rot(q_nav)
+    return control.quat_to_rot(q_true) @ r_err
+
+
+def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
+    """Planned yaw (rad) at the route point nearest ``pos_w`` (3,) m, on the ``back`` segments before target ``i``.
+
+    The target is a carrot up to ``accept_m`` ahead; taking its yaw would turn the camera early
+    by the carrot's angle on every corner arc (~45 deg at a 3 m carrot on a 4 m radius).
+    """
+    k = jnp.maximum(i - back + jnp.arange(back), 0)  # segment starts (back,)
+    a, b = wps.pos_w[k], wps.pos_w[jnp.minimum(k + 1, i)]
+    ab = b - a
+    t = jnp.clip(jnp.sum((pos_w - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-9), 0.0, 1.0)
+    dist = jnp.linalg.norm(a + t[:, None] * ab - pos_w, axis=-1)
+    j = jnp.argmin(dist)
+    ya, yb = wps.yaw_rad[k[j]], wps.yaw_rad[jnp.minimum(k[j] + 1, i)]
+    return control.wrap_pi(ya + t[j] * control.wrap_pi(yb - ya))
+
+
+def make_rollout(
+    cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None, axis=None
+):
+    """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
+
+    ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the
+    per-world config tree with ``control`` and ``follow`` sections (and what the
+    hooks read). ``axis``: the name of the ``vmap`` axis over worlds, if any (given to the slow hook).
+    """
+    hooks = Hooks() if hooks is None else hooks
+    sim: SimConfig = cfg.sim
+    dt = sim.dt_s
+    dt_c = dt * sim.n_sub
+    n_boxes = 3 + n_obs_boxes
+
+    def ctrl_tick(mx, params, wps: Waypoints, s: SimState) -> SimState:
+        cc, fc = params.control, params.follow
+        d0 = s.data
+        truth = truth_nav(d0)
+        if hooks.nav is None:
+            nav, est = truth, s.est
+        else:
+            nav, est = hooks.nav(params, s.est, d0, s.tick, s.acc_mean)
+        n = jnp.sum(wps.mask)
+        i = jnp.minimum(s.wp_idx, n - 1)
+        target = wps.pos_w[i]
+        is_last = i >= n - 1
+        hover = (wps.hover_s[i] > 0) & ~is_last
+        precise = hover | is_last
+        dist = jnp.linalg.norm(nav.pos_w - target)
+        speed = jnp.linalg.norm(nav.vel_w)
+        slow = speed < fc.precise_speed_m_s
+        radius = jnp.where(hover, fc.hover_m, fc.precise_m)
+        # Landing (a last waypoint labelled planning.LAND): hold the altitude until above the pad, then
+        # descend; landed (motors off) once low and slow vertically, wherever the drone is then. No
+        # sideways push on the ground: that tipped drones over when the estimate jittered by more
+        # than the precise radius.
+        landing = is_last & (wps.phase[i] == LAND)
+        touchdown = (nav.pos_w[2] - target[2] < fc.touchdown_m) & (jnp.abs(nav.vel_w[2]) < fc.precise_speed_m_s)
+        off_pad = jnp.linalg.norm(nav.pos_w[:2] - target[:2]) >= fc.land_radius_m
+        target = jnp.where(landing & off_pad, target.at[2].set(jnp.maximum(target[2], nav.pos_w[2])), target)
+        reached = jnp.where(landing, touchdown, jnp.where(precise, (dist < radius) & slow, dist < fc.accept_m))
+        # At a hover waypoint the time inside accumulates (an estimate that jitters by a few
+        # decimetres near a wall leaves the radius now and then); elsewhere it must be unbroken.
+        hold = jnp.where(reached, s.hold_s + dt_c, jnp.where(hover, s.hold_s, 0.0))
+        complete = reached & (hold >= wps.hover_s[i])
+        done_now = complete & is_last & ~s.done
+        wp_idx = jnp.where(complete & ~is_last, s.wp_idx + 1, s.wp_idx)
+        hold = jnp.where(wp_idx != s.wp_idx, 0.0, hold)
+        done = s.done | done_now
+
+        vel_sp, cst = control.position_pid(cc, s.ctrl, nav.pos_w, nav.vel_w, target, jnp.zeros(3), dt_c)
+        avoid = s.avoid
+        if hooks.avoid is not None:
+            vel_sp, avoid, skip = hooks.avoid(params, s.avoid, nav, vel_sp, target, dt_c)
+            wp_idx = jnp.where(skip & ~precise & ~is_last & ~complete, wp_idx + 1, wp_idx)
+        yaw_sp = route_yaw(wps, i, nav.pos_w)
+        att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, yaw_sp, dt_c)
+
+        def phys(carry, _):
+            d, energy, contact_steps, acc_sum = carry
+            dn = truth_nav(d)
+            rot = _attitude_for_inner(truth.quat_wxyz, nav.quat_wxyz, dn.quat_wxyz)
+            f = control.attitude_rate_control(cc, att_cmd, rot, dn.angvel_b)
+            # Motors off once done; also once diverged: the world is frozen (its step is thrown away),
+            # and stepping it on its runaway commands slowed the whole vmapped batch about tenfold
+            # (test_absurd_gains...: 4 worlds, one diverged, 24 s: 528 s, now 47 s with the compile;
+            # the mechanism inside MJX not traced).
+            f = jnp.where(done | s.diverged, 0.0, f)
+            d = physics_step(mx, d, f, cc.drag_n_s_m, quad_body)
+            energy = energy + airframe.rotor_power_w(d.act) * dt
+            contact_steps = contact_steps | hull_contact(d, hull_geom)
+            return (d, energy, contact_steps, acc_sum + d.qacc[0:6]), None
+
+        carry0 = (d0, s.metrics.energy_j, jnp.array(False), jnp.zeros(6))
+        (d1, energy, touching, acc_sum), _ = jax.lax.scan(phys, carry0, None, sim.n_sub)
+
+        p1 = d1.qpos[0:3]
+        bad = ~_finite_tree((d1.qpos, d1.qvel, d1.act))
+        bad = bad | (jnp.linalg.norm(d1.qvel[0:3]) > fc.max_speed_m_s)
+        bad = bad | (jnp.linalg.norm(p1 - wps.pos_w[0]) > fc.max_range_m)
+        bad = bad | (jnp.linalg.norm(d1.qvel[3:6]) > fc.max_angvel_rad_s)
+        upside_down = control.quat_to_rot(d1.qpos[3:7])[2, 2] < 0.0
+        bad = bad | (upside_down & (p1[2] > airframe.COLLISION_RADIUS_M + 0.5))
+        diverged = s.diverged | bad
+        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, b, a), new, old)  # noqa: E731
+        d1 = keep(d1, d0)
+        m = s.metrics
+        phase = wps.phase[i]
+        clear = clearance_m(mx, d1.qpos[0:3], n_boxes, n_obs_cyls)
+        metrics = Metrics(
+            path_length_m=m.path_length_m + jnp.where(diverged, 0.0, jnp.linalg.norm(d1.qpos[0:3] - truth.pos_w)),
+            energy_j=jnp.where(diverged, m.energy_j, energy),
+            collisions=m.collisions + (touching & ~m.in_contact & ~diverged).astype(jnp.int32),
+            in_contact=touching,
+            min_clearance_m=jnp.minimum(m.min_clearance_m, jnp.where(diverged, jnp.inf, clear)),
+            phase_time_s=m.phase_time_s.at[phase].add(jnp.where(done | diverged, 0.0, dt_c)),
+            done_time_s=jnp.where(done_now, s.t_s + dt_c, m.done_time_s),
+        )
+        return s.replace(
+            data=d1,
+            ctrl=keep(cst, s.ctrl),
+            wp_idx=wp_idx,
+            hold_s=hold,
+            t_s=s.t_s + dt_c,
+            done=done,
+            diverged=diverged,
+            metrics=metrics,
+            est=keep(est, s.est),
+            avoid=keep(avoid, s.avoid),
+            tick=s.tick + 1,
+            acc_mean=jnp.where(diverged, s.acc_mean, acc_sum / sim.n_sub),
+        )
+
+    n_rec = sim.n_rec_per_slow
+    n_ctrl = sim.n_ctrl_per_slow // n_rec
+
+    def rollout(mx, params, wps: Waypoints, state: SimState):
+        n_slow = sim.n_slow
+        t_all = n_slow * n_rec
+        traj0 = Trajectory(
+            t_s=jnp.zeros(t_all),
+            pos_w=jnp.zeros((t_all, 3)),
+            vel_w=jnp.zeros((t_all, 3)),
+            quat_wxyz=jnp.zeros((t_all, 4)),
+            target_w=jnp.zeros((t_all, 3)),
+            est_pos_w=jnp.zeros((t_all, 3)),
+            phase=jnp.zeros(t_all, jnp.int32),
+            valid=jnp.zeros(t_all, bool),
+        )
+
+        def cond(c):
+            k, s, _ = c
+            return (k < n_slow) & ~(s.done | s.diverged)
+
+        def rec_tick(s, _):
+            s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x), s)
+            if hooks.mid is not None:
+                s = s.replace(avoid=hooks.mid(params, mx, s.data, s.avoid, s.tick))
+            d = s.data
+            i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
+            est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
+            row = Trajectory(
+                t_s=s.t_s,
+                pos_w=d.qpos[0:3],
+                vel_w=d.qvel[0:3],
+                quat_wxyz=d.qpos[3:7],
+                target_w=wps.pos_w[i],
+                est_pos_w=est_pos,
+                phase=wps.phase[i],
+                valid=jnp.array(True),
+            )
+            return s, row
+
+        def body(c):
+            k, s, tr = c
+            s, rows = jax.lax.scan(rec_tick, s, None, n_rec)
+            if hooks.slow is not None:
+                s = hooks.slow(params, mx, s, wps, axis)
+            tr = jax.tree_util.tree_map(lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 0), tr, rows)
+            return k + 1, s, tr
+
+        _, state, traj = jax.lax.while_loop(cond, body, (jnp.array(0), state, traj0))
+        return state, traj
+
+    return rollout
+
+
+@struct.dataclass
+class Worlds:
+    """A batch of worlds ready to fly: the shared C model and the per-world MJX model."""
+
+    mx: mjx.Model  # batched: per-world geom fields have a leading (W,) axis
+    in_axes: mjx.Model = struct.field(pytree_node=False)
+    ids: tuple = struct.field(pytree_node=False)  # (hull_geom, quad_body, n_obs_boxes, n_obs_cyls)
+    mx_single: mjx.Model = struct.field(pytree_node=False)
+
+
+def build_worlds(cfg, scenes) -> Worlds:
+    """Per-world MJX models for batched ``scenes`` under ``cfg`` (root config)."""
+    nb, nc = cfg.scene.n_obstacle_boxes, cfg.scene.n_obstacle_cyls
+    m, mx = airframe.build_model(nb, nc, cfg.sim.dt_s, cfg.sim.contacts)
+    mxb, axes = airframe.world_models(mx, scenes)
+    ids = (airframe.hull_geom_id(m), airframe.quad_body_id(m), nb, nc)
+    return Worlds(mx=mxb, in_axes=axes, ids=ids, mx_single=mx)
+
+
+def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
+    """Batched rest states at ``home_w`` (W, 3)."""
+    return jax.vmap(init_state, in_axes=(None, 0))(worlds.mx_single, home_w)
+
+
+_JIT_CACHE: dict = {}
+WORLD_AXIS = "worlds"  # the name of fly's vmap axis over worlds
+
+
+def _like_batch(tree, like: jax.Array):
+    """``tree`` with strong dtypes, committed to ``like``'s (a batched array's) placement.
+
+    Whatever made the waypoints and the state (``initial_states``, a jitted preparation, an earlier
+    flight), they then reach the rollout with the same avals, shardings and commitment, so the
+    rollout compiles once for the inspection and the fault-visit flights (weak types, a replicated
+    placement, or uncommitted route arrays beside committed visit arrays each add a signature).
+    """
+
+    def strong(a):
+        return jax.lax.convert_element_type(a, a.dtype) if getattr(jax.typeof(a), "weak_type", False) else a
+
+    tree = jax.tree_util.tree_map(strong, tree)
+    sharding = getattr(like, "sharding", None)
+    return tree if sharding is None else jax.device_put(tree, sharding)
+
+
+def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks | None = None):
+    """Batched rollout, compiled once per static config. Returns ``(SimState, Trajectory)``."""
+    hooks = Hooks() if hooks is None else hooks
+    key = (cfg.sim, jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(state), worlds.ids, hooks)
+    if key not in _JIT_CACHE:
+        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, axis=WORLD_AXIS)
+        _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0), axis_name=WORLD_AXIS))
+    wps, state = _like_batch((wps, state), wps.mask)
+    return _JIT_CACHE[key](worlds.mx, params, wps, state)
