@@ -13,6 +13,7 @@ import pytest
 
 from uavjax.cli import cnn
 from uavjax.perception.cnn import dataset, evaluation, network, training
+from uavjax.world import facade
 
 # Held-out accuracy the shipped weights must reach on fresh rendered tiles (no motion blur, so the
 # test compiles quickly). models/MODEL_CARD.md gives the full-size figure (94.8% on 2637 labelled
@@ -141,7 +142,7 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
 def test_material_mix_keys_set_the_brick_share():
     """The training-only mix draws the asked share of brick worlds from distinct keys; without it
     about a quarter of the worlds are brick (walls.wall_look's mix, kept for the mission)."""
-    brick = network.walls.KINDS.index("brick")
+    brick = facade.KINDS.index("brick")
     key = jax.random.PRNGKey(5)
     for frac in (0.0, 0.5, 1.0):
         keys = dataset.material_mix_keys(key, 64, frac)

@@ -369,8 +369,8 @@ def test_four_host_devices_give_the_same_table(tiny):
     f, ref, table = tiny
     out = ref.parent / "dev4"
     code = (
-        "import jax, sys; from uavjax import sweep; assert len(jax.devices()) == 4, jax.devices();"
-        f"sweep.run_sweep({str(f)!r}, {str(out)!r}, chunk=4, progress=False, recording=False)"
+        "import jax, sys; from uavjax.experiments import runner; assert len(jax.devices()) == 4, jax.devices();"
+        f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=4, progress=False, recording=False)"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=900)
@@ -406,9 +406,10 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
         port = s.getsockname()[1]
     out = tmp_path / "two"
     code = (
-        f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission; from uavjax import sweep;"
-        f"sweep.init_distributed('localhost:{port},2,' + sys.argv[1]);"
-        f"sweep.run_sweep({str(f)!r}, {str(out)!r}, chunk=1, progress=False, fn=fake_mission.run_batch,"
+        f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
+        "from uavjax.experiments import runner;"
+        f"runner.init_distributed('localhost:{port},2,' + sys.argv[1]);"
+        f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=1, progress=False, fn=fake_mission.run_batch,"
         " recording=False, make_plots=False)"
     )
     env = dict(os.environ, JAX_PLATFORMS="cpu")

@@ -32,6 +32,7 @@ from uavjax.mission.types import Captures, _empty_captures
 from uavjax.perception import localise
 from uavjax.sensing import lidar
 from uavjax.sim import loop
+from uavjax.vehicle import control
 from uavjax.world import obstacles
 from uavjax.world.scene import Scene
 
@@ -114,7 +115,7 @@ def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
     hfov, vfov, pitch = _camera_angles(params)
 
     def cov(p, scene, c, h, v, pi):
-        yaw = jax.vmap(loop.control.yaw_of)(c.true_quat)
+        yaw = jax.vmap(control.yaw_of)(c.true_quat)
         r = coverage.coverage(
             scene,
             c.true_pos_w,

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
+from uavjax.core import rotation
 from uavjax.core.config import ConfigError, param
 from uavjax.core.phases import LAND
 from uavjax.vehicle import airframe, control
@@ -290,8 +291,8 @@ def _attitude_for_inner(q_true0, q_nav, q_true):
     Between control ticks the estimate is propagated by the (here ideal) gyro, so
     its error w.r.t. the truth stays the one of the last estimator update.
     """
-    r_err = control.quat_to_rot(q_true0).T @ control.quat_to_rot(q_nav)
-    return control.quat_to_rot(q_true) @ r_err
+    r_err = rotation.quat_to_rotmat(q_true0).T @ rotation.quat_to_rotmat(q_nav)
+    return rotation.quat_to_rotmat(q_true) @ r_err
 
 
 def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
@@ -392,7 +393,7 @@ def make_rollout(
         bad = bad | (jnp.linalg.norm(d1.qvel[0:3]) > fc.max_speed_m_s)
         bad = bad | (jnp.linalg.norm(p1 - wps.pos_w[0]) > fc.max_range_m)
         bad = bad | (jnp.linalg.norm(d1.qvel[3:6]) > fc.max_angvel_rad_s)
-        upside_down = control.quat_to_rot(d1.qpos[3:7])[2, 2] < 0.0
+        upside_down = rotation.quat_to_rotmat(d1.qpos[3:7])[2, 2] < 0.0
         bad = bad | (upside_down & (p1[2] > airframe.COLLISION_RADIUS_M + 0.5))
         diverged = s.diverged | bad
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, b, a), new, old)  # noqa: E731
