@@ -9,9 +9,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from uavjax.core.config import ConfigError, from_dict
+from uavjax.core.geometry import wall_frames
 from uavjax.sensing import camera
 from uavjax.world import facade
-from uavjax.world.scene import SceneConfig, sample_scene, wall_frames
+from uavjax.world.scene import SceneConfig, sample_scene
 
 W, H = 64, 48
 CFG_CLEAN = camera.CameraConfig(

@@ -11,9 +11,9 @@ from scipy.stats import chi2
 from uavjax.core import config as C
 from uavjax.core import constants, rotation
 from uavjax.core.config import ConfigError
+from uavjax.core.geometry import wall_frames
 from uavjax.estimation import complementary, estimator, inertial, kalman
 from uavjax.sensing import sensors
-from uavjax.world.scene import wall_frames
 
 G = constants.GRAVITY_MPS2
 

@@ -10,6 +10,7 @@ import pytest
 from mujoco import mjx
 
 from uavjax.core.config import ConfigError, broadcast, stack
+from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.mission import settings
 from uavjax.sim import loop
 from uavjax.vehicle import airframe, control
@@ -79,7 +80,7 @@ def test_mjx_matches_mujoco_c_mj_step():
     m, mx = airframe.build_model(0, 0, 0.002)
     n = 1000  # 2 s
     t = np.arange(n) * 0.002
-    base = airframe.MASS_KG * airframe.GRAVITY / 4
+    base = airframe.MASS_KG * GRAVITY_MPS2 / 4
     cmd = np.stack([base * (1.02 + 0.01 * np.sin(2 * np.pi * t * f)) for f in (1.0, 1.3, 0.7, 1.1)], -1)
     cmd = cmd.astype(np.float32)
     d = mujoco.MjData(m)

@@ -7,13 +7,13 @@ import pytest
 from shapely.geometry import Polygon
 from wall_reference import wall_yaw_errors
 
-from uavjax.core import phases
+from uavjax.core import phases, rotation
 from uavjax.core.config import broadcast
 from uavjax.mission import coverage, hooks, pipeline, settings
 from uavjax.perception import localise
 from uavjax.sensing import camera
 from uavjax.sim import loop
-from uavjax.vehicle import airframe, control
+from uavjax.vehicle import airframe
 from uavjax.world.scene import SHAPES, sample_scenes
 
 # CI flies 64 worlds (2-core budget); UAVJAX_TEST_WORLDS=256 for the full check.
@@ -104,7 +104,7 @@ def _default_camera_coverage(cfg, scenes, caps, every: int = 1):
 
     def one(scene, c):
         keep = c.mask & (jnp.arange(c.mask.shape[0]) % every == 0)
-        yaw = jax.vmap(control.yaw_of)(c.true_quat)
+        yaw = jax.vmap(rotation.yaw_of)(c.true_quat)
         return coverage.coverage(
             scene,
             c.true_pos_w,
@@ -162,7 +162,7 @@ def test_flown_capture_yaw_faces_the_wall_on_straight_segments(truth_run):
     errs, margins, offs = [], [], []
     for w in range(N_WORLDS):
         fp = Polygon(np.asarray(scenes.fp_xy_w[w])[np.asarray(scenes.fp_mask[w])])
-        yaw = np.asarray(jax.vmap(control.yaw_of)(c.true_quat[w][c.mask[w]]))
+        yaw = np.asarray(jax.vmap(rotation.yaw_of)(c.true_quat[w][c.mask[w]]))
         err, margin, dist = wall_yaw_errors(c.true_pos_w[w][c.mask[w]], yaw, fp)
         errs.append(err)
         margins.append(margin)

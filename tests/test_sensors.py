@@ -43,7 +43,7 @@ def quiet_imu(lever):
 
 def box_geom(x0=0.0, x1=20.0, y0=0.0, y1=30.0, h=20.0) -> sensors.BuildingGeom:
     """One rectangular building as a BuildingGeom (via the scene's wall_frames convention)."""
-    from uavjax.world.scene import wall_frames
+    from uavjax.core.geometry import wall_frames
 
     poly = jnp.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]] + [[x0, y1]] * 4, jnp.float32)
     mask = jnp.arange(8) < 4

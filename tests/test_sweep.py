@@ -17,8 +17,8 @@ import pytest
 import scipy.stats
 
 from uavjax.core.config import ConfigError
+from uavjax.core.geometry import wall_frames
 from uavjax.experiments import recording, report, results, runner, schema, sweepfile
-from uavjax.world.scene import wall_frames
 
 ROOT = Path(__file__).resolve().parents[1]
 BAD = sorted((ROOT / "tests" / "sweeps_bad").glob("*.toml"))

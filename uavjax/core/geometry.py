@@ -1,59 +1,7 @@
-"""Route planning: buffered footprint, inspection laps, fault visits, wall coverage.
+"""Plane and solid geometry shared by the world, the sensors, guidance and the metrics.
 
-Everything here is a pure single-world JAX function (``jax.vmap`` it over
-worlds) with static shapes: variable-length results are padded and masked.
-
-Buffered footprint
-  The outward offset of the footprint polygon by ``buffer_m``. Convex corners
-  get a join: ``"manhattan"`` (the paper's L1 offset; a chamfer, shapely's
-  ``join_style="bevel"``), ``"square"`` (L-inf; a mitre) or ``"round"``
-  (``corner_points`` points on the arc, shapely's ``quad_segs =
-  corner_points - 1``). It is computed as GEOS does: the raw offset curve
-  (offset edges, joins, and a detour through the vertex at concave corners)
-  is cut at its self-intersections, and a piece is dropped when a point just
-  outside it (on its exterior, right-hand side) lies in the union of the
-  footprint, the edge bands and the corner pieces; collinear overlaps (two
-  mitres over a narrow court) are kept once. So narrow courts (a U court
-  narrower than two buffers) fill in. The L1 chamfer passes a convex corner
-  at d / sqrt(2) (2.83 m for d = 4 m) in Euclidean distance; "square" and
-  "round" keep d (round: less the chord sagitta, d (1 - cos(45 deg / (n - 1)))).
-
-Inspection route (:func:`plan_inspection`)
-  Take off at home to ``takeoff_alt_m``; fly to the lap start (the point of
-  the buffered polygon nearest home); fly laps counter-clockwise around the
-  buffered polygon at altitudes ``min_alt_m ... H - d tan(vfov/2 - pitch)``
-  (the last lap's image reaches the roof line), spaced by at most
-  ``(1 - overlap)`` times the image's vertical footprint on the wall at the
-  stand-off ``d``; climb at the lap start; fly back above home; land. Every
-  leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
-  camera) faces the nearest wall point, so it turns smoothly along chamfers
-  and arcs; at a concave corner vertex it takes the bisector.
-
-Fault visits (:func:`plan_fault_visits`)
-  Viewpoints at ``fault_standoff_m`` along the nearest wall's outward normal
-  (pushed out to the stand-off polygon if a second wall is closer), joined
-  by shortest paths on the visibility graph of the buffered polygon's
-  vertices, start and viewpoints (edges must not enter the footprint
-  buffered by ``min(buffer, standoff) - 1 cm``); all-pairs shortest paths by
-  Floyd-Warshall; order nearest-neighbour then 2-opt; altitude linear in the
-  path length along each leg; hover ``hover_s`` at each viewpoint.
-
-Coverage (:func:`coverage`)
-  Fraction of the wall area (footprint walls x height, on a grid) seen by at
-  least one capture: inside the pinhole frustum, facing the camera, not
-  occluded by the building's boxes, and with a ground sampling distance
-  ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
-  ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
-  a head-on GSD equals ``uavjax.camera.gsd_m``).
-
-Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
-4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
-(18.75 mm/px for 640 px / 90 deg at 4 m, head-on 12.5 mm/px; 27 mm/px for
-256 px / 60 deg, head-on 18 mm/px) each capture images a wall disc of radius
-~2.8 m sharply; captures 4 m apart and laps 2.4-4.2 m apart (overlap 0.3)
-then cover the walls of a 20 x 12 x 10 m block to 0.96 / 0.95, against 0.40 /
-0.35 at 10 s (tests/test_planning.py). A max GSD of 5 mm/px is out of reach
-at a 4 m stand-off with these cameras (640 px / 90 deg needs <= 1.6 m).
+Pure JAX functions of one item (``jax.vmap`` them over worlds, rays or points); lengths in m.
+Polygons are padded ``(P, 2)`` vertex arrays with a ``(P,)`` mask, counter-clockwise.
 """
 
 from __future__ import annotations
@@ -61,14 +9,33 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from uavjax.world.scene import wall_frames
+
+def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):
+    """Wall segments of a footprint polygon.
+
+    Returns:
+      p0 (V,2), p1 (V,2) m: edge end points; length (V,) m; tangent (V,2);
+      normal (V,2) outward; mask (V,) bool (zero-length padding edges are False).
+    """
+    n = jnp.sum(fp_mask)
+    idx = jnp.arange(fp_xy_w.shape[0])
+    nxt = jnp.where(idx + 1 < n, idx + 1, 0)
+    p0, p1 = fp_xy_w, fp_xy_w[nxt]
+    d = p1 - p0
+    length = jnp.linalg.norm(d, axis=-1)
+    tangent = d / jnp.maximum(length, 1e-9)[:, None]
+    normal = jnp.stack([tangent[:, 1], -tangent[:, 0]], axis=-1)
+    mask = fp_mask & (length > 1e-6)
+    return p0, p1, length, tangent, normal, mask
 
 
-def _cross(a, b):
+def cross2(a, b):
+    """z component of the cross product of 2-D vectors ``(..., 2)``."""
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _dot(a, b):
+def dot2(a, b):
+    """Dot product over the last axis, ``(..., D) -> (...)``."""
     return jnp.sum(a * b, axis=-1)
 
 
@@ -92,9 +59,60 @@ def closest_on_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array):
     """
     a, _, length, tangent, _, m = wall_frames(poly_xy, poly_mask)
     rel = xy[..., None, :] - a
-    u = jnp.clip(_dot(rel, tangent), 0.0, length)
+    u = jnp.clip(dot2(rel, tangent), 0.0, length)
     c = a + u[..., None] * tangent
     dist = jnp.where(m, jnp.linalg.norm(xy[..., None, :] - c, axis=-1), jnp.inf)
     e = jnp.argmin(dist, axis=-1)
     point = jnp.take_along_axis(c, e[..., None, None], axis=-2)[..., 0, :]
     return point, e.astype(jnp.int32), jnp.min(dist, axis=-1)
+
+
+def box_sdf_m(p, center, half):
+    """Signed distance from points ``p (..., 3)`` to axis-aligned boxes ``center, half (..., 3)``; ``(...)``."""
+    q = jnp.abs(p - center) - half
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+
+
+def cylinder_sdf_m(p, center, radius_m, half_h_m):
+    """Signed distance ``(K,)`` from a point ``p (3,)`` to vertical capped cylinders.
+
+    ``center (K, 3)``, ``radius_m, half_h_m (K,)`` m.
+    """
+    radial = jnp.linalg.norm(p[:2] - center[:, :2], axis=-1) - radius_m
+    axial = jnp.abs(p[2] - center[:, 2]) - half_h_m
+    q = jnp.stack([radial, axial], -1)
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+
+
+def ray_capped_cylinder_m(radius_m, half_h_m, pnt, vec, with_cap: bool = False):
+    """Distance along ``vec`` from ``pnt`` (both in the cylinder's frame, axis z) to a capped cylinder.
+
+    Args:
+      radius_m, half_h_m: () m.
+      pnt: (3,) m ray origin; vec: (3,) unit direction.
+      with_cap: also return whether the first hit is on an end cap.
+
+    Returns:
+      () m, first hit at ``t >= 0`` (``inf`` if none); with ``with_cap``, ``(t, via_cap)``.
+    """
+    inf = jnp.inf
+    a = vec[0] ** 2 + vec[1] ** 2
+    b = pnt[0] * vec[0] + pnt[1] * vec[1]
+    c = pnt[0] ** 2 + pnt[1] ** 2 - radius_m**2
+    disc = b * b - a * c
+    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
+    a_safe = jnp.where(a > 1e-12, a, 1.0)
+    side = []
+    for t in ((-b - sq) / a_safe, (-b + sq) / a_safe):
+        ok = (a > 1e-12) & (disc >= 0) & (t >= 0) & (jnp.abs(pnt[2] + t * vec[2]) <= half_h_m)
+        side.append(jnp.where(ok, t, inf))
+    caps = []
+    vz_safe = jnp.where(jnp.abs(vec[2]) > 1e-12, vec[2], 1.0)
+    for zc in (half_h_m, -half_h_m):
+        t = (zc - pnt[2]) / vz_safe
+        x, y = pnt[0] + t * vec[0], pnt[1] + t * vec[1]
+        ok = (jnp.abs(vec[2]) > 1e-12) & (t >= 0) & (x * x + y * y <= radius_m**2)
+        caps.append(jnp.where(ok, t, inf))
+    t_side, t_cap = jnp.minimum(*side), jnp.minimum(*caps)
+    t = jnp.minimum(t_side, t_cap)
+    return (t, t_cap < t_side) if with_cap else t

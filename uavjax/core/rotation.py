@@ -98,5 +98,11 @@ def euler_from_quat(q: jax.Array) -> jax.Array:
 
 
 def wrap_angle(a: jax.Array) -> jax.Array:
-    """Angle wrapped to ``(-pi, pi]``."""
-    return jnp.arctan2(jnp.sin(a), jnp.cos(a))
+    """Angle (rad) wrapped to ``[-pi, pi)``."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def yaw_of(q: jax.Array) -> jax.Array:
+    """Yaw (rad, about world z) of a wxyz quaternion ``(4,)``."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from uavjax.core.config import broadcast
+from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.experiments import runner, sweepfile
 from uavjax.mission import settings
 from uavjax.perception.cnn import dataset, network
@@ -171,7 +172,7 @@ def bench_mjx_step(n_worlds: int, n_steps: int) -> dict:
     scenes = sample_scenes(jax.random.key(0), settings.from_mapping({}).scene, n_worlds)
     mxb, axes = airframe.world_models(mx, scenes)
     d0 = jax.vmap(loop.init_state, in_axes=(None, 0))(mx, scenes.home_w).data
-    hover = jnp.full((4,), airframe.MASS_KG * airframe.GRAVITY / 4 * 1.01)
+    hover = jnp.full((4,), airframe.MASS_KG * GRAVITY_MPS2 / 4 * 1.01)
 
     def run(mxb, d0):
         def one(mxw, d):
@@ -254,7 +255,7 @@ def run(
 ) -> list[dict]:
     rows = []
     for w in world_counts:
-        loop = None
+        closed = None
         for stage in stages:
             if stage == "vision":
                 for row in bench_vision(w):
@@ -266,7 +267,7 @@ def run(
             elif stage == "mjx_step":
                 row = bench_mjx_step(w, n_steps)
             elif stage == "closed_loop":
-                row = loop = bench_closed_loop(w, n_steps)
+                row = closed = bench_closed_loop(w, n_steps)
             elif stage == "closed_loop_nocontact":
                 row = bench_closed_loop(w, n_steps, contacts=False)
             elif stage == "crazyflow":
@@ -274,8 +275,8 @@ def run(
                 if row is None:
                     out(json.dumps(dict(stage="crazyflow", n_worlds=w, skipped="crazyflow not installed")))
                     continue
-                if loop is not None:
-                    row["ratio_uavjax_over_crazyflow"] = loop["world_steps_per_s"] / row["world_steps_per_s"]
+                if closed is not None:
+                    row["ratio_uavjax_over_crazyflow"] = closed["world_steps_per_s"] / row["world_steps_per_s"]
             else:
                 raise ValueError(f"unknown bench stage {stage!r}")
             rows.append(row)

@@ -81,9 +81,10 @@ import numpy as np
 
 from uavjax.core import config as cfgmod
 from uavjax.core.config import ConfigError
+from uavjax.core.geometry import wall_frames
 from uavjax.experiments.schema import METRICS
 from uavjax.mission.settings import Config
-from uavjax.world.scene import Scene, SceneConfig, sample_scene, wall_frames
+from uavjax.world.scene import Scene, SceneConfig, sample_scene
 
 SWEEP_KEYS = (
     "seed",
@@ -489,4 +490,4 @@ def package_version(dist: str) -> str | None:
 
 def versions() -> dict[str, str | None]:
     names = ("uavjax", "jax", "jaxlib", "mujoco", "mujoco-mjx", "flax", "numpy", "rerun-sdk")
-    return {"python": platform.pythonpackage_version(), **{n: package_version(n) for n in names}}
+    return {"python": platform.python_version(), **{n: package_version(n) for n in names}}

@@ -65,10 +65,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core import rotation
 from uavjax.core.config import ConfigError, param
+from uavjax.core.rotation import yaw_of
 from uavjax.sensing.lidar import LidarConfig, beam_angles, beam_dirs_w, scan
 from uavjax.vehicle import airframe
-from uavjax.vehicle.control import yaw_of
 from uavjax.world.obstacles import Movers, mover_distance_m, mover_ray_m
 
 LAWS = ("off", "paper", "field")
@@ -189,10 +190,6 @@ class AvoidState:
         )
 
 
-def _wrap(a):
-    return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
-
-
 def _rot(v2, ang):
     c, s = jnp.cos(ang), jnp.sin(ang)
     return jnp.stack([c * v2[0] - s * v2[1], s * v2[0] + c * v2[1]])
@@ -257,7 +254,7 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
         g_b = _rot(goal_dir_w[:2], -yaw_rad)
         _, ok = _unit(g_b)
         heading_b = jnp.where(ok, jnp.arctan2(g_b[1], g_b[0]), 0.0)
-    a = _wrap(angles_rad - heading_b)
+    a = rotation.wrap_angle(angles_rad - heading_b)
     front, left, right = sectors(cfg, a)
     d_f = jnp.min(jnp.where(front, ranges_m, jnp.inf))
     d_l = jnp.min(jnp.where(left, ranges_m, jnp.inf))
@@ -392,7 +389,7 @@ def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     # else (head-on) the side with more room; kept while head-on during an engagement.
     vt = jnp.dot(vp, t_left)
     tg = jnp.dot(t_left, g)
-    rel = _wrap(th - jnp.arctan2(-n[1], -n[0]))
+    rel = rotation.wrap_angle(th - jnp.arctan2(-n[1], -n[0]))
     room_l = jnp.min(jnp.where((rel > 0.35) & (rel < 1.9), ranges_m, jnp.inf))
     room_r = jnp.min(jnp.where((rel < -0.35) & (rel > -1.9), ranges_m, jnp.inf))
     by_room = jnp.where(room_l >= room_r, 1.0, -1.0)

@@ -66,10 +66,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core import rotation
 from uavjax.core.config import ConfigError, param
-from uavjax.core.geometry import _cross, _dot, closest_on_polygon, point_in_polygon
+from uavjax.core.geometry import closest_on_polygon, cross2, dot2, point_in_polygon, wall_frames
 from uavjax.core.phases import DONE, INSPECT, LAND, RETURN, TAKEOFF
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.world.scene import Scene
 
 CORNER_STYLES = ("manhattan", "square", "round")
 CAPTURE_MODES = ("time", "distance")
@@ -190,7 +191,7 @@ def facing_yaw(xy: jax.Array, fp_xy_w: jax.Array, fp_mask: jax.Array) -> jax.Arr
     """
     a, _, length, tangent, _, m = wall_frames(fp_xy_w, fp_mask)
     rel = xy[..., None, :] - a
-    u = jnp.clip(_dot(rel, tangent), 0.0, length)
+    u = jnp.clip(dot2(rel, tangent), 0.0, length)
     c = a + u[..., None] * tangent
     vec = c - xy[..., None, :]
     dist = jnp.where(m, jnp.linalg.norm(vec, axis=-1), jnp.inf)
@@ -242,8 +243,8 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
     idx = jnp.arange(nv)
     prev = jnp.where(idx == 0, n - 1, idx - 1)
     na, nb, ta, tb = nrm[prev], nrm, tang[prev], tang
-    turn_s = _cross(ta, tb)
-    turn_c = _dot(ta, tb)
+    turn_s = cross2(ta, tb)
+    turn_c = dot2(ta, tb)
     convex = turn_s > 1e-6
     concave = turn_s < -1e-6
     vmask = fmask & emask & emask[prev]
@@ -253,7 +254,7 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
     if corner_style == "manhattan":
         conv = jnp.where(k == 0, a0[:, None], a1[:, None])
     elif corner_style == "square":
-        mitre = fp + d * (na + nb) / jnp.maximum(1.0 + _dot(na, nb), 1e-6)[:, None]
+        mitre = fp + d * (na + nb) / jnp.maximum(1.0 + dot2(na, nb), 1e-6)[:, None]
         conv = jnp.where(k == 0, a0[:, None], jnp.where(k == 1, mitre[:, None], a1[:, None]))
     else:
         steps = corner_points - 1
@@ -276,10 +277,10 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
     # same-direction overlaps (e.g. two mitres over a narrow court) split at the
     # other segment's end points, and the copy with the higher index is dropped.
     w = sa[None, :, :] - sa[:, None, :]  # (a, b, 2): start_b - start_a
-    den = _cross(r[:, None, :], r[None, :, :])
+    den = cross2(r[:, None, :], r[None, :, :])
     den_s = jnp.where(jnp.abs(den) < 1e-12, 1e-12, den)
-    t = _cross(w, r[None, :, :]) / den_s
-    u = _cross(w, r[:, None, :]) / den_s
+    t = cross2(w, r[None, :, :]) / den_s
+    u = cross2(w, r[:, None, :]) / den_s
     la, lb = rlen[:, None], rlen[None, :]
     pair = smask[:, None] & smask[None, :] & ~jnp.eye(ns, dtype=bool)
     parallel = jnp.abs(den) <= 1e-9 * la * lb
@@ -289,11 +290,11 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
 
     crossing = pair & ~parallel & interior(t, la) & (u * lb > -_SPLIT_EPS_M) & ((1 - u) * lb > -_SPLIT_EPS_M)
     w_end = w + r[None, :, :]  # end_b - start_a
-    off = jnp.maximum(jnp.abs(_cross(r[:, None, :], w)), jnp.abs(_cross(r[:, None, :], w_end))) / la
-    same = pair & parallel & (off < _SPLIT_EPS_M) & (_dot(r[:, None, :], r[None, :, :]) > 0)
+    off = jnp.maximum(jnp.abs(cross2(r[:, None, :], w)), jnp.abs(cross2(r[:, None, :], w_end))) / la
+    same = pair & parallel & (off < _SPLIT_EPS_M) & (dot2(r[:, None, :], r[None, :, :]) > 0)
     rr = jnp.maximum(la**2, 1e-18)
-    tb0 = _dot(w, r[:, None, :]) / rr
-    tb1 = _dot(w_end, r[:, None, :]) / rr
+    tb0 = dot2(w, r[:, None, :]) / rr
+    tb1 = dot2(w_end, r[:, None, :]) / rr
     cand = jnp.concatenate(
         [
             jnp.where(crossing, t, jnp.where(same & interior(tb0, la), tb0, 1.0)),
@@ -324,13 +325,13 @@ def buffer_footprint(fp_xy_w, fp_mask, buffer_m, corner_style: str = "manhattan"
     grow = 0.5 * _PROBE_M
     inside = point_in_polygon(probe, fp, fmask)
     rel = probe[:, None, :] - p0[None]
-    along = _dot(rel, tang[None])
-    perp = _dot(rel, nrm[None])
+    along = dot2(rel, tang[None])
+    perp = dot2(rel, nrm[None])
     in_band = emask & (along > -grow) & (along < length + grow) & (jnp.abs(perp) < d + grow)
     c0, c1 = piece, jnp.roll(piece, -1, axis=1)
     ce = c1 - c0
     celen = jnp.linalg.norm(ce, axis=-1)
-    sd = _cross(ce[None], probe[:, None, None, :] - c0[None]) / jnp.maximum(celen, 1e-9)[None]
+    sd = cross2(ce[None], probe[:, None, None, :] - c0[None]) / jnp.maximum(celen, 1e-9)[None]
     sd = jnp.where(celen[None] > 1e-7, sd, jnp.inf)
     in_piece = (vmask & convex)[None] & (jnp.min(sd, axis=-1) > -grow)
     inside = inside | jnp.any(in_band, axis=-1) | jnp.any(in_piece, axis=-1)
@@ -494,10 +495,6 @@ def assert_fits(route: Route, path: str = "max_waypoints") -> None:
 # ----------------------------------------------------------------------------- captures and coverage
 
 
-def _wrap(a):
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
 def nominal_captures(route: Route, cfg: RouteConfig, speed_mps, max_captures: int):
     """Ideal capture poses: flying the capture legs at constant ``speed_mps``.
 
@@ -524,5 +521,5 @@ def nominal_captures(route: Route, cfg: RouteConfig, speed_mps, max_captures: in
     j = jnp.minimum(_bucket_of(first, max_captures), p.shape[0] - 2)
     t = jnp.clip((s - cum[j]) / jnp.maximum(ln[j], 1e-9), 0.0, 1.0)
     pos = p[j] + t[:, None] * seg[j]
-    yaw = _wrap(route.yaw_rad[j] + t * _wrap(route.yaw_rad[j + 1] - route.yaw_rad[j]))
+    yaw = rotation.wrap_angle(route.yaw_rad[j] + t * rotation.wrap_angle(route.yaw_rad[j + 1] - route.yaw_rad[j]))
     return pos, yaw, mask, total >= max_captures * gap

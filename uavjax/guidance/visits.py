@@ -62,10 +62,10 @@ import jax
 import jax.numpy as jnp
 
 from uavjax.core.config import ConfigError
-from uavjax.core.geometry import _cross, closest_on_polygon, point_in_polygon
+from uavjax.core.geometry import closest_on_polygon, cross2, point_in_polygon, wall_frames
 from uavjax.core.phases import LAND, RETURN, TAKEOFF, VISIT
 from uavjax.guidance.planning import Route, RouteConfig, _assemble, buffer_footprint, facing_yaw
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.world.scene import Scene
 
 _VIS_EPS_M = 0.01  # visibility obstacle = footprint buffered by clearance minus this
 
@@ -82,10 +82,10 @@ def segment_blocked(a, b, poly_xy, poly_mask, n_samples: int = 4):
     q0, q1, _, _, _, qm = wall_frames(poly_xy, poly_mask)
     a_, b_ = a[..., None, :], b[..., None, :]
     ab = b_ - a_
-    o1 = _cross(ab, q0 - a_)
-    o2 = _cross(ab, q1 - a_)
-    o3 = _cross(q1 - q0, a_ - q0)
-    o4 = _cross(q1 - q0, b_ - q0)
+    o1 = cross2(ab, q0 - a_)
+    o2 = cross2(ab, q1 - a_)
+    o3 = cross2(q1 - q0, a_ - q0)
+    o4 = cross2(q1 - q0, b_ - q0)
     crosses = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
     ts = (jnp.arange(n_samples) + 0.5) / n_samples
     samples = a[..., None, :] + ts[:, None] * (b - a)[..., None, :]

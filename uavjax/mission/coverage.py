@@ -61,9 +61,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from uavjax.core.geometry import _cross, _dot
+from uavjax.core.geometry import cross2, dot2, wall_frames
 from uavjax.guidance.planning import RouteConfig, buffer_footprint, facing_yaw
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.world.scene import Scene
 
 
 def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1024):
@@ -115,7 +115,7 @@ def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
     x, y, z = r @ fwd, r @ left, r @ up
     frustum = (x > 1e-3) & (jnp.abs(y) <= x * jnp.tan(0.5 * hfov)) & (jnp.abs(z) <= x * jnp.tan(0.5 * vfov))
     rng = jnp.linalg.norm(r, axis=-1)
-    cos_inc = -_dot(r, grid["normal_w"]) / jnp.maximum(rng, 1e-9)
+    cos_inc = -dot2(r, grid["normal_w"]) / jnp.maximum(rng, 1e-9)
     sharp = (cos_inc > 1e-6) & (rng * pix <= max_gsd * cos_inc)
     center, half, bmask = boxes
     rs = jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)[:, None, :]
@@ -153,13 +153,13 @@ def _reachable_columns(scene, grid, route_cfg, hfov, vfov, pitch, pix, max_gsd, 
         sp, lk = xs
         rel = col[None] - sp[:, None]  # (c, C, 2)
         rng = jnp.linalg.norm(rel, axis=-1)
-        cos_inc = -_dot(rel, cn[None]) / jnp.maximum(rng, 1e-9) * jnp.cos(elev)
-        in_fov = _dot(rel, lk[:, None]) >= rng * jnp.cos(0.5 * hfov)
+        cos_inc = -dot2(rel, cn[None]) / jnp.maximum(rng, 1e-9) * jnp.cos(elev)
+        in_fov = dot2(rel, lk[:, None]) >= rng * jnp.cos(0.5 * hfov)
         sharp = (cos_inc > 1e-6) & (rng / jnp.cos(elev) * pix <= max_gsd * cos_inc)
         a_, b_ = sp[:, None, None, :], col[None, :, None, :]
         ab = b_ - a_
-        o1, o2 = _cross(ab, q0 - a_), _cross(ab, q1 - a_)
-        o3, o4 = _cross(q1 - q0, a_ - q0), _cross(q1 - q0, b_ - q0)
+        o1, o2 = cross2(ab, q0 - a_), cross2(ab, q1 - a_)
+        o3, o4 = cross2(q1 - q0, a_ - q0), cross2(q1 - q0, b_ - q0)
         blocked = jnp.any((o1 * o2 < 0) & (o3 * o4 < 0) & qm, axis=-1)
         return seen | jnp.any(in_fov & sharp & ~blocked, axis=0), None
 

@@ -25,14 +25,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uavjax.guidance import avoid, planning
+from uavjax.core import rotation
+from uavjax.guidance import avoid, planning, visits
 from uavjax.mission.hooks import _camera_angles, _centers, _hooks, _init_estimator, to_waypoints
 from uavjax.mission.metrics import metrics_table
 from uavjax.mission.types import Captures, _empty_captures
 from uavjax.perception import localise
 from uavjax.sensing import lidar
 from uavjax.sim import loop
-from uavjax.vehicle import control
 from uavjax.world import obstacles
 from uavjax.world.scene import Scene
 
@@ -83,10 +83,10 @@ def _plan_visits(cfg, params, scenes, faults, fmask, s1: loop.SimState):
     """Fault-visit routes and the state to fly them from (landed at home, fresh buffer)."""
     _, nt = _centers(cfg)
     _, _, pitch = _camera_angles(params)
-    visits = jax.vmap(lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route, f, fm, s.home_w, pi))(
+    visit_routes = jax.vmap(lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route, f, fm, s.home_w, pi))(
         scenes, params, faults, fmask, pitch
     )
-    caps2 = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, True))(scenes, visits)
+    caps2 = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, True))(scenes, visit_routes)
     s2 = s1.replace(
         wp_idx=jnp.zeros_like(s1.wp_idx),
         hold_s=jnp.zeros_like(s1.hold_s),
@@ -94,7 +94,7 @@ def _plan_visits(cfg, params, scenes, faults, fmask, s1: loop.SimState):
         aux=caps2,
         metrics=s1.metrics.replace(done_time_s=jnp.full_like(s1.metrics.done_time_s, jnp.inf)),
     )
-    return visits, s2
+    return visit_routes, s2
 
 
 def _refine(cfg, params, scenes, c2: Captures, faults, fmask, fweight):
@@ -115,7 +115,7 @@ def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
     hfov, vfov, pitch = _camera_angles(params)
 
     def cov(p, scene, c, h, v, pi):
-        yaw = jax.vmap(control.yaw_of)(c.true_quat)
+        yaw = jax.vmap(rotation.yaw_of)(c.true_quat)
         r = coverage.coverage(
             scene,
             c.true_pos_w,
@@ -201,10 +201,10 @@ def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
     )
     refined, final = faults, s1
     if cfg.mission.visit_faults:
-        visits, s2_0 = _stage("plan_visits", cfg)(params, scenes, faults, fmask, s1)
-        s2, tr2 = _timed("fly visits", loop.fly, cfg, params, worlds, to_waypoints(visits), s2_0, hooks)
+        visit_routes, s2_0 = _stage("plan_visits", cfg)(params, scenes, faults, fmask, s1)
+        s2, tr2 = _timed("fly visits", loop.fly, cfg, params, worlds, to_waypoints(visit_routes), s2_0, hooks)
         refined = _stage("refine", cfg)(params, scenes, s2.aux, faults, fmask, fweight)
-        out.update(visits=visits, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
+        out.update(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
         final = s2
     out["final"] = final
     cov, unreach, cov_reach, d0, d1 = _timed("evaluate", _stage("evaluate", cfg), params, scenes, c1, faults, refined)

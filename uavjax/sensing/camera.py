@@ -24,10 +24,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from uavjax.core import geometry, rotation
 from uavjax.core.config import ConfigError, param
-from uavjax.core.rotation import quat_to_rotmat as quat_to_mat
+from uavjax.core.geometry import wall_frames
 from uavjax.world import facade
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.world.scene import Scene
 
 SKY, GROUND, ROOF, OBSTACLE = -1, -2, -3, -4
 
@@ -77,19 +78,6 @@ class Frame:
 # ----------------------------------------------------------------------------- geometry
 
 
-def _qmul(a, b):
-    aw, ax, ay, az = a[0], a[1], a[2], a[3]
-    bw, bx, by, bz = b[0], b[1], b[2], b[3]
-    return jnp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
-
-
 def focal_px(cfg: CameraConfig) -> jax.Array:
     """Focal length in pixels (fx = fy)."""
     return 0.5 * cfg.width_px / jnp.tan(0.5 * jnp.deg2rad(jnp.asarray(cfg.hfov_deg, jnp.float32)))
@@ -118,7 +106,7 @@ def _ray_un(cfg, quat_wxyz, px, py):
     a = (px - 0.5 * cfg.width_px) / f
     b = (py - 0.5 * cfg.height_px) / f
     d_b = fwd + a[..., None] * right + b[..., None] * down
-    return d_b @ quat_to_mat(quat_wxyz).T
+    return d_b @ rotation.quat_to_rotmat(quat_wxyz).T
 
 
 def pixel_ray(cfg: CameraConfig, pos_w, quat_wxyz, px, py) -> jax.Array:
@@ -138,7 +126,7 @@ def project(cfg: CameraConfig, pos_w, quat_wxyz, point_w):
       px (...), py (...), depth (...) m along the optical axis (negative: behind the camera).
     """
     fwd, right, down = camera_axes_b(cfg)
-    p_b = (jnp.asarray(point_w) - pos_w) @ quat_to_mat(quat_wxyz)  # R^T (p - pos)
+    p_b = (jnp.asarray(point_w) - pos_w) @ rotation.quat_to_rotmat(quat_wxyz)  # R^T (p - pos)
     z = p_b @ fwd
     f = focal_px(cfg)
     zs = jnp.where(jnp.abs(z) < 1e-9, 1e-9, z)
@@ -157,7 +145,7 @@ def look_at_quat(cfg: CameraConfig, dir_w, roll_rad=0.0) -> jax.Array:
     qy = jnp.stack([jnp.cos(beta / 2), 0.0 * beta, jnp.sin(beta / 2), 0.0 * beta])
     r = jnp.asarray(roll_rad, jnp.float32)
     qx = jnp.stack([jnp.cos(r / 2), jnp.sin(r / 2), 0.0 * r, 0.0 * r])
-    return _qmul(_qmul(qz, qy), qx)
+    return rotation.quat_mul(rotation.quat_mul(qz, qy), qx)
 
 
 def _slab(o, d, center, half):
@@ -176,24 +164,10 @@ def _slab(o, d, center, half):
 
 
 def _cyl(o, d, center, radius, half_h):
-    """Ray vs vertical cylinders (K,): entry t (N,K) and whether it entered through the top/bottom."""
-    oc = (o - center)[None]  # (1,K,3)
-    dx, dy, dz = d[:, None, 0], d[:, None, 1], d[:, None, 2]
-    a = jnp.maximum(dx * dx + dy * dy, 1e-12)
-    b = 2 * (oc[..., 0] * dx + oc[..., 1] * dy)
-    c = oc[..., 0] ** 2 + oc[..., 1] ** 2 - radius[None] ** 2
-    disc = b * b - 4 * a * c
-    ts = (-b - jnp.sqrt(jnp.maximum(disc, 0.0))) / (2 * a)
-    zs = oc[..., 2] + ts * dz
-    side = (disc >= 0) & (ts > 1e-6) & (jnp.abs(zs) <= half_h[None])
-    dzs = jnp.where(jnp.abs(dz) < 1e-12, 1e-12, dz)
-    tc = (jnp.sign(oc[..., 2]) * half_h[None] - oc[..., 2]) / dzs
-    xc = oc[..., 0] + tc * dx
-    yc = oc[..., 1] + tc * dy
-    cap = (tc > 1e-6) & (xc * xc + yc * yc <= radius[None] ** 2) & (jnp.abs(oc[..., 2]) > half_h[None])
-    t_side = jnp.where(side, ts, jnp.inf)
-    t_cap = jnp.where(cap, tc, jnp.inf)
-    return jnp.minimum(t_side, t_cap), t_cap < t_side
+    """Ray vs vertical cylinders (K,): first hit t (N,K) and whether it is on an end cap."""
+    hit = lambda v, cc, r, h: geometry.ray_capped_cylinder_m(r, h, o - cc, v, with_cap=True)  # noqa: E731
+    per_ray = lambda v: jax.vmap(lambda cc, r, h: hit(v, cc, r, h))(center, radius, half_h)  # noqa: E731
+    return jax.vmap(per_ray)(d)
 
 
 def _any_box_hit(o, d, center, half, mask):

@@ -24,6 +24,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from uavjax.core import geometry
 from uavjax.core.config import ConfigError, param
 
 _CYLINDER = int(mjx.GeomType.CYLINDER)
@@ -94,37 +95,6 @@ def _visible(mx: mjx.Model, ids: np.ndarray) -> jax.Array:
     return ok
 
 
-def ray_cylinder_local(radius_m, half_h_m, pnt, vec):
-    """Distance along ``vec`` from ``pnt`` (both in the cylinder frame, axis z) to a capped cylinder.
-
-    Args:
-      radius_m, half_h_m: () m.
-      pnt: (3,) m ray origin; vec: (3,) unit direction.
-
-    Returns:
-      () m, first hit at ``t >= 0`` (``inf`` if none).
-    """
-    inf = jnp.inf
-    a = vec[0] ** 2 + vec[1] ** 2
-    b = pnt[0] * vec[0] + pnt[1] * vec[1]
-    c = pnt[0] ** 2 + pnt[1] ** 2 - radius_m**2
-    disc = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.where(a > 1e-12, a, 1.0)
-    side = []
-    for t in ((-b - sq) / a_safe, (-b + sq) / a_safe):
-        ok = (a > 1e-12) & (disc >= 0) & (t >= 0) & (jnp.abs(pnt[2] + t * vec[2]) <= half_h_m)
-        side.append(jnp.where(ok, t, inf))
-    caps = []
-    vz_safe = jnp.where(jnp.abs(vec[2]) > 1e-12, vec[2], 1.0)
-    for zc in (half_h_m, -half_h_m):
-        t = (zc - pnt[2]) / vz_safe
-        x, y = pnt[0] + t * vec[0], pnt[1] + t * vec[1]
-        ok = (jnp.abs(vec[2]) > 1e-12) & (t >= 0) & (x * x + y * y <= radius_m**2)
-        caps.append(jnp.where(ok, t, inf))
-    return jnp.min(jnp.stack(side + caps))
-
-
 def _ray_cylinders(mx: mjx.Model, d: mjx.Data, pnt, vec, body_exclude: int):
     """Nearest cylinder hit of one ray: ``(dist () inf if none, geom id () -1 if none)``."""
     sel = (np.asarray(mx.geom_type) == _CYLINDER) & (np.asarray(mx.geom_bodyid) != body_exclude)
@@ -135,7 +105,7 @@ def _ray_cylinders(mx: mjx.Model, d: mjx.Data, pnt, vec, body_exclude: int):
     p_loc = jnp.einsum("gji,gj->gi", xmat, pnt - xpos)
     v_loc = jnp.einsum("gji,j->gi", xmat, vec)
     size = mx.geom_size[ids]
-    dist = jax.vmap(ray_cylinder_local)(size[:, 0], size[:, 1], p_loc, v_loc)
+    dist = jax.vmap(geometry.ray_capped_cylinder_m)(size[:, 0], size[:, 1], p_loc, v_loc)
     dist = jnp.where(_visible(mx, ids), dist, jnp.inf)
     k = jnp.argmin(dist)
     return dist[k], jnp.where(jnp.isinf(dist[k]), -1, jnp.asarray(ids, jnp.int32)[k])

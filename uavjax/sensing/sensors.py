@@ -27,10 +27,9 @@ from flax import struct
 
 from uavjax.core.config import ConfigError, param
 from uavjax.core.constants import GRAVITY_MPS2
+from uavjax.core.geometry import wall_frames
 from uavjax.core.rotation import quat_to_rotmat
-from uavjax.world.scene import Scene, wall_frames
-
-"""Standard gravity, m/s^2; gravity in the world frame is ``(0, 0, -GRAVITY_MPS2)``."""
+from uavjax.world.scene import Scene
 
 
 def _vec3(t) -> jax.Array:

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from uavjax.core import rotation
+from uavjax.core import geometry, rotation
 from uavjax.core.config import ConfigError, param
 from uavjax.core.phases import LAND
 from uavjax.vehicle import airframe, control
@@ -215,25 +215,17 @@ def init_state(mx: mjx.Model, home_w: jax.Array) -> SimState:
     )
 
 
-def _box_sdf(p, center, half):
-    q = jnp.abs(p - center) - half
-    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
-
-
 def clearance_m(mx: mjx.Model, pos_w: jax.Array, n_boxes: int, n_cyls: int) -> jax.Array:
     """Hull-surface distance (m) from the drone at ``pos_w`` to the nearest static geom (not the floor)."""
     first = airframe.FIRST_BOX_GEOM
     nb = n_boxes
     pos, size = mx.geom_pos, mx.geom_size
-    d_box = _box_sdf(pos_w, pos[first : first + nb], size[first : first + nb])
+    d_box = geometry.box_sdf_m(pos_w, pos[first : first + nb], size[first : first + nb])
     dist = jnp.min(d_box) if nb else jnp.inf
     if n_cyls:
         c0 = first + nb
         cp, cs = pos[c0 : c0 + n_cyls], size[c0 : c0 + n_cyls]
-        radial = jnp.linalg.norm(pos_w[:2] - cp[:, :2], axis=-1) - cs[:, 0]
-        axial = jnp.abs(pos_w[2] - cp[:, 2]) - cs[:, 1]
-        q = jnp.stack([radial, axial], -1)
-        d_cyl = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+        d_cyl = geometry.cylinder_sdf_m(pos_w, cp, cs[:, 0], cs[:, 1])
         dist = jnp.minimum(dist, jnp.min(d_cyl))
     return dist - airframe.COLLISION_RADIUS_M
 
@@ -308,7 +300,7 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
     dist = jnp.linalg.norm(a + t[:, None] * ab - pos_w, axis=-1)
     j = jnp.argmin(dist)
     ya, yb = wps.yaw_rad[k[j]], wps.yaw_rad[jnp.minimum(k[j] + 1, i)]
-    return control.wrap_pi(ya + t[j] * control.wrap_pi(yb - ya))
+    return rotation.wrap_angle(ya + t[j] * rotation.wrap_angle(yb - ya))
 
 
 def make_rollout(

@@ -32,6 +32,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.world.scene import MAX_BOXES, Scene
 
 MASS_KG = 1.0
@@ -47,7 +48,7 @@ KM_M = TORQUE_MAX_NM / THRUST_MAX_N
 MOTOR_TAU_S = 0.005
 COLLISION_RADIUS_M = 0.35
 ROTOR_AREA_M2 = math.pi * (PROP_D_M / 2) ** 2
-GRAVITY = 9.81
+
 # Rotor layout (X frame, body frame x forward / y left): position and spin sign
 # (+1: counter-clockwise seen from above, reaction torque -z... encoded in gear).
 _A = ARM_M / math.sqrt(2)
@@ -82,7 +83,7 @@ def world_xml(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool = T
     flag = "" if contacts else '<flag contact="disable"/>'
     body_mass = MASS_KG - 4 * MOTOR_MASS_KG
     return f"""<mujoco model="uavjax_world">
-  <option timestep="{dt_s}" gravity="0 0 -{GRAVITY}" integrator="Euler">{flag}</option>
+  <option timestep="{dt_s}" gravity="0 0 -{GRAVITY_MPS2}" integrator="Euler">{flag}</option>
   <asset>
     <material name="wall" rgba="0.7 0.7 0.68 1"/>
     <material name="obst" rgba="0.4 0.3 0.2 1"/>

@@ -21,6 +21,7 @@ import numpy as np
 from flax import struct
 
 from uavjax.core.config import param
+from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.vehicle import airframe
 
 INERTIA_B = np.array([0.00672, 0.00804, 0.01428], np.float32)  # kg m^2, from quad.build_model (MuJoCo's)
@@ -73,16 +74,6 @@ class AttitudeCmd:
     thrust_w: jax.Array  # (3,) desired thrust force, world frame, N
 
 
-def yaw_of(q: jax.Array) -> jax.Array:
-    """Yaw (rad, about world z) of a wxyz quaternion."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    return jnp.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-
-
-def wrap_pi(a: jax.Array) -> jax.Array:
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
 def _clamp_norm(v: jax.Array, limit: jax.Array) -> tuple[jax.Array, jax.Array]:
     n = jnp.linalg.norm(v)
     scale = jnp.minimum(1.0, limit / jnp.maximum(n, 1e-9))
@@ -112,8 +103,8 @@ def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_
     acc_xy, sat = _clamp_norm(acc[:2], cfg.max_accel_m_s2)
     acc = jnp.concatenate([acc_xy, acc[2:]])
     # Thrust vector: gravity compensation plus drag feed-forward.
-    f_w = airframe.MASS_KG * (acc + jnp.array([0.0, 0.0, airframe.GRAVITY])) + cfg.drag_n_s_m * vel_w
-    f_w = f_w.at[2].set(jnp.maximum(f_w[2], 0.1 * airframe.MASS_KG * airframe.GRAVITY))
+    f_w = airframe.MASS_KG * (acc + jnp.array([0.0, 0.0, GRAVITY_MPS2])) + cfg.drag_n_s_m * vel_w
+    f_w = f_w.at[2].set(jnp.maximum(f_w[2], 0.1 * airframe.MASS_KG * GRAVITY_MPS2))
     tilt_max = jnp.deg2rad(cfg.max_tilt_deg)
     horiz = jnp.linalg.norm(f_w[:2])
     max_h = f_w[2] * jnp.tan(tilt_max)

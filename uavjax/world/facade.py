@@ -32,7 +32,8 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.core.geometry import wall_frames
+from uavjax.world.scene import Scene
 
 STEM_PTS = 17
 N_BRANCHES = 3

@@ -35,11 +35,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core import geometry
 from uavjax.core.config import ConfigError, param
-from uavjax.core.geometry import closest_on_polygon, point_in_polygon
+from uavjax.core.geometry import closest_on_polygon, point_in_polygon, wall_frames
 from uavjax.core.phases import INSPECT
-from uavjax.sensing.lidar import ray_cylinder_local
-from uavjax.world.scene import Scene, wall_frames
+from uavjax.world.scene import Scene
 
 FAR_W = (0.0, 0.0, -1000.0)
 STRAIGHT, CIRCULAR = 0, 1
@@ -156,11 +156,7 @@ def mover_pos(movers: Movers, t_s) -> jax.Array:
 
 def mover_distance_m(movers: Movers, t_s, pos_w) -> jax.Array:
     """Distance ``()`` m from point ``pos_w`` (3,) to the nearest mover surface (``inf`` if none)."""
-    c = mover_pos(movers, t_s)
-    radial = jnp.linalg.norm(pos_w[:2] - c[:, :2], axis=-1) - movers.radius_m
-    axial = jnp.abs(pos_w[2] - c[:, 2]) - movers.half_h_m
-    q = jnp.stack([radial, axial], -1)
-    sdf = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+    sdf = geometry.cylinder_sdf_m(pos_w, mover_pos(movers, t_s), movers.radius_m, movers.half_h_m)
     return jnp.min(jnp.where(movers.mask, sdf, jnp.inf))
 
 
@@ -169,7 +165,9 @@ def mover_ray_m(movers: Movers, t_s, pnt_w, dirs_w) -> jax.Array:
     c = mover_pos(movers, t_s)
 
     def one(vec):
-        dist = jax.vmap(lambda cc, r, h: ray_cylinder_local(r, h, pnt_w - cc, vec))(c, movers.radius_m, movers.half_h_m)
+        dist = jax.vmap(lambda cc, r, h: geometry.ray_capped_cylinder_m(r, h, pnt_w - cc, vec))(
+            c, movers.radius_m, movers.half_h_m
+        )
         return jnp.min(jnp.where(movers.mask, dist, jnp.inf), initial=jnp.inf)
 
     return jax.vmap(one)(dirs_w)

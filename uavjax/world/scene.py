@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from uavjax.core.config import ConfigError, param
+from uavjax.core.geometry import wall_frames
 
 MAX_BOXES = 3
 MAX_VERTS = 8
@@ -108,25 +109,6 @@ def _shape_geometry(shape: jax.Array, lx, ly, ax, by):
     n_boxes = jnp.array([1, 2, 2, 3])[shape]
     n_verts = jnp.array([4, 6, 8, 8])[shape]
     return boxes, poly, n_boxes, n_verts
-
-
-def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):
-    """Wall segments of a footprint polygon.
-
-    Returns:
-      p0 (V,2), p1 (V,2) m: edge end points; length (V,) m; tangent (V,2);
-      normal (V,2) outward; mask (V,) bool (zero-length padding edges are False).
-    """
-    n = jnp.sum(fp_mask)
-    idx = jnp.arange(fp_xy_w.shape[0])
-    nxt = jnp.where(idx + 1 < n, idx + 1, 0)
-    p0, p1 = fp_xy_w, fp_xy_w[nxt]
-    d = p1 - p0
-    length = jnp.linalg.norm(d, axis=-1)
-    tangent = d / jnp.maximum(length, 1e-9)[:, None]
-    normal = jnp.stack([tangent[:, 1], -tangent[:, 0]], axis=-1)
-    mask = fp_mask & (length > 1e-6)
-    return p0, p1, length, tangent, normal, mask
 
 
 def sample_scene(key: jax.Array, cfg: SceneConfig) -> Scene:

@@ -34,11 +34,12 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core.geometry import wall_frames
 from uavjax.perception.cnn.network import TILE_PX, tile_grid
 from uavjax.sensing import camera
 from uavjax.sensing.camera import CameraConfig
 from uavjax.world import facade
-from uavjax.world.scene import SceneConfig, sample_scene, wall_frames
+from uavjax.world.scene import SceneConfig, sample_scene
 
 REAL_MIN_PX_AT_64 = 20  # real masks: crack pixels for "crack" at 64 px tiles (scaled linearly)
 LABEL_MIN_COV = 5.0  # px of crack coverage in a tile for "crack"
