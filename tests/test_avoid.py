@@ -797,3 +797,41 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     print("min clearance", clear, "estimate off at the end", believed_drift)
     assert (believed_drift > 20.0).all()  # the estimate ran away all along
     assert (clear > 0.5).all() and (np.asarray(st.metrics.collisions) == 0).all()
+
+
+@struct.dataclass
+class _AvoidParams:
+    lidar: lidar.LidarConfig
+    avoid: avoid.AvoidConfig
+
+
+def test_mover_contacts_are_scored_on_the_true_position():
+    """A mover parked on the drone's TRUE position is a hit even when the estimate is 5 m off, and a
+    mover at the (wrong) ESTIMATED position is not: contacts come from the truth, as building
+    contacts do."""
+    lc = lidar.LidarConfig(resolution_deg=10.0)
+    _, avoid_hook = avoid.make_hooks(lc, body_exclude=1)
+    params = _AvoidParams(lidar=lc, avoid=avoid.AvoidConfig(law="off"))
+    true_w, est_w = jnp.array([3.0, 2.0, 2.0]), jnp.array([8.0, 2.0, 2.0])
+    nav = loop.Nav(pos_w=est_w, vel_w=jnp.zeros(3), quat_wxyz=jnp.array([1.0, 0, 0, 0]), angvel_b=jnp.zeros(3))
+
+    def contacts(mover_w):
+        mv = obstacles.Movers.empty(1).replace(
+            center_w=mover_w[None],
+            axis_w=jnp.array([[1.0, 0.0, 0.0]]),
+            extent_m=jnp.array([1.0]),
+            radius_m=jnp.array([0.3]),
+            half_h_m=jnp.array([1.0]),
+            speed_m_s=jnp.array([0.0]),
+            phase=jnp.array([0.25]),  # parked mid-path: mover_pos is center_w at every time
+            mask=jnp.array([True]),
+        )
+        st = avoid.ScanAvoidState.init(jax.random.PRNGKey(0), int(lidar.beam_angles(lc).shape[0]), lc.max_range_m, mv)
+        np.testing.assert_allclose(obstacles.mover_pos(mv, 0.02)[0], mover_w, atol=1e-6)
+        _, st, _ = avoid_hook(params, st, nav, true_w, jnp.zeros(3), true_w + jnp.array([1.0, 0, 0]), 0.02)
+        return int(st.mover_contacts), float(st.mover_clearance_m)
+
+    hits, clear = contacts(true_w)
+    assert hits == 1 and clear == pytest.approx(-0.3 - airframe.COLLISION_RADIUS_M, abs=1e-5)
+    hits, clear = contacts(est_w)
+    assert hits == 0 and clear == pytest.approx(5.0 - 0.3 - airframe.COLLISION_RADIUS_M, abs=1e-5)

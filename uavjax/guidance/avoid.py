@@ -629,8 +629,9 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
     ``avoid`` (:class:`AvoidConfig`) sections; ``lidar_cfg`` gives the static beam layout. The
     scan happens at every record tick (``sim.record_hz`` is the scan rate), from the TRUE pose
     (the scanner is where the drone is), including the analytic movers of the state; the
-    avoidance law runs at every control tick on the latest scan. Contacts with movers are
-    counted at control ticks from ``nav`` (the truth when the loop flies on truth).
+    avoidance law runs at every control tick on the latest scan, steering on ``nav`` (what the
+    drone believes). Contacts with movers are counted at control ticks from the TRUE position,
+    as building contacts are.
     """
     angles = beam_angles(lidar_cfg)
     body_exclude = int(body_exclude)
@@ -645,7 +646,7 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
         ranges = scan(params.lidar, mx, d, pos, yaw, key, body_exclude, extra)
         return st.replace(ranges_m=ranges, fresh=jnp.array(True), **closing_rate(st, ranges))
 
-    def avoid(params, st: ScanAvoidState, nav, vel_sp_w, target_w, dt_s):
+    def avoid(params, st: ScanAvoidState, nav, true_pos_w, vel_sp_w, target_w, dt_s):
         yaw = yaw_of(nav.quat_wxyz)
         goal = target_w - nav.pos_w
         vel, a_st, active = command(
@@ -670,7 +671,7 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
         skip = active & target_blocked(st.ranges_m, angles, nav.pos_w, yaw, target_w, clear_m, params.lidar.max_range_m)
         t = st.t_s + dt_s
         if st.movers.mask.shape[0]:
-            clear = mover_distance_m(st.movers, t, nav.pos_w) - hull_radius_m
+            clear = mover_distance_m(st.movers, t, true_pos_w) - hull_radius_m
             touching = clear < 0.0
             st = st.replace(
                 mover_contacts=st.mover_contacts + (touching & ~st.mover_in_contact).astype(jnp.int32),

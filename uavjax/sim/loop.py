@@ -262,7 +262,9 @@ class Hooks:
     nav(params, state, d, tick, acc_mean) -> (Nav, state)     at every control tick (estimator); acc_mean (6,)
                                                              is qacc averaged over the last tick (what an IMU's
                                                              delta-velocity output reports, free of aliasing)
-    avoid(params, state, nav, vel_sp_w, target_w, dt) -> (vel_sp_w, state, skip)   at every control tick;
+    avoid(params, state, nav, true_pos_w, vel_sp_w, target_w, dt) -> (vel_sp_w, state, skip)
+                                                             at every control tick; true_pos_w (3,) for scoring
+                                                             contacts on the true state;
                                                              skip () bool: the pass-through target is blocked,
                                                              go on to the next waypoint
     mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
@@ -357,7 +359,7 @@ def make_rollout(
         vel_sp, cst = control.position_pid(cc, s.ctrl, nav.pos_w, nav.vel_w, target, jnp.zeros(3), dt_c)
         avoid = s.avoid
         if hooks.avoid is not None:
-            vel_sp, avoid, skip = hooks.avoid(params, s.avoid, nav, vel_sp, target, dt_c)
+            vel_sp, avoid, skip = hooks.avoid(params, s.avoid, nav, truth.pos_w, vel_sp, target, dt_c)
             wp_idx = jnp.where(skip & ~precise & ~is_last & ~complete, wp_idx + 1, wp_idx)
         yaw_sp = route_yaw(wps, i, nav.pos_w)
         att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, yaw_sp, dt_c)
