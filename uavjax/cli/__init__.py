@@ -1,0 +1,1 @@
+"""The ``uavjax`` command line; the only place with argparse and printing."""

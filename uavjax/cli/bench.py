@@ -1,17 +1,4 @@
-"""``uavjax bench``: throughput of the batched closed loop, one JSON object per line.
-
-Stages:
-  ``mjx_step``     bare ``mjx.step`` of the quadrotor world, constant rotor commands
-  ``closed_loop``  the full flight loop of ``sim.fly`` (PID cascade, mixer, drag,
-                   contacts, metrics, divergence checks), flying a long leg
-  ``crazyflow``    crazyflow's own batched attitude-control sim on the same device,
-                   reported with its ratio to ``closed_loop`` (only if installed)
-  ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
-                   default sweep), its first ``n_worlds`` worlds in the sweep's own
-                   chunks, exactly as ``uavjax sweep`` flies them (columns to ``--save``)
-  ``vision``       camera frames/s (``camera.render`` at the default camera) and CNN
-                   tiles/s (``cnn.classify_tiles`` on every tile), ``--worlds`` frames
-"""
+"""``uavjax bench``: throughput figures as JSON lines."""
 
 from __future__ import annotations
 

@@ -1,27 +1,4 @@
-"""Crack / no-crack CNN on grey image tiles (flax nnx), trained on rendered tiles only.
-
-Model: 4 conv layers (3x3; 16, 32, 64, 96 channels by default, ReLU, 2x2 max-pool
-after the first three), global mean + max pooling, a 64-unit hidden layer and one
-logit; ~91 k parameters, ~6.8 MFLOP per 32 px tile (the sizes are saved with the
-weights; ``cnn train --widths/--hidden`` choose others). Each tile is standardised
-inside the model (``(x - mean) / (std + 0.05)``), so the input is raw grey in
-[0, 1] and brightness / contrast differences between cameras drop out.
-
-Training data: tiles rendered on the fly by :func:`uavjax.camera.render_window`
-on random worlds (:func:`uavjax.scene.sample_scene`) with crack widths drawn
-log-uniformly in 0.3..50 mm, stand-off 0.35..8 m, oblique views, random camera
-FOV, optics blur, noise, exposure, gamma and motion blur, plus flips and
-rotations. A tile is labelled *crack* when its rendered crack coverage sums to
-at least ``LABEL_MIN_COV`` pixels with a peak coverage of at least
-``LABEL_MIN_PEAK``, *clean* when the sum is below ``LABEL_CLEAN_COV``, and
-ambiguous (left out of the loss and the metrics) otherwise.
-
-Inference: :func:`classify_tiles` cuts an image into the centred grid of
-``tile_px`` tiles (see :func:`tile_grid`) and returns crack probabilities; it
-is jittable and ``vmap``-able. Pass either the nnx module or the pair
-``(graphdef, state)`` from :func:`split_model` (a pytree whose graphdef part
-has no leaves, so ``jax.vmap(classify_tiles, in_axes=(None, 0))`` works).
-"""
+"""``uavjax cnn train`` / ``uavjax cnn eval``: train and evaluate the crack classifier."""
 
 from __future__ import annotations
 

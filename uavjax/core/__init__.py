@@ -1,0 +1,1 @@
+"""Core: config trees, rotations, geometry and constants; imports nothing else of uavjax."""

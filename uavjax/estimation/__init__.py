@@ -1,0 +1,1 @@
+"""State estimation: complementary filter, Kalman filter, inertial navigation, the estimator."""

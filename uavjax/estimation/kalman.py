@@ -1,20 +1,7 @@
-"""State estimation: complementary filter (attitude) and Kalman filter (position).
+"""Linear Kalman filter primitives: prediction, Joseph-form update, NIS and NEES.
 
-Pure single-world JAX functions (``vmap`` over worlds; a sweep over filter
-settings or sensor suites is a ``vmap`` over a batched :class:`EstimationConfig`).
-They follow the dtype of their state: float32 in the simulation, float64 in tests.
-
-Kalman filter state ``x (10,)`` (see ``IDX_*``):
-``[pos_w (3) m, vel_w (3) m/s, accel_bias_b (3) m/s^2, baro_bias_m (1) m]``;
-``accel_bias_b`` is the bias of the fused accelerometer (:func:`uavjax.sensors.fuse_imus`)
-in the body frame. The attitude is not a Kalman state: the prediction rotates the
-specific force by the complementary filter's quaternion.
-
-Per tick the simulation calls :func:`estimator_step` with the tick's
-:class:`uavjax.sensors.Readings`; it runs, in this order, the Kalman prediction
-from the previous tick (with the previous tick's fused specific force and
-attitude), the complementary filter, and the aiding updates switched on by
-``use_baro``/``use_range``/``use_gps``/``use_pad``/``use_scan`` (0/1 floats) and due this tick.
+Shapes: state ``x (n,)``, covariance ``P (n, n)``, measurement ``z (m,)``, ``H (m, n)``, ``R (m, m)``.
+Pure JAX functions; they follow the dtype of their inputs.
 """
 
 from __future__ import annotations

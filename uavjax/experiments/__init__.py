@@ -1,0 +1,1 @@
+"""Experiments: sweep files, the chunked runner, results tables, plots, recordings, benches."""

@@ -1,38 +1,4 @@
-"""Sweeps: a TOML file expanded into worlds, run in chunks sharded over devices.
-
-A sweep file holds a mission config (any section of :class:`uavjax.settings.Config`
-by its own name, e.g. ``[control.pid] kp = 1.0``) and a ``[sweep]`` table::
-
-    [sweep]
-    seed = 0                 # every key below derives from it
-    buildings = 4            # building draws (footprint, size)
-    crack_placements = 2     # crack draws on each building
-    noise_seeds = 2          # sensor / process noise draws
-    mode = "grid"            # "grid" | "random"
-    samples = 16             # settings drawn in random mode
-    rank_by = "loc_err_median_m"   # picks the best / median / worst worlds to record
-    record = [0, 5]          # more worlds to record (indices)
-
-    [sweep.axes]             # dotted paths of per-world fields
-    "control.pid.kp" = [0.5, 1.0, 2.0]            # grid (or random choice) values
-    "control.pid.kd" = {uniform = [0.1, 1.0]}     # random mode only
-    "control.pid.ki" = {log_uniform = [1e-5, 1e-2]}
-
-Worlds are settings x buildings x crack placements x noise seeds, in that
-order (world ``i`` = ``((s * B + b) * C + c) * N + n``). Each world has its own
-validated :class:`Config`, a building key ``fold_in(k_b, b)``, a crack key
-``fold_in(fold_in(k_c, b), c)`` and a noise key ``fold_in(fold_in(fold_in(k_n, b), c), n)``
-where ``k_b, k_c, k_n`` derive from ``seed``. So noise draws are shared across
-settings (paired comparisons), and no world's randomness depends on its
-chunk or device: every world gets the same inputs for any chunk size and
-device count. The results are then bit-identical for the same chunk size and
-device count (so ``--resume`` reproduces an uninterrupted run exactly) and
-equal up to float32 rounding otherwise (XLA compiles a different program per
-batch shape and partitioning; measured on CPU: <= 1e-5 relative over a 6 s
-flight, chaotic flights may amplify it).
-
-Everything is validated before anything runs; errors are
-:class:`uavjax.config.ConfigError` naming the dotted path.
+"""Running a sweep: chunks of worlds sharded over devices, resumable, multi-host.
 
 Running (:func:`run_sweep`) writes into ``DIR``::
 
@@ -40,7 +6,7 @@ Running (:func:`run_sweep`) writes into ``DIR``::
     chunks/chunk_00000.npz one per finished chunk (written atomically; --resume skips them)
     results.parquet/.csv   one row per world
     summary.csv            per setting and metric: mean, median, p95, bootstrap 95% CIs
-    plots/*.png            see :mod:`uavjax.results`
+    plots/*.png            see :mod:`uavjax.experiments.plots`
     recording.rrd          rerun recording of the best, median and worst worlds
 
 Each chunk is padded to the chunk size (a multiple of the local device

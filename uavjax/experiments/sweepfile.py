@@ -1,6 +1,6 @@
-"""Sweeps: a TOML file expanded into worlds, run in chunks sharded over devices.
+"""Sweep files: a TOML mission config plus a ``[sweep]`` table, expanded into per-world inputs.
 
-A sweep file holds a mission config (any section of :class:`uavjax.settings.Config`
+A sweep file holds a mission config (any section of :class:`uavjax.mission.settings.Config`
 by its own name, e.g. ``[control.pid] kp = 1.0``) and a ``[sweep]`` table::
 
     [sweep]
@@ -32,32 +32,7 @@ batch shape and partitioning; measured on CPU: <= 1e-5 relative over a 6 s
 flight, chaotic flights may amplify it).
 
 Everything is validated before anything runs; errors are
-:class:`uavjax.config.ConfigError` naming the dotted path.
-
-Running (:func:`run_sweep`) writes into ``DIR``::
-
-    manifest.json          config, expanded axes, versions, devices, chunk size, timings
-    chunks/chunk_00000.npz one per finished chunk (written atomically; --resume skips them)
-    results.parquet/.csv   one row per world
-    summary.csv            per setting and metric: mean, median, p95, bootstrap 95% CIs
-    plots/*.png            see :mod:`uavjax.results`
-    recording.rrd          rerun recording of the best, median and worst worlds
-
-Each chunk is padded to the chunk size (a multiple of the local device
-count, so one compiled program serves every chunk), its world axis sharded
-over a 1-D mesh of the local devices with ``NamedSharding``, and the padding
-dropped after.
-
-Multi-host: ``uavjax sweep FILE --out DIR --distributed [HOST:PORT,N,I]`` in
-every process (:func:`init_distributed`: ``jax.distributed.initialize()``
-with the coordinator address, process count and this process's id given, or
-without them from the cluster environment, e.g. SLURM), with ``DIR`` on a
-shared file system; from Python, call :func:`init_distributed` before
-:func:`run_sweep`. Each
-process then runs chunks ``k`` with ``k % process_count == process_index`` on
-its own local devices (the chunks are independent; no collective crosses
-hosts), a barrier waits for all, and process 0 assembles the results,
-summary, plots and recording. ``--resume`` works the same way.
+:class:`uavjax.core.config.ConfigError` naming the dotted path.
 """
 
 from __future__ import annotations

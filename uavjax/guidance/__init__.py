@@ -1,0 +1,1 @@
+"""Guidance: inspection-route planning, fault-visit routes, laserscan obstacle avoidance."""

@@ -1,0 +1,1 @@
+"""The two-flight inspection mission over a batch of worlds, its config and its metrics."""

@@ -1,17 +1,7 @@
-"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
+"""The mission's hooks into the flight loop: the estimator (nav) and the camera + CNN (slow).
 
-    route (planning.plan_inspection)                          per world
-    phase 1: take off -> inspection laps -> home -> land        sim rollout with
-             sensors -> CF + KF -> PID on the estimate          Hooks.nav
-             camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
-             stored with the ESTIMATED pose
-    detections -> points -> faults (localise)
-    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
-             re-imaging each fault at its stand-off viewpoint -> refined faults
-    metrics: coverage, matching to true cracks, estimation errors, flight stats
-
-Everything up to the matching is one jitted function of batched inputs
-(``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
+The camera renders at the TRUE pose; each capture is stored with the pose the drone BELIEVED
+(the estimator's output, or the truth under ``mission.nav_source = "truth"``).
 """
 
 from __future__ import annotations

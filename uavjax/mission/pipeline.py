@@ -1,4 +1,4 @@
-"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
+"""The two-flight inspection mission for a batch of worlds.
 
     route (planning.plan_inspection)                          per world
     phase 1: take off -> inspection laps -> home -> land        sim rollout with
@@ -6,11 +6,11 @@
              camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
              stored with the ESTIMATED pose
     detections -> points -> faults (localise)
-    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
+    phase 2: fault visits (visits.plan_fault_visits) -> home -> land,
              re-imaging each fault at its stand-off viewpoint -> refined faults
     metrics: coverage, matching to true cracks, estimation errors, flight stats
 
-Everything up to the matching is one jitted function of batched inputs
+Every stage up to the matching is a jitted function of batched inputs
 (``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
 """
 

@@ -1,18 +1,4 @@
-"""The two-phase inspection mission for a batch of worlds, and ``uavjax mission``.
-
-    route (planning.plan_inspection)                          per world
-    phase 1: take off -> inspection laps -> home -> land        sim rollout with
-             sensors -> CF + KF -> PID on the estimate          Hooks.nav
-             camera ticks: render at the TRUE pose, CNN tiles,  Hooks.slow
-             stored with the ESTIMATED pose
-    detections -> points -> faults (localise)
-    phase 2: fault visits (planning.plan_fault_visits) -> home -> land,
-             re-imaging each fault at its stand-off viewpoint -> refined faults
-    metrics: coverage, matching to true cracks, estimation errors, flight stats
-
-Everything up to the matching is one jitted function of batched inputs
-(``(W, ...)`` arrays); matching runs on the host (SciPy assignment).
-"""
+"""The mission's config section and the data it carries: estimator bundle, capture buffers."""
 
 from __future__ import annotations
 

@@ -1,0 +1,1 @@
+"""Perception: the crack CNN and fault localisation from the captured images."""

@@ -1,0 +1,1 @@
+"""Sensors: IMUs and aiding sensors, the laser scanner, and the wall camera."""

@@ -4,8 +4,7 @@ Every function here is a pure single-world JAX function (``vmap`` over worlds;
 a sweep over noise settings is a ``vmap`` over a batched :class:`SensorsConfig`).
 
 Frames and conventions: world ``w`` is z-up (MuJoCo), body ``b`` is x forward,
-y left, z up; quaternions are MuJoCo's ``(w, x, y, z)``, body-to-world, so
-``v_w = R(q) @ v_b``. Both IMUs' axes are aligned with the body axes; only
+y left, z up; quaternions as in :mod:`uavjax.core.rotation`. Both IMUs' axes are aligned with the body axes; only
 their mount points (lever arms from the centre of mass) differ.
 
 Multi-rate: the simulation calls :func:`sensors_step` once per control tick

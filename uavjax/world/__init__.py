@@ -1,0 +1,1 @@
+"""The world: buildings and cracks (scene), obstacles, and the facade's appearance."""

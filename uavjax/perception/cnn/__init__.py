@@ -1,0 +1,1 @@
+"""The crack / no-crack tile classifier: network, training data, training and evaluation."""
