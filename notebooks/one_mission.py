@@ -15,7 +15,7 @@
 # # Fly and inspect one world
 #
 # Takes one world of a sweep file (`UAVJAX_SWEEP`, default: the built-in default sweep;
-# `UAVJAX_WORLD`, default 0), flies it with `mission.run_batch_with_traces` and looks at the
+# `UAVJAX_WORLD`, default 0), flies it with `Mission.run_with_traces` and looks at the
 # flight: the route around the building, the true and the estimated paths, the position
 # error over time, and the true cracks against the reported faults. `UAVJAX_RRD` (optional)
 # names a rerun recording to write; `UAVJAX_PAD_TO` (optional) pads the batch to that many
@@ -41,8 +41,8 @@ print(plan.world_index(np.array([WORLD])), plan.settings[int(plan.world_index(np
 
 # %% [markdown]
 # ## Fly it
-# `sweep.fly_worlds` builds the world's inputs (its config, its building and crack draw and
-# its noise key) exactly as the sweep does and calls `mission.run_batch_with_traces`, so the
+# `runner.fly_worlds` builds the world's inputs (its config, its building and crack draw and
+# its noise key) exactly as the sweep does and calls `Mission.run_with_traces`, so the
 # metrics equal the world's row of the sweep's results table.
 
 # %%

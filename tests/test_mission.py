@@ -12,7 +12,6 @@ from uavjax.core.config import broadcast
 from uavjax.mission import coverage, hooks, pipeline, settings
 from uavjax.perception import localise
 from uavjax.sensing import camera
-from uavjax.sim import loop
 from uavjax.vehicle import airframe
 from uavjax.world.scene import SHAPES, sample_scenes
 
@@ -41,19 +40,13 @@ def truth_run():
     # The first 8 worlds have no cracks at all.
     scenes = scenes.replace(crack_mask=scenes.crack_mask.at[:N_EMPTY].set(False))
     params = broadcast(cfg, N_WORLDS)
-    before = _rollout_signatures(cfg)
-    metrics, out = pipeline.run_batch_with_traces(cfg, params, scenes, jax.random.key(4))
-    _SIGNATURES_ADDED["truth_run"] = _rollout_signatures(cfg) - before
+    mission = pipeline.Mission(cfg)
+    metrics, out = mission.run_with_traces(params, scenes, jax.random.key(4))
+    _SIGNATURES_ADDED["truth_run"] = mission.flight.n_compiled
     return cfg, scenes, metrics, out
 
 
 _SIGNATURES_ADDED: dict[str, int] = {}
-
-
-def _rollout_signatures(cfg) -> int:
-    """How many argument signatures the jitted rollouts of ``cfg.sim`` hold in this process (other
-    tests in the same pytest worker may have compiled some for their own world counts)."""
-    return sum(f._cache_size() for k, f in loop._JIT_CACHE.items() if k[0] == cfg.sim)
 
 
 def test_both_phases_complete_without_collisions(truth_run):
@@ -129,8 +122,8 @@ def test_coverage_at_the_default_camera(truth_run):
     from the buffered laps (counted in the wall area, reported as unreachable_frac). The paper's
     10 s interval (every 5th capture of the 2 s schedule: the same flight) covers less."""
     cfg, scenes, _, out = truth_run
-    c2 = _default_camera_coverage(cfg, scenes, out["caps1"])
-    c10 = _default_camera_coverage(cfg, scenes, out["caps1"], every=5)
+    c2 = _default_camera_coverage(cfg, scenes, out.caps1)
+    c10 = _default_camera_coverage(cfg, scenes, out.caps1, every=5)
     shape = np.asarray(scenes.shape)
     for k, name in enumerate(SHAPES):
         sel = shape == k
@@ -158,7 +151,7 @@ def test_flown_capture_yaw_faces_the_wall_on_straight_segments(truth_run):
     by > 1 m (away from corners, where the planned yaw turns) were taken with the camera (body +x,
     TRUE yaw) within 5 deg of the direction to that wall (shapely)."""
     cfg, scenes, _, out = truth_run
-    c = jax.tree_util.tree_map(np.asarray, out["caps1"])
+    c = jax.tree_util.tree_map(np.asarray, out.caps1)
     errs, margins, offs = [], [], []
     for w in range(N_WORLDS):
         fp = Polygon(np.asarray(scenes.fp_xy_w[w])[np.asarray(scenes.fp_mask[w])])
@@ -205,7 +198,7 @@ def test_drone_position_error_is_about_the_standoff(truth_run):
     cfg, scenes, m, out = truth_run
     centers = jnp.asarray(np.zeros((1, 2)))
     lc = cfg.localise.replace(method="drone_position")
-    c = out["caps1"]
+    c = out.caps1
 
     def one(scene, probs, pos, quat, mask):
         pts, w = localise.detection_points(lc, cfg.camera, scene, probs, pos, quat, mask, centers)

@@ -349,10 +349,11 @@ def test_resume_after_kill_gives_the_same_table(tiny):
     from uavjax.mission import pipeline
 
     ran = []
+    mission = pipeline.Mission(sweepfile.load_sweep(f).cfg)
 
-    def counting(cfg, params, scenes, keys):
+    def counting(params, scenes, keys):
         ran.append(1)
-        return pipeline.run_batch(cfg, params, scenes, keys)
+        return mission.run(params, scenes, keys)
 
     flown = runner.run_sweep(f, out, resume=True, progress=False, fn=counting, fly_only=True)
     assert flown is None and len(ran) == 1  # only the unfinished chunk ran again

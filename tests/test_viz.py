@@ -2,42 +2,59 @@
 
 from __future__ import annotations
 
+import dataclasses
+from types import SimpleNamespace
+
 import numpy as np
 import pandas as pd
 import pytest
 from rerun.chunk import RrdReader
 
 from uavjax.experiments import recording
+from uavjax.mission import pipeline
+
+
+def _output(**fields) -> pipeline.MissionOutput:
+    """A MissionOutput holding only ``fields`` (the rest None), as the recorder reads it."""
+    names = [f.name for f in dataclasses.fields(pipeline.MissionOutput)]
+    return pipeline.MissionOutput(**{n: fields.get(n) for n in names})
 
 
 def _traces(n_worlds=3, n_ticks=25, n_valid=(25, 18, 7)):
-    """Synthetic traces with the layout ``mission.run_batch_with_traces`` returns."""
+    """Synthetic mission output: one flight, routes, boxes, cracks, captures and faults."""
     rng = np.random.default_rng(0)
     t = np.tile(np.arange(n_ticks) * 0.5, (n_worlds, 1))
     ang = t / 3.0
     pos = np.stack([8 * np.cos(ang), 8 * np.sin(ang), 1 + 0.1 * t], -1)
     valid = np.arange(n_ticks)[None] < np.asarray(n_valid)[:, None]
     box_mask = np.array([[True, False, False], [True, True, False], [True, True, True]])
-    return {
-        "t_s": t,
-        "pos_w": pos,
-        "est_pos_w": pos + rng.normal(0, 0.1, pos.shape),
-        "quat_wxyz": np.tile([1.0, 0, 0, 0], (n_worlds, n_ticks, 1)),
-        "phase": np.ones((n_worlds, n_ticks), np.int32),
-        "valid": valid,
-        "route": {"pos_w": pos[:, ::5], "mask": np.tile([True] * 4 + [False], (n_worlds, 1))},
-        "scene": {
-            "box_center_w": rng.normal(0, 1, (n_worlds, 3, 3)),
-            "box_half_m": np.ones((n_worlds, 3, 3)),
-            "box_mask": box_mask,
-            "crack_center_w": rng.normal(0, 3, (n_worlds, 2, 3)),
-            "crack_mask": np.ones((n_worlds, 2), bool),
-        },
-        "capture_pos_w": pos[:, ::4],
-        "capture_mask": np.ones((n_worlds, 7), bool),
-        "fault_pos_w": rng.normal(0, 3, (n_worlds, 4, 3)),
-        "fault_mask": np.array([[True, True, False, False]] * n_worlds),
-    }
+    traj = SimpleNamespace(
+        t_s=t,
+        pos_w=pos,
+        est_pos_w=pos + rng.normal(0, 0.1, pos.shape),
+        quat_wxyz=np.tile([1.0, 0, 0, 0], (n_worlds, n_ticks, 1)),
+        vel_w=np.zeros_like(pos),
+        phase=np.ones((n_worlds, n_ticks), np.int32),
+        valid=valid,
+    )
+    scenes = SimpleNamespace(
+        box_center_w=rng.normal(0, 1, (n_worlds, 3, 3)),
+        box_half_m=np.ones((n_worlds, 3, 3)),
+        box_mask=box_mask,
+        obs_box_center_w=np.zeros((n_worlds, 0, 3)),
+        obs_box_half_m=np.zeros((n_worlds, 0, 3)),
+        obs_box_mask=np.zeros((n_worlds, 0), bool),
+        crack_center_w=rng.normal(0, 3, (n_worlds, 2, 3)),
+        crack_mask=np.ones((n_worlds, 2), bool),
+    )
+    return _output(
+        traj1=traj,
+        routes=SimpleNamespace(pos_w=pos[:, ::5], mask=np.tile([True] * 4 + [False], (n_worlds, 1))),
+        scenes=scenes,
+        caps1=SimpleNamespace(true_pos_w=pos[:, ::4], mask=np.ones((n_worlds, 7), bool)),
+        faults=rng.normal(0, 3, (n_worlds, 4, 3)),
+        fault_mask=np.array([[True, True, False, False]] * n_worlds),
+    )
 
 
 def test_record_sweep_reads_back(tmp_path):
@@ -65,9 +82,9 @@ def test_record_content_matches_the_traces(tmp_path):
     # true positions over time: 18 valid ticks of world 1, in time order
     rb = by_entity["/world_1/drone/true"][0]
     t = np.asarray(rb.column("t_s").cast("int64").to_pylist(), np.float64) * 1e-9
-    np.testing.assert_allclose(t, tr["t_s"][1, :18])
+    np.testing.assert_allclose(t, tr.traj1.t_s[1, :18])
     pos = np.array([p[0] for p in rb.column("Points3D:positions").to_pylist()])
-    np.testing.assert_allclose(pos, tr["pos_w"][1, :18], rtol=1e-6)
+    np.testing.assert_allclose(pos, tr.traj1.pos_w[1, :18], rtol=1e-6)
     # two building boxes (masked), 4 route points, 2 found faults
     boxes = by_entity["/world_1/building"][0].column("Boxes3D:centers").to_pylist()[0]
     assert len(boxes) == 2
@@ -79,10 +96,15 @@ def test_record_content_matches_the_traces(tmp_path):
     assert "recall" in text and "0.5" in text
 
 
-def test_trace_arrays_skip_missing_fields():
-    tr = {"t_s": np.zeros((2, 3)), "pos_w": np.zeros((2, 3, 3)), "valid": np.ones((2, 3), bool)}
+def test_trace_arrays_skip_what_the_mission_did_not_produce():
+    """Without the fault visits (visits, traj2, caps2, faults_refined None) those arrays are absent
+    and the trajectory is the inspection flight alone; with traj2 the flights are concatenated."""
+    tr = _traces()
     arr = recording.trace_arrays(tr, 1)
-    assert set(arr) == {"t_s", "pos_w", "valid"}
+    assert not {"visit_pos_w", "visit_mask", "revisit_capture_pos_w", "refined_pos_w"} & set(arr)
+    assert arr["t_s"].shape == (25,) and arr["route_pos_w"].shape == (5, 3)
+    both = recording.trace_arrays(tr.replace(traj2=tr.traj1), 1)
+    np.testing.assert_array_equal(both["pos_w"], np.concatenate([tr.traj1.pos_w[1]] * 2))
 
 
 @pytest.mark.parametrize("n_valid", [0, 1])

@@ -13,7 +13,7 @@ import numpy as np
 from uavjax.core.config import broadcast
 from uavjax.experiments import recording, sweepfile
 from uavjax.mission import settings
-from uavjax.mission.pipeline import run_batch_with_traces
+from uavjax.mission.pipeline import Mission
 from uavjax.world.scene import sample_scenes
 
 # ----------------------------------------------------------------------------- CLI
@@ -21,7 +21,7 @@ from uavjax.world.scene import sample_scenes
 
 def captures_csv(path: Path, out: dict, world: int = 0) -> None:
     """The paper's capture log: image index, time, estimated pose, true pose, probability."""
-    c = jax.tree_util.tree_map(lambda x: np.asarray(x)[world], out["caps1"])
+    c = jax.tree_util.tree_map(lambda x: np.asarray(x)[world], out.caps1)
     with open(path, "w", newline="") as fh:
         wr = csv.writer(fh)
         wr.writerow(
@@ -67,7 +67,7 @@ def _mission_cmd(args) -> int:
 
     scenes = sample_scenes(jax.random.key(args.seed), cfg.scene, 1)
     params = broadcast(cfg, 1)
-    metrics, out = run_batch_with_traces(cfg, params, scenes, jax.random.key(args.seed + 1))
+    metrics, out = Mission(cfg).run_with_traces(params, scenes, jax.random.key(args.seed + 1))
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     summary = {k: (v[0].item() if np.ndim(v) else v) for k, v in metrics.items()}

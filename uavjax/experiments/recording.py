@@ -22,9 +22,8 @@ Time-varying entities are sent with the batched column API
 (``rr.send_columns``); the blueprint opens on each world's 3D view with its
 time series beside it (one tab per world). Nothing spawns a viewer.
 
-``traces`` is what ``mission.run_batch_with_traces`` returns as its second
-value: a mapping or dataclass with per-world arrays ``(W, ...)`` (see
-:func:`trace_arrays` for the names read).
+``traces`` is a :class:`uavjax.mission.pipeline.MissionOutput` on the host (what
+``Mission.run_with_traces`` returns second), per-world arrays ``(W, ...)``.
 """
 
 from __future__ import annotations
@@ -35,79 +34,56 @@ from typing import Any
 
 import numpy as np
 
+from uavjax.mission.pipeline import MissionOutput
+
 APP_ID = "uavjax"
 TIMELINE = "t_s"
 
 
-def _get(obj: Any, dotted: str) -> Any:
-    for part in dotted.split("."):
-        if obj is None:
-            return None
-        if isinstance(obj, Mapping):
-            obj = obj.get(part)
-        else:
-            obj = getattr(obj, part, None)
-    return obj
-
-
-def _first(obj: Any, *names: str) -> np.ndarray | None:
-    for n in names:
-        v = _get(obj, n)
-        if v is not None:
-            return np.asarray(v)
-    return None
-
-
 _TRAJ_FIELDS = ("t_s", "pos_w", "est_pos_w", "quat_wxyz", "vel_w", "phase", "valid")
-_NAMES = {
-    "route_pos_w": ("routes.pos_w", "route.pos_w", "route_pos_w"),
-    "route_mask": ("routes.mask", "route.mask", "route_mask"),
-    "visit_pos_w": ("visits.pos_w",),
-    "visit_mask": ("visits.mask",),
-    "box_center_w": ("scenes.box_center_w", "scene.box_center_w"),
-    "box_half_m": ("scenes.box_half_m", "scene.box_half_m"),
-    "box_mask": ("scenes.box_mask", "scene.box_mask"),
-    "obs_box_center_w": ("scenes.obs_box_center_w", "scene.obs_box_center_w"),
-    "obs_box_half_m": ("scenes.obs_box_half_m", "scene.obs_box_half_m"),
-    "obs_box_mask": ("scenes.obs_box_mask", "scene.obs_box_mask"),
-    "crack_center_w": ("scenes.crack_center_w", "scene.crack_center_w"),
-    "crack_mask": ("scenes.crack_mask", "scene.crack_mask"),
-    "capture_pos_w": ("caps1.true_pos_w", "capture_pos_w"),
-    "capture_mask": ("caps1.mask", "capture_mask"),
-    "revisit_capture_pos_w": ("caps2.true_pos_w",),
-    "revisit_capture_mask": ("caps2.mask",),
-    "fault_pos_w": ("faults", "fault_pos_w"),
-    "fault_mask": ("fault_mask",),
-    "refined_pos_w": ("faults_refined",),
+# array name -> (MissionOutput field, its sub-field or None)
+_FIELDS = {
+    "route_pos_w": ("routes", "pos_w"),
+    "route_mask": ("routes", "mask"),
+    "visit_pos_w": ("visits", "pos_w"),
+    "visit_mask": ("visits", "mask"),
+    "box_center_w": ("scenes", "box_center_w"),
+    "box_half_m": ("scenes", "box_half_m"),
+    "box_mask": ("scenes", "box_mask"),
+    "obs_box_center_w": ("scenes", "obs_box_center_w"),
+    "obs_box_half_m": ("scenes", "obs_box_half_m"),
+    "obs_box_mask": ("scenes", "obs_box_mask"),
+    "crack_center_w": ("scenes", "crack_center_w"),
+    "crack_mask": ("scenes", "crack_mask"),
+    "capture_pos_w": ("caps1", "true_pos_w"),
+    "capture_mask": ("caps1", "mask"),
+    "revisit_capture_pos_w": ("caps2", "true_pos_w"),
+    "revisit_capture_mask": ("caps2", "mask"),
+    "fault_pos_w": ("faults", None),
+    "fault_mask": ("fault_mask", None),
+    "refined_pos_w": ("faults_refined", None),
 }
 
 
-def trace_arrays(traces: Any, w: int) -> dict[str, np.ndarray]:
-    """World ``w``'s arrays from ``traces``, by name (missing ones are left out).
+def trace_arrays(out: MissionOutput, w: int) -> dict[str, np.ndarray]:
+    """World ``w``'s arrays from a mission's output, by name (fields the mission did not produce are left out).
 
-    ``traces`` is the mission's output (``mission.run_batch_with_traces``):
-    trajectories ``traj1`` (inspection) and ``traj2`` (fault visits), each
-    with ``t_s`` (T,), ``pos_w`` (T,3), ``est_pos_w``, ``quat_wxyz``,
-    ``vel_w``, ``phase``, ``valid`` (concatenated here, phase 1 first); the
-    routes ``routes`` / ``visits`` (``pos_w`` (N,3), ``mask``); the scene
-    ``scenes``; captures ``caps1`` / ``caps2`` (``true_pos_w`` (M,3),
-    ``mask``); reported faults ``faults`` (F,3) / ``fault_mask`` and
-    ``faults_refined``. A flat mapping with the trajectory fields at the top
-    level, ``route``, ``scene``, ``capture_pos_w``/``capture_mask`` and
-    ``fault_pos_w``/``fault_mask`` works too.
+    The trajectory fields (``t_s (T,)``, ``pos_w (T, 3)``, ``est_pos_w``, ``quat_wxyz``, ``vel_w``,
+    ``phase``, ``valid``) are the inspection flight's then the fault visits', concatenated; the rest
+    are named in ``_FIELDS`` (routes, building boxes, cracks, capture points, faults).
     """
-    out: dict[str, np.ndarray] = {}
-    phases = [p for p in (_get(traces, "traj1"), _get(traces, "traj2")) if p is not None]
+    arrays: dict[str, np.ndarray] = {}
+    flights = [t for t in (out.traj1, out.traj2) if t is not None]
     for f in _TRAJ_FIELDS:
-        parts = [_get(p, f) for p in phases] if phases else [_get(traces, f)]
-        parts = [np.asarray(x)[w] for x in parts if x is not None]
-        if parts:
-            out[f] = np.concatenate(parts, axis=0)
-    for key, cands in _NAMES.items():
-        v = _first(traces, *cands)
-        if v is not None and v.ndim >= 1:
-            out[key] = v[w]
-    return out
+        if flights:
+            arrays[f] = np.concatenate([np.asarray(getattr(t, f))[w] for t in flights], axis=0)
+    for name, (field, sub) in _FIELDS.items():
+        v = getattr(out, field)
+        if v is not None and sub is not None:
+            v = getattr(v, sub)
+        if v is not None:
+            arrays[name] = np.asarray(v)[w]
+    return arrays
 
 
 def _masked(x: np.ndarray | None, mask: np.ndarray | None) -> np.ndarray | None:
@@ -260,7 +236,7 @@ def record_sweep(
 
     Args:
       path: output ``.rrd`` file.
-      traces: ``run_batch_with_traces`` traces of ``len(names)`` worlds.
+      traces: mission output of ``len(names)`` worlds.
       names: entity root of each world (e.g. ``best_w3``).
       rows: the results-table rows of these worlds (``DataFrame``, same order), shown as info.
       rank_by: the metric the worlds were picked by (shown first).
@@ -298,7 +274,7 @@ def record_mission(
 
     Args:
       path: output ``.rrd`` file.
-      traces: ``run_batch_with_traces`` traces.
+      traces: mission output (batched).
       world: index into the traces' world axis.
       metrics: that call's metrics (world ``world`` shown as info).
       name: entity root (default ``world_<world>``).

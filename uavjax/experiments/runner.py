@@ -191,13 +191,18 @@ def fly_worlds(
     repeating the last world, sharded over ``devices`` (default: the local
     devices) along the world axis, and the padding dropped after.
 
+    ``fn(params, scenes, keys)`` flies the batch (default: a new :class:`uavjax.mission.pipeline.Mission`
+    of the plan's config, ``run`` or, with ``traces``, ``run_with_traces``; pass a held Mission's
+    method to reuse its compiled programs).
+
     Returns:
       ``(metrics, scenes)`` or, with ``traces``, ``(metrics, traces, scenes)``:
-      ``mission.run_batch`` (or ``run_batch_with_traces``) output of the
+      the mission's metric columns (and its :class:`~uavjax.mission.pipeline.MissionOutput`) of the
       ``n`` worlds and their batched scenes (host arrays).
     """
     if fn is None:
-        fn = pipeline.run_batch_with_traces if traces else pipeline.run_batch
+        mission = pipeline.Mission(plan.cfg)
+        fn = mission.run_with_traces if traces else mission.run
     devices = _local_devices() if devices is None else list(devices)
     worlds = np.asarray(worlds, np.int64)
     n = len(worlds)
@@ -206,7 +211,7 @@ def fly_worlds(
     params, scenes, keys = world_inputs(plan, padded, setting_params)
     mesh = jax.sharding.Mesh(np.asarray(devices), ("world",))
     sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("world"))
-    out = fn(plan.cfg, *_shard((params, scenes, keys), sharding))
+    out = fn(*_shard((params, scenes, keys), sharding))
     scenes = _trim(jax.device_get(scenes), size, n)
     if traces:
         metrics, tr = out
@@ -220,9 +225,9 @@ def run_chunk(
     """Run world indices ``worlds`` (n,) padded to ``size`` worlds, sharded over ``devices``.
 
     Returns the chunk's columns: ``world``, the building columns and every
-    metric column of ``mission.run_batch``, each ``(n,)`` (a column of shape
+    metric column of the mission, each ``(n,)`` (a column of shape
     ``(n, k)`` becomes ``name[0]`` ... ``name[k-1]``); with ``traces``
-    (``fn`` is then a ``run_batch_with_traces``), ``(columns, traces)``.
+    (``fn`` is then a ``Mission.run_with_traces``), ``(columns, traces)``.
     """
     n = len(worlds)
     if traces:
@@ -231,13 +236,13 @@ def run_chunk(
         out, scenes = fly_worlds(plan, worlds, size, devices, fn=fn, setting_params=setting_params)
     missing = [m for m in METRICS if m not in out]
     if missing:
-        raise RuntimeError(f"mission.run_batch returned no column {missing}")
+        raise RuntimeError(f"the mission returned no column {missing}")
     cols = {"world": np.asarray(worlds, np.int64)}
     cols.update(building_columns(scenes))
     for k, v in out.items():
         v = np.asarray(v)
         if v.shape[:1] != (n,):
-            raise RuntimeError(f"mission.run_batch column {k!r} has shape {v.shape}, expected ({size}, ...)")
+            raise RuntimeError(f"the mission's column {k!r} has shape {v.shape}, expected ({size}, ...)")
         if v.ndim == 1:
             cols[k] = v
         else:
@@ -317,8 +322,10 @@ def run_sweep(
       record: world indices to add to the rerun recording.
       progress: show a tqdm bar (worlds/s, ETA).
       on_chunk: called with the chunk index after each chunk is written.
-      fn: ``run_batch`` replacement (default ``uavjax.mission.run_batch``).
-      traces_fn: ``run_batch_with_traces`` replacement (default from ``uavjax.mission``).
+      fn: ``fn(params, scenes, keys) -> metric columns`` flying a batch (default: ``run`` of one
+        :class:`uavjax.mission.pipeline.Mission` built for the sweep, compiled once for all chunks).
+      traces_fn: the same returning ``(columns, MissionOutput)`` (default: that Mission's
+        ``run_with_traces``).
       make_plots: write the plots.
       recording: write ``recording.rrd`` (re-flies the picked worlds with traces).
       fly_only: fly and write the chunks, then stop (no tables, plots or recording, so no
@@ -367,6 +374,9 @@ def run_sweep(
     if pid == 0:
         _write_json(out / "manifest.json", manifest)
 
+    if fn is None and traces_fn is None:
+        mission = pipeline.Mission(plan.cfg)
+        fn, traces_fn = mission.run, mission.run_with_traces
     sp = _setting_params(plan)
     mine = [k for k in range(n_chunks) if k % n_proc == pid]
     todo, done_worlds = [], 0

@@ -6,8 +6,6 @@ The camera renders at the TRUE pose; each capture is stored with the pose the dr
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import jax
 import jax.numpy as jnp
 
@@ -74,21 +72,17 @@ def _init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> E
     )
 
 
-def make_hooks(cfg) -> loop.Hooks:
+def make_hooks(cfg, model: network.CrackCNN | None) -> loop.Hooks:
     """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
 
-    Whether a rollout is the inspection or the revisit is a runtime flag of the
-    capture buffer (``Captures.revisit``), so both phases share one compiled loop.
+    ``model`` is the CNN for ``mission.classifier = "cnn"`` (None for ``"truth_mask"``). Whether a
+    rollout is the inspection or the revisit is a runtime flag of the capture buffer
+    (``Captures.revisit``), so both phases share one compiled loop.
     """
     mc: MissionConfig = cfg.mission
     dt_c = 1.0 / cfg.sim.ctrl_hz
-    if mc.classifier == "cnn":
-        model = _model(mc.weights)
-        gdef, state = network.split_model(model)
-        tile_px = model.tile_px
-    else:
-        gdef = state = None
-        tile_px = network.TILE_PX
+    tile_px = tile_size(cfg, model)
+    gdef, state = network.split_model(model) if mc.classifier == "cnn" else (None, None)
 
     def nav(params, b: EstBundle, d, tick, acc_mean):
         key, k = jax.random.split(b.key)
@@ -182,31 +176,21 @@ def make_hooks(cfg) -> loop.Hooks:
     return loop.Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
 
 
-_HOOKS: dict = {}
+def load_classifier(cfg) -> network.CrackCNN | None:
+    """The CNN ``cfg.mission`` asks for (None for the ``truth_mask`` classifier)."""
+    mc = cfg.mission
+    return network.load_model(mc.weights or None) if mc.classifier == "cnn" else None
 
 
-def _hooks(cfg):
-    key = jax.tree_util.tree_structure(cfg)
-    if key not in _HOOKS:
-        _HOOKS[key] = make_hooks(cfg)
-    return _HOOKS[key]
+def tile_size(cfg, model: network.CrackCNN | None) -> int:
+    """Tile size (px) of the configured detector."""
+    return model.tile_px if cfg.mission.classifier == "cnn" else network.TILE_PX
 
 
-@lru_cache(maxsize=8)
-def _model(weights: str):
-    """The CNN of ``weights`` ('' = default), loaded once per process.
-
-    Loaded eagerly even when first asked for inside a jit trace, so the cached arrays are concrete.
-    """
-    with jax.ensure_compile_time_eval():
-        return network.load_model(weights or None)
-
-
-def n_tiles(cfg) -> tuple[int, int]:
-    """Tiles per image and the tile size (px) of the configured detector."""
-    tile = _model(cfg.mission.weights).tile_px if cfg.mission.classifier == "cnn" else network.TILE_PX
-    nh, nw, _, _ = network.tile_grid(cfg.camera.height_px, cfg.camera.width_px, tile)
-    return nh * nw, tile
+def n_tiles(cfg, tile_px: int) -> int:
+    """Tiles per image at ``tile_px``."""
+    nh, nw, _, _ = network.tile_grid(cfg.camera.height_px, cfg.camera.width_px, tile_px)
+    return nh * nw
 
 
 def _vfov_rad(cam_cfg):
@@ -214,9 +198,10 @@ def _vfov_rad(cam_cfg):
     return 2.0 * jnp.arctan(0.5 * cam_cfg.height_px / f)
 
 
-def _centers(cfg):
-    nt, tile = n_tiles(cfg)
-    return jnp.asarray(network.tile_centers_px(cfg.camera.height_px, cfg.camera.width_px, tile).reshape(-1, 2)), nt
+def tile_centers(cfg, tile_px: int):
+    """Tile centres ``(T, 2)`` px and the tile count ``T``."""
+    centers = network.tile_centers_px(cfg.camera.height_px, cfg.camera.width_px, tile_px).reshape(-1, 2)
+    return jnp.asarray(centers), n_tiles(cfg, tile_px)
 
 
 def _camera_angles(params):

@@ -17,17 +17,19 @@ def _np(x):
 
 def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     """Per-world metric columns (W,) from :func:`simulate`'s output (host side)."""
-    s1, final = out["state1"], out["final"]
+    s1, final = out.state1, out.final
     m = final.metrics
     b: EstBundle = final.est
-    scenes = out["scenes"]
+    scenes = out.scenes
     gate = _np(params.localise.gate_m)
     cmask = _np(scenes.crack_mask)
-    fmask = _np(out["fault_mask"])
+    fmask = _np(out.fault_mask)
     cols: dict[str, np.ndarray] = {}
-    before = localise.match_metrics(_np(out["dist_fc"]), fmask, cmask, gate)
+    before = localise.match_metrics(_np(out.dist_fc), fmask, cmask, gate)
     after = (
-        localise.match_metrics(_np(out["dist_fc_refined"]), fmask, cmask, gate) if "dist_fc_refined" in out else before
+        localise.match_metrics(_np(out.dist_fc_refined), fmask, cmask, gate)
+        if out.dist_fc_refined is not None
+        else before
     )
     for k in (
         "recall",
@@ -43,13 +45,13 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
         cols[f"{k}_revisit"] = after[k]
     method, other = cfg.localise.method, localise.other_method(cfg.localise.method)
     gate_o = _np(params.localise.other_gate_m)
-    by_other = localise.match_metrics(_np(out["dist_fc_other"]), _np(out["fault_mask_other"]), cmask, gate_o)
+    by_other = localise.match_metrics(_np(out.dist_fc_other), _np(out.fault_mask_other), cmask, gate_o)
     for k in ("recall", "precision", "false_alarms", "loc_err_median_m", "loc_err_p95_m"):
         cols[f"{k}_{method}"] = before[k]
         cols[f"{k}_{other}"] = by_other[k]
-    cols["coverage"] = _np(out["coverage"])
-    cols["unreachable_frac"] = _np(out["unreachable_frac"])
-    cols["coverage_reachable"] = _np(out["coverage_reachable"])
+    cols["coverage"] = _np(out.coverage)
+    cols["unreachable_frac"] = _np(out.unreachable_frac)
+    cols["coverage_reachable"] = _np(out.coverage_reachable)
     cols["collisions"] = _np(m.collisions)
     cols["min_clearance_m"] = _np(m.min_clearance_m)
     av = final.avoid
@@ -59,15 +61,15 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
         cols["min_clearance_m"] = np.minimum(cols["min_clearance_m"], _np(av.mover_clearance_m))
         cols["time_avoiding_s"] = _np(av.avoid.time_avoiding_s)
         cols["avoid_engagements"] = _np(av.avoid.engagements)
-    tr = out["traj1"]
-    r = out["routes"]
+    tr = out.traj1
+    r = out.routes
     dev_max, dev_mean = avoid.deviation_summary_batch(tr.pos_w, tr.valid, r.pos_w, r.mask)
     cols["route_dev_max_m"] = _np(dev_max)
     cols["route_dev_mean_m"] = _np(dev_mean)
     t1 = _np(s1.metrics.done_time_s)
     # The fault-visit flight's clock goes on from the inspection flight's end (which ran idle up to one
     # slow tick after its done time): its flown time is its done time minus that start.
-    t2 = _np(m.done_time_s) - _np(s1.t_s) if "state2" in out else np.zeros_like(t1)
+    t2 = _np(m.done_time_s) - _np(s1.t_s) if out.state2 is not None else np.zeros_like(t1)
     cols["inspection_time_s"] = t1
     cols["mission_time_s"] = t1 + t2
     cols["finished"] = np.isfinite(t1 + t2)
@@ -86,8 +88,8 @@ def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
     cols["home_error_m"] = np.linalg.norm(_np(final.data.qpos[:, :2]) - home[:, :2], axis=-1)
     for k, name in enumerate(phases.PHASE_NAMES):
         cols[f"time_{name}_s"] = _np(m.phase_time_s[:, k])
-    cols["n_captures"] = _np(out["caps1"].n)
-    cols["capture_overflow"] = _np(out["caps1"].overflow)
-    cols["route_overflow"] = _np(out["routes"].overflow)
-    cols["n_laps"] = _np(out["routes"].n_laps)
+    cols["n_captures"] = _np(out.caps1.n)
+    cols["capture_overflow"] = _np(out.caps1.overflow)
+    cols["route_overflow"] = _np(out.routes.overflow)
+    cols["n_laps"] = _np(out.routes.n_laps)
     return cols

@@ -16,18 +16,27 @@ Every stage up to the matching is a jitted function of batched inputs
 
 from __future__ import annotations
 
+import logging
 import os
-import sys
 import time
 from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from uavjax.core import rotation
 from uavjax.guidance import avoid, planning, visits
-from uavjax.mission.hooks import _camera_angles, _centers, _hooks, _init_estimator, to_waypoints
+from uavjax.mission.hooks import (
+    _camera_angles,
+    _init_estimator,
+    load_classifier,
+    make_hooks,
+    tile_centers,
+    tile_size,
+    to_waypoints,
+)
 from uavjax.mission.metrics import metrics_table
 from uavjax.mission.types import Captures, _empty_captures
 from uavjax.perception import localise
@@ -36,8 +45,10 @@ from uavjax.sim import loop
 from uavjax.world import obstacles
 from uavjax.world.scene import Scene
 
+log = logging.getLogger(__name__)
 
-def _plan(cfg, params, scenes: Scene, keys):
+
+def _plan(cfg, tile_px: int, params, scenes: Scene, keys):
     """Inspection routes, then obstacles placed around them (poles, ledges, movers)."""
     _, vfov, pitch = _camera_angles(params)
     routes = jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch)
@@ -48,9 +59,9 @@ def _plan(cfg, params, scenes: Scene, keys):
     return routes, scenes, movers
 
 
-def _prepare(cfg, params, scenes: Scene, keys, routes, movers, mx_single):
+def _prepare(cfg, tile_px: int, params, scenes: Scene, keys, routes, movers, mx_single):
     """The rest state at home with its estimator (aligned there), capture buffer and scanner state."""
-    _, nt = _centers(cfg)
+    _, nt = tile_centers(cfg, tile_px)
     state0 = jax.vmap(loop.init_state, in_axes=(None, 0))(mx_single, scenes.home_w)
     ests = jax.vmap(partial(_init_estimator, cfg_align_s=cfg.estimation.align_s))(params, scenes, state0.data, keys)
     caps = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
@@ -65,9 +76,9 @@ def _prepare(cfg, params, scenes: Scene, keys, routes, movers, mx_single):
     return state0
 
 
-def _localise(cfg, params, scenes: Scene, c: Captures):
+def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
     """Faults ``(W, F, 3)``, confidence, votes, mask and summed weight from the inspection captures."""
-    centers, _ = _centers(cfg)
+    centers, _ = tile_centers(cfg, tile_px)
     nf = cfg.route.max_faults
 
     def one(p, scene, c):
@@ -79,9 +90,9 @@ def _localise(cfg, params, scenes: Scene, c: Captures):
     return jax.vmap(one)(params, scenes, c)
 
 
-def _plan_visits(cfg, params, scenes, faults, fmask, s1: loop.SimState):
+def _plan_visits(cfg, tile_px: int, params, scenes, faults, fmask, s1: loop.SimState):
     """Fault-visit routes and the state to fly them from (landed at home, fresh buffer)."""
-    _, nt = _centers(cfg)
+    _, nt = tile_centers(cfg, tile_px)
     _, _, pitch = _camera_angles(params)
     visit_routes = jax.vmap(lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route, f, fm, s.home_w, pi))(
         scenes, params, faults, fmask, pitch
@@ -97,8 +108,8 @@ def _plan_visits(cfg, params, scenes, faults, fmask, s1: loop.SimState):
     return visit_routes, s2
 
 
-def _refine(cfg, params, scenes, c2: Captures, faults, fmask, fweight):
-    centers, _ = _centers(cfg)
+def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fweight):
+    centers, _ = tile_centers(cfg, tile_px)
 
     def one(p, scene, c, f, fm, fw):
         pts, w = localise.detection_points(
@@ -110,7 +121,7 @@ def _refine(cfg, params, scenes, c2: Captures, faults, fmask, fweight):
     return jax.vmap(one)(params, scenes, c2, faults, fmask, fweight)
 
 
-def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
+def _evaluate(cfg, tile_px: int, params, scenes, c1: Captures, faults, refined):
     """Coverage by the inspection captures (TRUE poses) and fault-to-crack distances (W, F, C)."""
     hfov, vfov, pitch = _camera_angles(params)
 
@@ -137,95 +148,140 @@ def _evaluate(cfg, params, scenes, c1: Captures, faults, refined):
     return coverage, unreach, cov_reach, d0, d1
 
 
-_STAGES: dict = {}
-_STAGE_FNS = {
-    "plan": _plan,
-    "prepare": _prepare,
-    "localise": _localise,
-    "plan_visits": _plan_visits,
-    "refine": _refine,
-    "evaluate": _evaluate,
-    "distances": lambda cfg, scenes, faults: jax.vmap(localise.fault_crack_distances)(scenes, faults),
-}
+@struct.dataclass
+class MissionOutput:
+    """Everything a batch of missions produced, batched ``(W, ...)`` (host or device arrays).
+
+    The ``*_refined`` / visit fields are None when ``mission.visit_faults`` is off.
+    """
+
+    scenes: Scene  # the worlds as flown (obstacles placed)
+    routes: planning.Route  # inspection routes
+    traj1: loop.Trajectory  # inspection flight, at the record rate
+    state1: loop.SimState  # state after the inspection flight
+    caps1: Captures  # inspection captures
+    faults: jax.Array  # (W, F, 3) m, faults localised from the inspection captures
+    fault_conf: jax.Array  # (W, F) summed tile confidence per fault
+    fault_votes: jax.Array  # (W, F) detections per fault
+    fault_mask: jax.Array  # (W, F) bool
+    fault_mask_other: jax.Array  # (W, F) bool, the other localisation method's faults
+    dist_fc_other: jax.Array  # (W, F, C) m, the other method's fault-to-crack distances
+    final: loop.SimState  # state at the end of the mission (after the visits, if flown)
+    coverage: jax.Array  # (W,) fraction of wall area seen sharply by the inspection captures
+    unreachable_frac: jax.Array  # (W,) fraction of wall area no stand-off viewpoint can see
+    coverage_reachable: jax.Array  # (W,) coverage of the reachable wall area
+    dist_fc: jax.Array  # (W, F, C) m, fault-to-crack distances of the inspection faults
+    visits: planning.Route | None = None  # fault-visit routes
+    traj2: loop.Trajectory | None = None  # fault-visit flight
+    state2: loop.SimState | None = None  # state after the fault visits
+    caps2: Captures | None = None  # re-imaging captures at the faults
+    faults_refined: jax.Array | None = None  # (W, F, 3) m, faults after pooling the revisit detections
+    dist_fc_refined: jax.Array | None = None  # (W, F, C) m, their fault-to-crack distances
+
+
+def _distances(cfg, tile_px: int, scenes, faults):
+    return jax.vmap(localise.fault_crack_distances)(scenes, faults)
 
 
 def _timed(name: str, fn, *args):
-    """``fn(*args)``; with ``UAVJAX_TIMING=1`` waits for the result and prints its wall time to stderr."""
+    """``fn(*args)``; with ``UAVJAX_TIMING=1`` waits for the result and logs its wall time."""
     if os.environ.get("UAVJAX_TIMING") != "1":
         return fn(*args)
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
-    print(f"[uavjax timing] {name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    log.info("[uavjax timing] %s: %.1f s", name, time.perf_counter() - t0)
     return out
 
 
-def _stage(name, cfg):
-    """Stage ``name`` jitted once per static config."""
-    key = (name, jax.tree_util.tree_structure(cfg))
-    if key not in _STAGES:
-        _STAGES[key] = jax.jit(partial(_STAGE_FNS[name], cfg))
-    return _STAGES[key]
+class Mission:
+    """The mission for one static config, its stages and flight loop compiled once and reused.
 
-
-def simulate(cfg, params, scenes: Scene, keys: jax.Array) -> dict:
-    """The batched mission up to the matching: every stage jitted, one flight loop for both flights.
-
-    Returns a dict of batched arrays: routes, traj1/state1/caps1 (inspection), faults, fault_conf,
-    fault_votes, fault_mask, visits/traj2/state2/caps2/faults_refined (fault visits), final state,
-    coverage, unreachable_frac, dist_fc / dist_fc_refined (W, F, C), scenes, and the other
-    localisation method's faults scored from the same captures (fault_mask_other, dist_fc_other).
+    Build one per sweep (or per config) and call :meth:`run` for every batch of worlds: each
+    stage is a ``jax.jit`` that compiles on its first batch and is reused for every batch of the
+    same shapes. Only the static fields of ``cfg`` (shapes, rates, modes) are read here; the
+    per-world values come with each batch's ``params``.
     """
-    routes, scenes, movers = _timed("plan", _stage("plan", cfg), params, scenes, keys)
-    worlds = loop.build_worlds(cfg, scenes)
-    state0 = _timed("prepare", _stage("prepare", cfg), params, scenes, keys, routes, movers, worlds.mx_single)
-    hooks = _hooks(cfg)
-    s1, tr1 = _timed("fly inspection", loop.fly, cfg, params, worlds, to_waypoints(routes), state0, hooks)
-    c1: Captures = s1.aux
-    faults, conf, votes, fmask, fweight = _timed("localise", _stage("localise", cfg), params, scenes, c1)
-    other = localise.other_method(cfg.localise.method)
-    cfg_o = cfg.replace(localise=cfg.localise.replace(method=other))
-    params_o = params.replace(localise=params.localise.replace(method=other))
-    faults_o, _, _, fmask_o, _ = _stage("localise", cfg_o)(params_o, scenes, c1)
-    out = dict(
-        routes=routes,
-        traj1=tr1,
-        state1=s1,
-        caps1=c1,
-        faults=faults,
-        fault_conf=conf,
-        fault_votes=votes,
-        fault_mask=fmask,
-        scenes=scenes,
-        fault_mask_other=fmask_o,
-        dist_fc_other=_stage("distances", cfg)(scenes, faults_o),
-    )
-    refined, final = faults, s1
-    if cfg.mission.visit_faults:
-        visit_routes, s2_0 = _stage("plan_visits", cfg)(params, scenes, faults, fmask, s1)
-        s2, tr2 = _timed("fly visits", loop.fly, cfg, params, worlds, to_waypoints(visit_routes), s2_0, hooks)
-        refined = _stage("refine", cfg)(params, scenes, s2.aux, faults, fmask, fweight)
-        out.update(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
-        final = s2
-    out["final"] = final
-    cov, unreach, cov_reach, d0, d1 = _timed("evaluate", _stage("evaluate", cfg), params, scenes, c1, faults, refined)
-    out.update(coverage=cov, unreachable_frac=unreach, coverage_reachable=cov_reach, dist_fc=d0)
-    if cfg.mission.visit_faults:
-        out["dist_fc_refined"] = d1
-    return out
 
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.model = load_classifier(cfg)
+        self.tile_px = tile_size(cfg, self.model)
+        self.hooks = make_hooks(cfg, self.model)
+        self.other_method = localise.other_method(cfg.localise.method)
+        cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
+        stage = lambda fn, c=cfg: jax.jit(partial(fn, c, self.tile_px))  # noqa: E731
+        self._plan, self._prepare, self._localise = stage(_plan), stage(_prepare), stage(_localise)
+        self._localise_other = stage(_localise, cfg_other)
+        self._plan_visits, self._refine = stage(_plan_visits), stage(_refine)
+        self._evaluate, self._distances = stage(_evaluate), stage(_distances)
+        self._flight: loop.Flight | None = None
 
-def run_batch_with_traces(cfg, params, scenes: Scene, key: jax.Array):
-    """Fly a batch; returns ``(metrics, traces)`` (traces: the raw :func:`simulate` output, on host)."""
-    w = scenes.home_w.shape[0]
-    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    single = key.ndim == (0 if typed else 1)
-    keys = jax.random.split(key, w) if single else key
-    out = simulate(cfg, params, scenes, keys)
-    planning.assert_fits(out["routes"], "route.max_waypoints")
-    out = jax.device_get(out)
-    return _timed("metrics", metrics_table, cfg, params, out), out
+    @property
+    def flight(self) -> loop.Flight | None:
+        """The compiled flight loop, built on the first batch (None before)."""
+        return self._flight
 
+    def _fly(self, params, worlds: loop.Worlds, route: planning.Route, state: loop.SimState):
+        if self._flight is None:
+            self._flight = loop.Flight(self.cfg, worlds, self.hooks)
+        return self._flight(params, worlds, to_waypoints(route), state)
 
-def run_batch(cfg, params, scenes: Scene, key: jax.Array) -> dict[str, np.ndarray]:
-    """Fly a batch of worlds through the whole mission; per-world metric columns (W,)."""
-    return run_batch_with_traces(cfg, params, scenes, key)[0]
+    def simulate(self, params, scenes: Scene, keys: jax.Array) -> MissionOutput:
+        """The batched mission up to the matching: planning, both flights, localisation, coverage."""
+        cfg = self.cfg
+        routes, scenes, movers = _timed("plan", self._plan, params, scenes, keys)
+        worlds = loop.build_worlds(cfg, scenes)
+        state0 = _timed("prepare", self._prepare, params, scenes, keys, routes, movers, worlds.mx_single)
+        s1, tr1 = _timed("fly inspection", self._fly, params, worlds, routes, state0)
+        c1: Captures = s1.aux
+        faults, conf, votes, fmask, fweight = _timed("localise", self._localise, params, scenes, c1)
+        params_o = params.replace(localise=params.localise.replace(method=self.other_method))
+        faults_o, _, _, fmask_o, _ = self._localise_other(params_o, scenes, c1)
+        visit = {}
+        refined, final = faults, s1
+        if cfg.mission.visit_faults:
+            visit_routes, s2_0 = self._plan_visits(params, scenes, faults, fmask, s1)
+            s2, tr2 = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
+            refined = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
+            visit = dict(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
+            final = s2
+        cov, unreach, cov_reach, d0, d1 = _timed("evaluate", self._evaluate, params, scenes, c1, faults, refined)
+        if cfg.mission.visit_faults:
+            visit["dist_fc_refined"] = d1
+        return MissionOutput(
+            scenes=scenes,
+            routes=routes,
+            traj1=tr1,
+            state1=s1,
+            caps1=c1,
+            faults=faults,
+            fault_conf=conf,
+            fault_votes=votes,
+            fault_mask=fmask,
+            fault_mask_other=fmask_o,
+            dist_fc_other=self._distances(scenes, faults_o),
+            final=final,
+            coverage=cov,
+            unreachable_frac=unreach,
+            coverage_reachable=cov_reach,
+            dist_fc=d0,
+            **visit,
+        )
+
+    def run_with_traces(self, params, scenes: Scene, key: jax.Array) -> tuple[dict[str, np.ndarray], MissionOutput]:
+        """Fly a batch; ``(metrics, output)``: per-world metric columns (W,) and the whole output, on host.
+
+        ``key`` is one key (split over the worlds) or ``(W,)`` keys, one per world.
+        """
+        w = scenes.home_w.shape[0]
+        typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+        single = key.ndim == (0 if typed else 1)
+        keys = jax.random.split(key, w) if single else key
+        out = self.simulate(params, scenes, keys)
+        planning.assert_fits(out.routes, "route.max_waypoints")
+        out = jax.device_get(out)
+        return _timed("metrics", metrics_table, self.cfg, params, out), out
+
+    def run(self, params, scenes: Scene, key: jax.Array) -> dict[str, np.ndarray]:
+        """Fly a batch of worlds through the whole mission; per-world metric columns (W,)."""
+        return self.run_with_traces(params, scenes, key)[0]

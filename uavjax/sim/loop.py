@@ -497,7 +497,6 @@ def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
     return jax.vmap(init_state, in_axes=(None, 0))(worlds.mx_single, home_w)
 
 
-_JIT_CACHE: dict = {}
 WORLD_AXIS = "worlds"  # the name of fly's vmap axis over worlds
 
 
@@ -518,12 +517,29 @@ def _like_batch(tree, like: jax.Array):
     return tree if sharding is None else jax.device_put(tree, sharding)
 
 
+class Flight:
+    """The batched rollout of one static config and hook set, jitted once and reused.
+
+    ``jax.jit`` compiles it on the first call and again only for new input shapes; hold one
+    per mission (as :class:`uavjax.mission.pipeline.Mission` does) so both flights and every
+    chunk of a sweep share the compiled program.
+    """
+
+    def __init__(self, cfg, worlds: Worlds, hooks: Hooks | None = None):
+        rollout = make_rollout(cfg, *worlds.ids, hooks=Hooks() if hooks is None else hooks, axis=WORLD_AXIS)
+        self._fn = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0), axis_name=WORLD_AXIS))
+
+    def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
+        """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
+        wps, state = _like_batch((wps, state), wps.mask)
+        return self._fn(worlds.mx, params, wps, state)
+
+    @property
+    def n_compiled(self) -> int:
+        """Programs compiled so far (one per distinct input signature)."""
+        return self._fn._cache_size()
+
+
 def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks | None = None):
-    """Batched rollout, compiled once per static config. Returns ``(SimState, Trajectory)``."""
-    hooks = Hooks() if hooks is None else hooks
-    key = (cfg.sim, jax.tree_util.tree_structure(params), jax.tree_util.tree_structure(state), worlds.ids, hooks)
-    if key not in _JIT_CACHE:
-        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, axis=WORLD_AXIS)
-        _JIT_CACHE[key] = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0), axis_name=WORLD_AXIS))
-    wps, state = _like_batch((wps, state), wps.mask)
-    return _JIT_CACHE[key](worlds.mx, params, wps, state)
+    """One batched flight (builds a :class:`Flight`; hold one to fly the same config again)."""
+    return Flight(cfg, worlds, hooks)(params, worlds, wps, state)
