@@ -644,7 +644,7 @@ def test_bad_config_raises(data, field):
 def test_bad_inputs_raise():
     scn = sc.world_slice(_mixed_scenes(), 0)
     with pytest.raises(ConfigError, match="buffer_m"):
-        planning.plan_inspection(scn, planning.RouteConfig(buffer_m=-1.0), 1.0, 0.0)
+        from_dict(planning.RouteConfig, {"buffer_m": -1.0}, "route")
     with pytest.raises(ConfigError, match="capture_interval_s"):
         planning.RouteConfig(capture_interval_s=0.0).check()
     with pytest.raises(ConfigError, match="corner_style"):

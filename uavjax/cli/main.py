@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import sys
 
 from uavjax.core.config import ConfigError
@@ -28,6 +30,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    # UAVJAX_TIMING=1: the mission's stage wall times (logged by uavjax.mission.pipeline) on stderr.
+    timing = os.environ.get("UAVJAX_TIMING") == "1"
+    logging.basicConfig(level=logging.INFO if timing else logging.WARNING, format="%(message)s", stream=sys.stderr)
     try:
         rc = args.func(args)
     except ConfigError as e:

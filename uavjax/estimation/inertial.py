@@ -146,10 +146,7 @@ class EstimationConfig:
         radii = tuple(self.scan_assoc_m)
         if not radii or not all(isinstance(r, (int, float)) and r > 0 for r in radii):
             raise ConfigError(f"{p}scan_assoc_m: a non-empty list of radii > 0 (m), got {list(radii)!r}")
-        try:
-            upper = np.asarray(self.gps_cov_m2, dtype=np.float64)  # (6,) or (6, W) per-world
-        except jax.errors.TracerArrayConversionError:
-            return
+        upper = np.asarray(self.gps_cov_m2, dtype=np.float64)  # (6,) or (6, W) per-world
         xx, xy, xz, yy, yz, zz = upper
         cov = np.stack([np.stack([xx, xy, xz], -1), np.stack([xy, yy, yz], -1), np.stack([xz, yz, zz], -1)], -2)
         check_covariance(f"{p}gps_cov_m2", cov)
@@ -158,13 +155,9 @@ class EstimationConfig:
 def check_covariance(name: str, cov) -> None:
     """Raise :class:`ConfigError` naming ``name`` unless ``cov (..., n, n)`` is finite, symmetric and PSD.
 
-    Host-side check of concrete values (a batch of per-world matrices is checked
-    matrix by matrix); traced values (inside ``jit``) are skipped.
+    Host-side check at load (a batch of per-world matrices is checked matrix by matrix).
     """
-    try:
-        m = np.asarray(cov, dtype=np.float64)
-    except jax.errors.TracerArrayConversionError:
-        return
+    m = np.asarray(cov, dtype=np.float64)
     if m.ndim < 2 or m.shape[-1] != m.shape[-2]:
         raise ConfigError(f"{name}: expected a square matrix, got shape {m.shape}")
     if not np.all(np.isfinite(m)):

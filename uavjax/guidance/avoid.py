@@ -140,9 +140,8 @@ class AvoidConfig:
         if self.frame not in FRAMES:
             raise ConfigError(f"{p}frame: {self.frame!r} is not one of {list(FRAMES)}")
         thr, safe = self.threshold_m, self.safe_m
-        if not isinstance(thr, jax.core.Tracer) and not isinstance(safe, jax.core.Tracer):
-            if self.law == "field" and np.any(np.asarray(safe) >= np.asarray(thr)):
-                raise ConfigError(f"{p}safe_m: must be below threshold_m, got {safe} >= {thr}")
+        if self.law == "field" and np.any(np.asarray(safe) >= np.asarray(thr)):
+            raise ConfigError(f"{p}safe_m: must be below threshold_m, got {safe} >= {thr}")
 
 
 @struct.dataclass

@@ -84,7 +84,7 @@ class RouteConfig:
     capture_spacing_m: float = param(4.0, lo=0.0, lo_open=True, doc="distance between captures, m")
 
     def check(self, path: str = "") -> None:
-        """Validate concrete values (traced leaves are skipped); raises ConfigError naming the field."""
+        """Validate the values (called once, at load); raises ConfigError naming the field."""
         p = f"{path}." if path else ""
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -93,8 +93,6 @@ class RouteConfig:
             if meta.get("choices") is not None:
                 if v not in meta["choices"]:
                     raise ConfigError(f"{where}: {v!r} is not one of {list(meta['choices'])}")
-                continue
-            if isinstance(v, jax.core.Tracer):
                 continue
             if meta.get("static") and isinstance(f.default, int):
                 if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
@@ -418,7 +416,6 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
     Returns:
       :class:`Route` with ``cfg.max_waypoints`` slots.
     """
-    cfg.check()
     _check_camera(vfov_rad, mount_pitch_rad)
     poly, pmask = buffer_footprint(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.corner_style, cfg.corner_points)
     npoly = poly.shape[0]

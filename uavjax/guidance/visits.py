@@ -201,7 +201,6 @@ def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, star
       :class:`Route`; ``phase`` VISIT on the legs to the viewpoints, ``hover_s`` and
       ``fault_index`` at the viewpoints (which are also ``capture``), RETURN, LAND.
     """
-    cfg.check()
     nf = faults_w.shape[0]
     if nf != cfg.max_faults:
         raise ConfigError(f"max_faults: faults_w has {nf} slots but max_faults is {cfg.max_faults}")

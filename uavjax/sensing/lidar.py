@@ -53,9 +53,8 @@ class LidarConfig:
         if abs(span - round(span)) > 1e-6:
             raise ConfigError(f"{p}resolution_deg: must divide the field of view, got {self.resolution_deg}")
         lo, hi = self.min_range_m, self.max_range_m
-        if not isinstance(lo, jax.core.Tracer) and not isinstance(hi, jax.core.Tracer):
-            if np.any(np.asarray(lo) >= np.asarray(hi)):
-                raise ConfigError(f"{p}max_range_m: must exceed min_range_m, got {lo}..{hi}")
+        if np.any(np.asarray(lo) >= np.asarray(hi)):
+            raise ConfigError(f"{p}max_range_m: must exceed min_range_m, got {lo}..{hi}")
 
     @property
     def n_beams(self) -> int:
@@ -65,7 +64,6 @@ class LidarConfig:
 
 def beam_angles(cfg: LidarConfig) -> jax.Array:
     """Body-frame beam angles ``(B,)`` rad, from ``fov_min_deg`` to ``fov_max_deg``."""
-    cfg.check()
     a = np.linspace(cfg.fov_min_deg, cfg.fov_max_deg, cfg.n_beams)
     return jnp.asarray(np.deg2rad(a), jnp.float32)
 

@@ -90,13 +90,11 @@ class ObstacleConfig:
             "mover_extent_m",
         ):
             lo, hi = getattr(self, name)
-            if isinstance(lo, jax.core.Tracer) or isinstance(hi, jax.core.Tracer):
-                continue
             if not float(np.max(np.asarray(lo) - np.asarray(hi))) <= 0.0:
                 raise ConfigError(f"{p}{name}: need min <= max, got {[lo, hi]}")
         for name in ("pole_radius_m", "ledge_thickness_m", "mover_radius_m", "mover_half_h_m", "mover_extent_m"):
             lo = getattr(self, name)[0]
-            if not isinstance(lo, jax.core.Tracer) and float(np.min(np.asarray(lo))) <= 0.0:
+            if float(np.min(np.asarray(lo))) <= 0.0:
                 raise ConfigError(f"{p}{name}: sizes must be > 0, got {list(getattr(self, name))}")
 
 
@@ -305,7 +303,6 @@ def place_obstacles(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) ->
     Returns:
       The scene with those slots filled and masked on; other slots unchanged.
     """
-    cfg.check("obstacles")
     nc, nb = scene.obs_cyl_mask.shape[-1], scene.obs_box_mask.shape[-1]
     if cfg.n_poles > nc:
         raise ConfigError(
@@ -346,7 +343,6 @@ def route_arrival_s(route, speed_m_s) -> jax.Array:
 
 def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Movers:
     """``cfg.n_movers`` moving obstacles whose paths cross the inspection laps of ``route``."""
-    cfg.check("obstacles")
     n = cfg.n_movers
     if n == 0:
         return Movers.empty(0)
