@@ -154,18 +154,6 @@ def to_dict(obj) -> dict[str, Any]:
     return out
 
 
-def flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """``{'a': {'b': 1}} -> {'a.b': 1}``."""
-    out = {}
-    for k, v in d.items():
-        key = f"{prefix}.{k}" if prefix else k
-        if isinstance(v, Mapping):
-            out.update(flatten(v, key))
-        else:
-            out[key] = v
-    return out
-
-
 def stack(configs: Sequence[Any]):
     """Stack per-world config trees into one tree with leaves of shape ``(W,)``.
 

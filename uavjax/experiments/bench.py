@@ -52,6 +52,19 @@ def _timed(fn, *args):
     return compile_s, time.perf_counter() - t0
 
 
+def _steps_row(stage: str, n_worlds: int, n_steps: int, compile_s: float, run_s: float) -> dict:
+    """One JSON row of a world-steps bench."""
+    return dict(
+        stage=stage,
+        n_worlds=n_worlds,
+        n_steps=n_steps,
+        world_steps_per_s=n_worlds * n_steps / run_s,
+        compile_s=compile_s,
+        run_s=run_s,
+        device=_device(),
+    )
+
+
 def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dict:
     """World-steps/s of the closed loop over ``n_steps`` physics steps."""
     base = settings.from_mapping({})
@@ -68,15 +81,7 @@ def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dic
     params = broadcast(cfg, n_worlds)
     rollout = jax.vmap(loop.make_rollout(cfg, *worlds.ids), in_axes=(worlds.in_axes, 0, 0, 0))
     compile_s, run_s = _timed(rollout, worlds.mx, params, wps, state)
-    return dict(
-        stage="closed_loop" if contacts else "closed_loop_nocontact",
-        n_worlds=n_worlds,
-        n_steps=n_steps,
-        world_steps_per_s=n_worlds * n_steps / run_s,
-        compile_s=compile_s,
-        run_s=run_s,
-        device=_device(),
-    )
+    return _steps_row("closed_loop" if contacts else "closed_loop_nocontact", n_worlds, n_steps, compile_s, run_s)
 
 
 def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | None = None) -> dict:
@@ -184,15 +189,7 @@ def bench_mjx_step(n_worlds: int, n_steps: int) -> dict:
         return jax.vmap(one, in_axes=(axes, 0))(mxb, d0)
 
     compile_s, run_s = _timed(run, mxb, d0)
-    return dict(
-        stage="mjx_step",
-        n_worlds=n_worlds,
-        n_steps=n_steps,
-        world_steps_per_s=n_worlds * n_steps / run_s,
-        compile_s=compile_s,
-        run_s=run_s,
-        device=_device(),
-    )
+    return _steps_row("mjx_step", n_worlds, n_steps, compile_s, run_s)
 
 
 _CRAZYFLOW_CHILD = """

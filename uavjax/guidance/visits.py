@@ -142,23 +142,6 @@ def _viewpoints(fp_xy_w, fp_mask, faults_w, standoff_m, stand_xy, stand_mask, mo
     return jnp.concatenate([vp, z[:, None]], axis=-1), yaw
 
 
-def fault_viewpoints(
-    scene: Scene, faults_w, standoff_m, corner_style="manhattan", corner_points=5, mount_pitch_rad=0.0, min_alt_m=0.0
-):
-    """Stand-off viewpoints facing faults.
-
-    The viewpoint is the fault's nearest wall point moved ``standoff_m`` along that
-    wall's outward normal; if another wall is closer than the stand-off (near a
-    concave corner) it moves to the nearest point of the stand-off polygon. Its
-    altitude puts the fault on the optical axis, at least ``min_alt_m``.
-
-    Returns:
-      pos_w (F, 3) m; yaw_rad (F,) facing the fault.
-    """
-    bs, bsm = buffer_footprint(scene.fp_xy_w, scene.fp_mask, standoff_m, corner_style, corner_points)
-    return _viewpoints(scene.fp_xy_w, scene.fp_mask, faults_w, standoff_m, bs, bsm, mount_pitch_rad, min_alt_m)
-
-
 def _clearances(cfg: RouteConfig):
     """Stand-off of the fault viewpoints and clearance of the visibility obstacle, m."""
     standoff = jnp.where(cfg.fault_standoff_m > 0, cfg.fault_standoff_m, cfg.buffer_m)
@@ -173,17 +156,6 @@ def _visibility(nodes_xy, nodes_mask, obst_xy, obst_mask):
     ok = nodes_mask[:, None] & nodes_mask[None, :] & ~blocked
     w = jnp.where(ok, jnp.linalg.norm(a - b, axis=-1), jnp.inf)
     return jnp.where(jnp.eye(w.shape[0], dtype=bool), 0.0, w)
-
-
-def visibility_graph(scene: Scene, cfg: RouteConfig, nodes_xy, nodes_mask):
-    """Edge weights (M, M) m between nodes whose segment stays out of the clearance polygon.
-
-    The clearance polygon is the footprint buffered by ``min(buffer, standoff) - 1 cm``.
-    Invalid pairs are ``inf``; the diagonal is 0.
-    """
-    _, clear = _clearances(cfg)
-    obst, om = buffer_footprint(scene.fp_xy_w, scene.fp_mask, clear, cfg.corner_style, cfg.corner_points)
-    return _visibility(nodes_xy, nodes_mask, obst, om)
 
 
 def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, start_w, mount_pitch_rad=0.0) -> Route:

@@ -406,10 +406,3 @@ def render(cfg: CameraConfig, scene: Scene, pos_w, quat_wxyz, vel_w, key):
     """
     fr = render_window(cfg, scene, pos_w, quat_wxyz, vel_w, key, 0.0, 0.0, cfg.width_px, cfg.height_px)
     return fr.image, fr.crack_mask, fr.hit_w, fr.hit_wall
-
-
-def ray_plane_point(origin_w, dir_w, plane_point_w, plane_normal_w):
-    """Intersection of a ray with a plane (3,); nan if parallel or behind."""
-    den = jnp.dot(dir_w, plane_normal_w)
-    t = jnp.dot(plane_point_w - origin_w, plane_normal_w) / jnp.where(jnp.abs(den) < 1e-12, jnp.nan, den)
-    return jnp.where(t > 0, origin_w + t * dir_w, jnp.nan)

@@ -166,8 +166,3 @@ def scan(
     noisy = jnp.clip(noisy, cfg.min_range_m, cfg.max_range_m)
     drop = jax.random.uniform(k_d, (b,)) < cfg.dropout_prob
     return jnp.where((geom == -1) | drop, cfg.max_range_m, noisy)
-
-
-def scan_points_w(ranges_m: jax.Array, angles_rad: jax.Array, pos_w: jax.Array, yaw_rad) -> jax.Array:
-    """World-frame end points ``(B, 3)`` of a scan (for plots and recordings)."""
-    return pos_w + ranges_m[:, None] * beam_dirs_w(angles_rad, yaw_rad)
