@@ -27,15 +27,23 @@ def model():
     return network.load_model()
 
 
+def _assert_accuracy_is_the_confusion_diagonal(m: dict) -> None:
+    """``accuracy``, ``n_crack`` / ``n_clean`` agree with the confusion matrix ``[[tn, fp], [fn, tp]]``."""
+    (tn, fp), (fn, tp) = m["confusion"]
+    assert (m["n_crack"], m["n_clean"]) == (fn + tp, tn + fp)
+    assert m["accuracy"] == pytest.approx((tn + tp) / (tn + fp + fn + tp))
+
+
 def test_shipped_weights_load_small_and_described(model):
     path = network.DEFAULT_WEIGHTS
     assert path.exists() and path.stat().st_size < 3_000_000
     assert 10_000 < network.n_params(model) < 200_000
     assert model.tile_px == network.TILE_PX
-    card = Path(path).with_name("MODEL_CARD.md").read_text()
+    card = (Path(__file__).resolve().parents[1] / "models" / "MODEL_CARD.md").read_text()
     assert "uavjax cnn train" in card
     meta = network.model_meta(model)
-    assert meta["steps"] > 0 and 0.0 <= meta["test"]["accuracy"] <= 1.0
+    assert meta["steps"] > 0
+    _assert_accuracy_is_the_confusion_diagonal(meta["test"])
 
 
 def test_heldout_rendered_accuracy(model):
@@ -121,7 +129,8 @@ def test_train_cli_sizes_a_new_model_and_rejects_bad_widths(tmp_path, capsys):
     cache = tmp_path / "data.npz"
     assert cnn.main(args + ["--brick-frac", "1", "--data-cache", str(cache)]) == 0
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert res["steps"] == 2 and 0.0 <= res["test"]["accuracy"] <= 1.0
+    assert res["steps"] == 2
+    _assert_accuracy_is_the_confusion_diagonal(res["test"])
     assert res["brick_frac"] == 1.0 and network.model_meta(network.load_model(out))["brick_frac"] == 1.0
     assert res["test"]["n_crack"] + res["test"]["n_clean"] > 0
     with pytest.raises(ValueError, match="brick_frac"):  # a cache rendered with another mix is refused
@@ -243,7 +252,8 @@ def test_real_photo_eval_cli(subset, capsys):
                 n_clean += k == 0
     assert (res["n_crack"], res["n_clean"]) == (n_crack, n_clean)
     assert sum(map(sum, res["confusion"])) == n_crack + n_clean
-    assert 0.0 <= res["accuracy"] <= 1.0 and res["n_images"] == n_img
+    _assert_accuracy_is_the_confusion_diagonal(res)
+    assert res["n_images"] == n_img
 
 
 def test_bench_vision_reports_throughput():
@@ -255,4 +265,6 @@ def test_bench_vision_reports_throughput():
     assert cam["stage"] == "camera" and net["stage"] == "cnn"
     assert (cam["width_px"], cam["height_px"]) == (384, 288)
     assert net["tiles_per_frame"] == 12 * 9
-    assert cam["images_per_s"] > 0 and net["patches_per_s"] > 0
+    # The rates are the counts over the timed run (not the compile), frames and tiles alike.
+    assert cam["images_per_s"] == pytest.approx(2 / cam["run_s"]) and cam["run_s"] < cam["compile_s"] + cam["run_s"]
+    assert net["patches_per_s"] == pytest.approx(2 * 12 * 9 / net["run_s"])

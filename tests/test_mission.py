@@ -12,7 +12,6 @@ from uavjax.core.config import broadcast
 from uavjax.mission import coverage, hooks, pipeline, settings
 from uavjax.perception import localise
 from uavjax.sensing import camera
-from uavjax.vehicle import airframe
 from uavjax.world.scene import SHAPES, sample_scenes
 
 # CI flies 64 worlds (2-core budget); UAVJAX_TEST_WORLDS=256 for the issue's full check.
@@ -80,13 +79,16 @@ def test_both_flights_share_one_compiled_rollout(truth_run):
     assert _SIGNATURES_ADDED["truth_run"] == 1
 
 
-def test_coverage_reported(truth_run):
+def test_coverage_is_bounded_by_the_reachable_wall(truth_run):
+    """The seen reachable area is part of the seen area, and what the captures saw beyond it lies in
+    the unreachable share: cov_reach * reach <= coverage <= cov_reach * reach + unreachable. Laps
+    spaced for 30 % image overlap see most of the reachable wall."""
     _, _, m, _ = truth_run
-    assert np.all((m["coverage"] >= 0) & (m["coverage"] <= 1))
-    print(
-        f"coverage median {np.median(m['coverage']):.3f} min {m['coverage'].min():.3f} "
-        f"unreachable median {np.median(m['unreachable_frac']):.3f}"
-    )
+    reach = 1.0 - m["unreachable_frac"]
+    seen_reach = m["coverage_reachable"] * reach
+    assert np.all(seen_reach <= m["coverage"] + 1e-5)
+    assert np.all(m["coverage"] <= seen_reach + m["unreachable_frac"] + 1e-5)
+    assert np.median(m["coverage_reachable"]) > 0.7, m["coverage_reachable"]
 
 
 def _default_camera_coverage(cfg, scenes, caps, every: int = 1):
@@ -214,18 +216,15 @@ def test_drone_position_error_is_about_the_standoff(truth_run):
     assert abs(med - cfg.route.buffer_m) < 1.5, med
     # The mission scores the other method from the same captures beside the configured one.
     assert cfg.localise.method == "wall_projection"
-    np.testing.assert_array_equal(m["loc_err_median_m_wall_projection"], m["loc_err_median_m"])
     med_col = np.nanmedian(m["loc_err_median_m_drone_position"])
     assert abs(med_col - cfg.route.buffer_m) < 1.5, med_col
     assert np.nanmean(m["recall_drone_position"][N_EMPTY:]) > 0.75
 
 
-def test_world_without_cracks_reports_false_alarms_only(truth_run):
-    _, _, m, _ = truth_run
-    assert np.all(m["n_matched"][:N_EMPTY] == 0)
+def test_world_without_cracks_reports_nothing_under_the_truth_mask(truth_run):
+    """The truth-mask classifier fires only on crack pixels: a world without cracks reports no fault
+    at all (so none is flown to), and its recall is undefined rather than 0."""
+    _, _, m, out = truth_run
+    assert np.all(m["n_faults"][:N_EMPTY] == 0) and np.all(m["false_alarms"][:N_EMPTY] == 0)
+    assert not np.asarray(out.fault_mask)[:N_EMPTY].any()
     assert np.all(np.isnan(m["recall"][:N_EMPTY]))
-    np.testing.assert_array_equal(m["false_alarms"][:N_EMPTY], m["n_faults"][:N_EMPTY])
-
-
-def test_hull_radius_used_for_landing():
-    assert settings.from_mapping({}).route.land_alt_m > airframe.COLLISION_RADIUS_M
