@@ -28,6 +28,7 @@ from flax import struct
 
 from uavjax.core import rotation
 from uavjax.guidance import avoid, planning, visits
+from uavjax.mission import coverage
 from uavjax.mission.hooks import (
     _camera_angles,
     _init_estimator,
@@ -142,10 +143,10 @@ def _evaluate(cfg, tile_px: int, params, scenes, c1: Captures, faults, refined):
         )
         return r["coverage"], r["unreachable_frac"], r["coverage_reachable"]
 
-    coverage, unreach, cov_reach = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
+    cov_frac, unreach, cov_reach = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
     d0 = jax.vmap(localise.fault_crack_distances)(scenes, faults)
     d1 = jax.vmap(localise.fault_crack_distances)(scenes, refined)
-    return coverage, unreach, cov_reach, d0, d1
+    return cov_frac, unreach, cov_reach, d0, d1
 
 
 @struct.dataclass
