@@ -17,8 +17,7 @@ from uavjax.world import facade
 
 # Held-out accuracy the shipped weights must reach on fresh rendered tiles (no motion blur, so the
 # test compiles quickly). models/MODEL_CARD.md gives the full-size figure (94.8% on 2637 labelled
-# tiles of the session-16 renderer; the project's target of 99% is NOT reached by the CPU-trained
-# model); this bound sits ~3 standard errors below it for the ~300 labelled tiles drawn here.
+# tiles); this bound sits ~3 standard errors below it for the ~300 labelled tiles drawn here.
 MIN_HELDOUT_ACCURACY = 0.90
 
 

@@ -55,7 +55,7 @@ def test_both_phases_complete_without_collisions(truth_run):
     assert m["collisions"].sum() == 0
     assert m["min_clearance_m"].min() > 0.5
     assert m["home_error_m"].max() < 0.5
-    # Mission time is the flown time of both flights, phase by phase (it double-counted the inspection).
+    # Mission time is the flown time of both flights, phase by phase.
     flown = sum(m[f"time_{name}_s"] for name in phases.PHASE_NAMES)
     np.testing.assert_allclose(m["mission_time_s"], flown, atol=0.5)  # float32 sums of 0.02-s ticks
     assert (m["inspection_time_s"] < m["mission_time_s"]).all()

@@ -370,9 +370,7 @@ def make_rollout(
             rot = _attitude_for_inner(truth.quat_wxyz, nav.quat_wxyz, dn.quat_wxyz)
             f = control.attitude_rate_control(cc, att_cmd, rot, dn.angvel_b)
             # Motors off once done; also once diverged: the world is frozen (its step is thrown away),
-            # and stepping it on its runaway commands slowed the whole vmapped batch about tenfold
-            # (test_absurd_gains...: 4 worlds, one diverged, 24 s: 528 s, now 47 s with the compile;
-            # the mechanism inside MJX not traced).
+            # and stepping it on its runaway commands slows the whole vmapped batch about tenfold.
             f = jnp.where(done | s.diverged, 0.0, f)
             d = physics_step(mx, d, f, cc.drag_n_s_m, quad_body)
             energy = energy + airframe.rotor_power_w(d.act) * dt

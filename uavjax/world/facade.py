@@ -291,7 +291,8 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         sun_ratio=jnp.where(P() < 0.3, 0.0, U(0.5, 4.0)),
         ground_base=U(0.08, 0.35),
         ground_amp=U(0.1, 0.4),
-        # drawn last, so the looks of session 13 and before are unchanged by these fields
+        # Drawn after the fields above (in this order), so adding a field never changes the looks
+        # that the earlier fields give a seed.
         chip_m=U(0.0, 0.012) * (P() < 0.8),
         chip_freq=U(40.0, 160.0),
         chip_shade=U(0.45, 1.1),
@@ -300,8 +301,8 @@ def wall_look(texture_seed: jax.Array) -> WallLook:
         arris_lr=U(-1.0, 1.0),
         mottle_amp=U(0.0, 0.25),
         step_p=jnp.where(is_brick, 0.65, 0.0),
-        recess_m=U(0.002, 0.012) * (P() < 0.85),  # drawn after session 14's fields
-        stucco_m=U(0.001, 0.005) * (P() < 0.8),  # drawn after session 15's fields
+        recess_m=U(0.002, 0.012) * (P() < 0.85),
+        stucco_m=U(0.001, 0.005) * (P() < 0.8),
         stucco_freq=U(6.0, 25.0),
     )
 

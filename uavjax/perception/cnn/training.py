@@ -165,7 +165,7 @@ def train(
         return params, opt_state, loss, acc, pos
 
     # XLA:CPU runs this training step 6-8x slower inside a scan's loop body than as one jitted
-    # call (2-core box, session 12), so the CPU steps one call at a time; the same keys either way.
+    # call (measured on a 2-core CPU), so the CPU steps one call at a time; the same keys either way.
     run_chunk = loop_chunk if jax.default_backend() == "cpu" else scan_chunk
 
     n_chunks = max(1, steps // chunk)
