@@ -1,5 +1,5 @@
 # Quick start:  make run   (set up .venv, run the built-in default sweep)
-#               make test  (set up .venv, run ruff and the test suite)
+#               make test  (set up .venv, run ruff, the import-layer contract and the test suite)
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -19,6 +19,7 @@ run: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 test: $(STAMP) lint
 	# Two workers: XLA:CPU compiles a mission on about one core for minutes; tests/conftest.py says which tests start first.

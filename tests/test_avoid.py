@@ -144,7 +144,7 @@ def test_pid_on_inverse_distance():
         v, _, _ = _cmd(PAPER.replace(kp=kp), right(d))
         np.testing.assert_allclose(v[1], kp / d, rtol=1e-5)
     v, _, _ = _cmd(PAPER.replace(kp=2.0), right(0.5))  # 4 m/s clipped
-    np.testing.assert_allclose(v[1], PAPER.max_speed_m_s, rtol=1e-6)
+    np.testing.assert_allclose(v[1], PAPER.max_speed_mps, rtol=1e-6)
     # Closer obstacles get faster escapes.
     speeds = [_cmd(PAPER, right(d))[0][1] for d in (2.9, 2.0, 1.0, 0.6)]
     assert np.all(np.diff(speeds) > 0)
@@ -290,7 +290,7 @@ def _kinematic_crossing(cfg, mover_dir, t_offset_s, speed=1.5, fov=135.0):
         extent_m=jnp.array([20.0]),
         radius_m=jnp.array([0.3]),
         half_h_m=jnp.array([1.0]),
-        speed_m_s=jnp.array([speed]),
+        speed_mps=jnp.array([speed]),
         phase=jnp.array([(0.25 - t_cross / per) % 1.0]),
         mask=jnp.array([True]),
     )
@@ -511,7 +511,7 @@ def test_movers_cross_the_route_when_the_drone_arrives():
     lap line, their paths cross it, and they never enter the building (plus the wall gap)."""
     for path in ("straight", "circular"):
         oc, rc, (s, r, mv) = _placed(
-            n_poles=0, n_movers=2, mover_path=path, mover_sync_speed_m_s=1.5, mover_time_jitter_s=0.0
+            n_poles=0, n_movers=2, mover_path=path, mover_sync_speed_mps=1.5, mover_time_jitter_s=0.0
         )
         for w in range(8):
             r1 = jax.tree_util.tree_map(lambda x: x[w], r)
@@ -715,8 +715,8 @@ def test_closed_loop_movers_crossing_the_route():
         n_poles=0,
         n_movers=1,
         mover_path="straight",
-        mover_speed_m_s=(1.5, 2.5),
-        mover_sync_speed_m_s=1.6,
+        mover_speed_mps=(1.5, 2.5),
+        mover_sync_speed_mps=1.6,
         mover_time_jitter_s=2.0,
     )
     lc = lidar.LidarConfig(rate_hz=5.0, resolution_deg=2.0, fov_min_deg=-180.0, fov_max_deg=180.0)
@@ -822,7 +822,7 @@ def test_mover_contacts_are_scored_on_the_true_position():
             extent_m=jnp.array([1.0]),
             radius_m=jnp.array([0.3]),
             half_h_m=jnp.array([1.0]),
-            speed_m_s=jnp.array([0.0]),
+            speed_mps=jnp.array([0.0]),
             phase=jnp.array([0.25]),  # parked mid-path: mover_pos is center_w at every time
             mask=jnp.array([True]),
         )

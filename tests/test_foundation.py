@@ -180,7 +180,7 @@ def test_absurd_gains_diverge_without_poisoning_neighbours():
         ({"scene": {"length_m": [-5.0, 10.0]}}, "scene.length_m"),
         ({"control": {"pid": {"kp": float("nan")}}}, "control.pid.kp"),
         ({"control": {"pid": {"kq": 1.0}}}, "control.pid.kq"),
-        ({"control": {"max_speed_m_s": -1.0}}, "control.max_speed_m_s"),
+        ({"control": {"max_speed_mps": -1.0}}, "control.max_speed_mps"),
         ({"sim": {"dt_s": "fast"}}, "sim.dt_s"),
         ({"sim": {"ctrl_hz": 33.0}}, "sim.ctrl_hz"),
         ({"bogus": {}}, "bogus"),

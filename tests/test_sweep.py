@@ -74,8 +74,8 @@ def test_builtin_default_is_the_file_in_the_package():
 def test_setting_values_are_range_checked_per_world():
     with pytest.raises(ConfigError, match=r"sweep.axes.follow.accept_m\[1\] = 0.0: follow.accept_m: must be > 0"):
         _plan({"axes": {"follow.accept_m": [1.0, 0.0]}})
-    with pytest.raises(ConfigError, match=r"sweep.axes.control.max_speed_m_s: expected a list"):
-        _plan({"axes": {"control.max_speed_m_s": 2.0}})
+    with pytest.raises(ConfigError, match=r"sweep.axes.control.max_speed_mps: expected a list"):
+        _plan({"axes": {"control.max_speed_mps": 2.0}})
 
 
 # --------------------------------------------------------------------------------------------------
@@ -90,7 +90,7 @@ def test_grid_expansion_order_and_world_configs():
             "noise_seeds": 2,
             "axes": {"control.pid.kp": [0.5, 2.0], "control.pid.kd": [0.1, 0.3, 0.9]},
         },
-        control={"max_speed_m_s": 3.0},
+        control={"max_speed_mps": 3.0},
     )
     assert len(plan.settings) == 6 and plan.n_worlds == 6 * 12
     assert plan.settings[0] == {"control.pid.kp": 0.5, "control.pid.kd": 0.1}
@@ -100,11 +100,11 @@ def test_grid_expansion_order_and_world_configs():
     recon = ((ix["setting"] * 2 + ix["building"]) * 3 + ix["crack_placement"]) * 2 + ix["noise_seed"]
     np.testing.assert_array_equal(recon, w)
     c = plan.world_config(37)  # setting 37 // 12 = 3 -> kp 2.0, kd 0.1
-    assert (c.control.pid.kp, c.control.pid.kd, c.control.max_speed_m_s) == (2.0, 0.1, 3.0)
+    assert (c.control.pid.kp, c.control.pid.kd, c.control.max_speed_mps) == (2.0, 0.1, 3.0)
     params, _, keys = sweepfile.world_inputs(plan, np.array([0, 37, 71]))
     np.testing.assert_allclose(params.control.pid.kp, [0.5, 2.0, 2.0])
     np.testing.assert_allclose(params.control.pid.kd, [0.1, 0.1, 0.9])
-    np.testing.assert_allclose(params.control.max_speed_m_s, [3.0, 3.0, 3.0])
+    np.testing.assert_allclose(params.control.max_speed_mps, [3.0, 3.0, 3.0])
     assert keys.shape == (3,)
 
 

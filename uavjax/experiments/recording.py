@@ -193,7 +193,7 @@ def log_world(
         if len(t) > 1:
             speed = np.linalg.norm(np.gradient(true_p, t, axis=0), axis=-1) if np.all(np.diff(t) > 0) else None
             if speed is not None:
-                series("speed_m_s", speed)
+                series("speed_mps", speed)
     if "phase" in arrays and t is not None and len(t):
         series("phase", np.asarray(arrays["phase"])[keep].astype(np.float64))
 

@@ -25,7 +25,7 @@ altitude is held). It hands control back when no return is under
 
   Its speed is a PID on the error ``e = 1 / d`` (``d``: nearest return of the
   obstacle sectors), ``u = kp e + ki int(e) + kd de/dt`` (the derivative taken
-  between scans), clipped to ``[0, max_speed_m_s]``. ``compose = "override"``
+  between scans), clipped to ``[0, max_speed_mps]``. ``compose = "override"``
   (default) sets the velocity along the escape axis and keeps the path's motion
   across it (so the drone passes a side obstacle and the obstacle ends up
   behind), never forward into a front obstacle; ``"replace"`` drops the path
@@ -47,7 +47,7 @@ altitude is held). It hands control back when no return is under
   Movers: the nearest compact return cluster (chord under 1.5 m: a pole or a
   mover, not a wall) within ``track_m`` is tracked by an alpha-beta filter on
   its centre, predicted through gaps such as the blind spot for ``memory_s``.
-  A track that has moved faster than ``moving_m_s`` is a mover: its returns are
+  A track that has moved faster than ``moving_mps`` is a mover: its returns are
   not slid around; if its track line (through it along its velocity) comes
   within ``dodge_m`` of the drone in the next 5 s, the drone steps across that
   line, away from it, fast enough to clear ``dodge_m`` by the time it arrives.
@@ -102,14 +102,14 @@ class AvoidConfig:
     kp: float = param(1.0, lo=0.0, doc="P gain on the 1/d error, (m/s) m")
     ki: float = param(0.0, lo=0.0, doc="I gain on the 1/d error, (m/s) m / s")
     kd: float = param(0.0, lo=0.0, doc="D gain on the 1/d error, (m/s) m s")
-    i_limit_m_s: float = param(1.0, lo=0.0, doc="clamp of the integral term, m/s")
+    i_limit_mps: float = param(1.0, lo=0.0, doc="clamp of the integral term, m/s")
     front_width_deg: float = param(60.0, lo=0.0, lo_open=True, hi=360.0, doc="front sector width, deg")
     side_width_deg: float = param(105.0, lo=0.0, lo_open=True, hi=180.0, doc="left / right sector width, deg")
-    max_speed_m_s: float = param(2.0, lo=0.0, lo_open=True, doc="avoidance speed limit, m/s")
+    max_speed_mps: float = param(2.0, lo=0.0, lo_open=True, doc="avoidance speed limit, m/s")
     safe_m: float = param(1.5, lo=0.0, lo_open=True, doc="field law: range at which the slide is complete, m")
     field_kp: float = param(2.0, lo=0.0, doc="field law: P gain of the repulsion on 1/d - 1/threshold, (m/s) m")
     field_kd: float = param(1.0, lo=0.0, doc="field law: D gain of the repulsion (closing rate), (m/s) m s")
-    moving_m_s: float = param(0.6, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
+    moving_mps: float = param(0.6, lo=0.0, doc="field law: obstacle speed above which it is dodged as a mover, m/s")
     dodge_m: float = param(2.0, lo=0.0, doc="field law: miss distance the dodge keeps from a mover's track, m")
     track_m: float = param(12.0, lo=0.0, doc="field law: range within which the nearest obstacle is tracked, m")
     track_alpha: float = param(0.5, lo=0.0, hi=1.0, doc="field law: tracker position gain (alpha-beta), -")
@@ -148,7 +148,7 @@ class AvoidConfig:
 class AvoidState:
     """Avoidance memory of one world."""
 
-    i_term_m_s: jax.Array  # () integral term of the PID (already times ki), m/s
+    i_term_mps: jax.Array  # () integral term of the PID (already times ki), m/s
     prev_err: jax.Array  # () error at the previous scan, 1/m
     d_err: jax.Array  # () error rate between the last two scans, 1/(m s)
     t_since_scan_s: jax.Array  # () time since the scan of prev_err, s
@@ -163,13 +163,13 @@ class AvoidState:
     obs_age_s: jax.Array  # () s since the track was last seen
     obs_hits: jax.Array  # () int32, scans that updated the track
     obs_valid: jax.Array  # () bool, a track exists
-    obs_moving: jax.Array  # () bool, the track is a mover (has moved faster than moving_m_s)
+    obs_moving: jax.Array  # () bool, the track is a mover (has moved faster than moving_mps)
     dodge_side: jax.Array  # () +1 / -1: side of the mover's track the drone dodges to, 0 when none
 
     @classmethod
     def init(cls) -> AvoidState:
         return cls(
-            i_term_m_s=jnp.array(0.0),
+            i_term_mps=jnp.array(0.0),
             prev_err=jnp.array(0.0),
             d_err=jnp.array(0.0),
             t_since_scan_s=jnp.array(0.0),
@@ -200,7 +200,7 @@ def _unit(v, eps=1e-6):
 
 
 def pid_1_over_d(kp, ki, kd, cfg: AvoidConfig, state: AvoidState, err, engaged, dt_s, new_scan):
-    """PID speed ``u`` () m/s on an error ``err`` () 1/m, clipped to ``[0, max_speed_m_s]``.
+    """PID speed ``u`` () m/s on an error ``err`` () 1/m, clipped to ``[0, max_speed_mps]``.
 
     The derivative is taken between scans (``new_scan``; held in between, so a law
     run at the control rate on a slower scan sees no spikes) and starts at zero on
@@ -214,11 +214,11 @@ def pid_1_over_d(kp, ki, kd, cfg: AvoidConfig, state: AvoidState, err, engaged, 
     d_new = (err - state.prev_err) / jnp.maximum(t_since, 1e-6)
     d_err = jnp.where(fresh | ~engaged, 0.0, jnp.where(new_scan, d_new, state.d_err))
     prev = jnp.where(new_scan | fresh, err, state.prev_err)
-    i_term = jnp.clip(state.i_term_m_s + ki * err * dt_s, -cfg.i_limit_m_s, cfg.i_limit_m_s)
+    i_term = jnp.clip(state.i_term_mps + ki * err * dt_s, -cfg.i_limit_mps, cfg.i_limit_mps)
     i_term = jnp.where(engaged, i_term, 0.0)
-    u = jnp.clip(kp * err + i_term + kd * d_err, 0.0, cfg.max_speed_m_s)
+    u = jnp.clip(kp * err + i_term + kd * d_err, 0.0, cfg.max_speed_mps)
     fields = dict(
-        i_term_m_s=i_term,
+        i_term_mps=i_term,
         prev_err=prev,
         d_err=d_err,
         t_since_scan_s=jnp.where(new_scan, 0.0, t_since),
@@ -284,7 +284,7 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
         vp_s = _rot(_rot(vel_path_w[:2], -yaw_rad), -heading_b)
         fwd = jnp.where(f, jnp.minimum(vp_s[0], 0.0), vp_s[0])
         v_s = jnp.where(case == ENCLOSED, jnp.stack([v_s[0], 0.0]), jnp.stack([fwd, v_s[1]]))
-        v_s = v_s * jnp.minimum(1.0, cfg.max_speed_m_s / jnp.maximum(jnp.linalg.norm(v_s), 1e-9))
+        v_s = v_s * jnp.minimum(1.0, cfg.max_speed_mps / jnp.maximum(jnp.linalg.norm(v_s), 1e-9))
     v_xy = _rot(_rot(v_s, heading_b), yaw_rad)
     vel = jnp.where(engaged, jnp.concatenate([v_xy, vel_path_w[2:]]), vel_path_w)
     st = _finish(state, engaged, dt_s, ranges_m, case=case, **pid)
@@ -350,7 +350,7 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     speed = jnp.linalg.norm(v_upd)
     settled = hits >= cfg.track_min_scans
     # A track that has moved stays a mover (it may stop to turn round).
-    moving = (state.obs_moving & same) | (settled & (speed > cfg.moving_m_s))
+    moving = (state.obs_moving & same) | (settled & (speed > cfg.moving_mps))
     return dict(
         obs_moving=jnp.where(upd, moving, state.obs_moving & alive),
         obs_rel_w=jnp.where(upd, c_upd, c_pred),
@@ -404,7 +404,7 @@ def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     u, pid = pid_1_over_d(cfg.field_kp, cfg.ki, cfg.field_kd, cfg, state, err, engaged, dt_s, new_scan)
     v = vp + beta * (v_slide - vp) + u * n_all
 
-    # Movers: a tracked compact obstacle moving faster than moving_m_s whose track (the
+    # Movers: a tracked compact obstacle moving faster than moving_mps whose track (the
     # line through it along its velocity) passes within dodge_m of the drone in the next
     # 5 s is a threat: the drone steps off that line to dodge_m by the time it arrives.
     # Dodge across the mover's own track (line through it along v_o), to the side the
@@ -420,12 +420,12 @@ def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     dside = jnp.where(threat & (state.dodge_side != 0), state.dodge_side, side_new)
     away = dside * left_o
     need = jnp.maximum(cfg.dodge_m - dside * off, 0.0) / jnp.maximum(tau, 0.5)
-    need = jnp.minimum(need, cfg.max_speed_m_s)
+    need = jnp.minimum(need, cfg.max_speed_mps)
     v = v + jnp.where(threat, jnp.maximum(need - jnp.dot(v, away), 0.0), 0.0) * away
     engaged = engaged | threat
 
     v_n = jnp.linalg.norm(v)
-    v = v * jnp.minimum(1.0, cfg.max_speed_m_s / jnp.maximum(v_n, 1e-9))
+    v = v * jnp.minimum(1.0, cfg.max_speed_mps / jnp.maximum(v_n, 1e-9))
     vel = jnp.where(engaged, jnp.concatenate([v, vel_path_w[2:]]), vel_path_w)
     st = _finish(
         state,

@@ -86,7 +86,7 @@ class FollowConfig:
         lo_open=True,
         doc="acceptance radius at hover waypoints (fault viewpoints), m; hover time accumulates while inside",
     )
-    precise_speed_m_s: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
+    precise_speed_mps: float = param(0.3, lo=0.0, lo_open=True, doc="max speed to accept a hover waypoint, m/s")
     land_radius_m: float = param(
         0.3, lo=0.0, lo_open=True, doc="landing: descend only within this horizontal distance of the pad, m"
     )
@@ -96,7 +96,7 @@ class FollowConfig:
         lo_open=True,
         doc="landing: landed (motors off) once this close above the final waypoint's height and slow, m",
     )
-    max_speed_m_s: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
+    max_speed_mps: float = param(50.0, lo=0.0, lo_open=True, doc="speed above which a world is diverged, m/s")
     max_range_m: float = param(2000.0, lo=0.0, lo_open=True, doc="distance from home that flags divergence, m")
     max_angvel_rad_s: float = param(40.0, lo=0.0, lo_open=True, doc="body rate that flags divergence, rad/s")
 
@@ -336,14 +336,14 @@ def make_rollout(
         precise = hover | is_last
         dist = jnp.linalg.norm(nav.pos_w - target)
         speed = jnp.linalg.norm(nav.vel_w)
-        slow = speed < fc.precise_speed_m_s
+        slow = speed < fc.precise_speed_mps
         radius = jnp.where(hover, fc.hover_m, fc.precise_m)
         # Landing (a last waypoint labelled planning.LAND): hold the altitude until above the pad, then
         # descend; landed (motors off) once low and slow vertically, wherever the drone is then. No
         # sideways push on the ground: that tipped drones over when the estimate jittered by more
         # than the precise radius.
         landing = is_last & (wps.phase[i] == LAND)
-        touchdown = (nav.pos_w[2] - target[2] < fc.touchdown_m) & (jnp.abs(nav.vel_w[2]) < fc.precise_speed_m_s)
+        touchdown = (nav.pos_w[2] - target[2] < fc.touchdown_m) & (jnp.abs(nav.vel_w[2]) < fc.precise_speed_mps)
         off_pad = jnp.linalg.norm(nav.pos_w[:2] - target[:2]) >= fc.land_radius_m
         target = jnp.where(landing & off_pad, target.at[2].set(jnp.maximum(target[2], nav.pos_w[2])), target)
         reached = jnp.where(landing, touchdown, jnp.where(precise, (dist < radius) & slow, dist < fc.accept_m))
@@ -382,7 +382,7 @@ def make_rollout(
 
         p1 = d1.qpos[0:3]
         bad = ~_finite_tree((d1.qpos, d1.qvel, d1.act))
-        bad = bad | (jnp.linalg.norm(d1.qvel[0:3]) > fc.max_speed_m_s)
+        bad = bad | (jnp.linalg.norm(d1.qvel[0:3]) > fc.max_speed_mps)
         bad = bad | (jnp.linalg.norm(p1 - wps.pos_w[0]) > fc.max_range_m)
         bad = bad | (jnp.linalg.norm(d1.qvel[3:6]) > fc.max_angvel_rad_s)
         upside_down = rotation.quat_to_rotmat(d1.qpos[3:7])[2, 2] < 0.0

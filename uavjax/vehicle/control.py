@@ -34,19 +34,19 @@ class PidConfig:
     kp: float = param(1.0, lo=0.0, doc="position P gain, 1/s")
     kd: float = param(0.5, lo=0.0, doc="position D gain (on -velocity), dimensionless")
     ki: float = param(0.0001, lo=0.0, doc="position I gain, 1/s^2")
-    i_limit_m_s: float = param(1.0, lo=0.0, doc="clamp of the integral term, m/s")
+    i_limit_mps: float = param(1.0, lo=0.0, doc="clamp of the integral term, m/s")
 
 
 @struct.dataclass
 class ControlConfig:
     pid: PidConfig = param(PidConfig())
-    max_speed_m_s: float = param(2.0, lo=0.0, lo_open=True, doc="velocity setpoint clamp (horizontal), m/s")
-    max_climb_m_s: float = param(1.5, lo=0.0, lo_open=True, doc="vertical velocity setpoint clamp, m/s")
+    max_speed_mps: float = param(2.0, lo=0.0, lo_open=True, doc="velocity setpoint clamp (horizontal), m/s")
+    max_climb_mps: float = param(1.5, lo=0.0, lo_open=True, doc="vertical velocity setpoint clamp, m/s")
     vel_kp: float = param(3.0, lo=0.0, doc="velocity loop P gain, 1/s")
     # Off by default: under the position loop a velocity integrator adds a slow
     # (~10 s) mode; the paper's position Ki handles steady offsets.
     vel_ki: float = param(0.0, lo=0.0, doc="velocity loop I gain, 1/s^2")
-    max_accel_m_s2: float = param(4.0, lo=0.0, lo_open=True, doc="horizontal acceleration clamp, m/s^2")
+    max_accel_mps2: float = param(4.0, lo=0.0, lo_open=True, doc="horizontal acceleration clamp, m/s^2")
     max_tilt_deg: float = param(30.0, lo=1.0, hi=80.0, doc="tilt limit, deg")
     att_kp: float = param(8.0, lo=0.0, doc="attitude P gain, rad/s per rad")
     yaw_kp: float = param(3.0, lo=0.0, doc="yaw attitude P gain, rad/s per rad")
@@ -58,12 +58,12 @@ class ControlConfig:
 
 @struct.dataclass
 class ControlState:
-    pos_int_m_s: jax.Array  # (3,) position-error integral (already times ki), m/s
-    vel_int_m_s2: jax.Array  # (3,) velocity-error integral (already times vel_ki), m/s^2
+    pos_int_mps: jax.Array  # (3,) position-error integral (already times ki), m/s
+    vel_int_mps2: jax.Array  # (3,) velocity-error integral (already times vel_ki), m/s^2
 
     @classmethod
     def zeros(cls):
-        return cls(pos_int_m_s=jnp.zeros(3), vel_int_m_s2=jnp.zeros(3))
+        return cls(pos_int_mps=jnp.zeros(3), vel_int_mps2=jnp.zeros(3))
 
 
 @struct.dataclass
@@ -87,20 +87,20 @@ def position_pid(cfg: ControlConfig, st: ControlState, pos_w, vel_w, target_w, t
     """
     err = target_w - pos_w
     d_err = target_vel_w - vel_w
-    v_raw = cfg.pid.kp * err + cfg.pid.kd * d_err + st.pos_int_m_s
-    v_xy, sat_xy = _clamp_norm(v_raw[:2], cfg.max_speed_m_s)
-    v_z = jnp.clip(v_raw[2], -cfg.max_climb_m_s, cfg.max_climb_m_s)
-    saturated = sat_xy | (jnp.abs(v_raw[2]) > cfg.max_climb_m_s)
-    new_int = st.pos_int_m_s + jnp.where(saturated, 0.0, cfg.pid.ki * err * dt_s)
-    new_int = jnp.clip(new_int, -cfg.pid.i_limit_m_s, cfg.pid.i_limit_m_s)
-    return jnp.concatenate([v_xy, v_z[None]]), st.replace(pos_int_m_s=new_int)
+    v_raw = cfg.pid.kp * err + cfg.pid.kd * d_err + st.pos_int_mps
+    v_xy, sat_xy = _clamp_norm(v_raw[:2], cfg.max_speed_mps)
+    v_z = jnp.clip(v_raw[2], -cfg.max_climb_mps, cfg.max_climb_mps)
+    saturated = sat_xy | (jnp.abs(v_raw[2]) > cfg.max_climb_mps)
+    new_int = st.pos_int_mps + jnp.where(saturated, 0.0, cfg.pid.ki * err * dt_s)
+    new_int = jnp.clip(new_int, -cfg.pid.i_limit_mps, cfg.pid.i_limit_mps)
+    return jnp.concatenate([v_xy, v_z[None]]), st.replace(pos_int_mps=new_int)
 
 
 def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_rad, dt_s):
     """Velocity PI -> thrust vector and desired attitude (tilt-limited)."""
     err = vel_sp_w - vel_w
-    acc = cfg.vel_kp * err + st.vel_int_m_s2
-    acc_xy, sat = _clamp_norm(acc[:2], cfg.max_accel_m_s2)
+    acc = cfg.vel_kp * err + st.vel_int_mps2
+    acc_xy, sat = _clamp_norm(acc[:2], cfg.max_accel_mps2)
     acc = jnp.concatenate([acc_xy, acc[2:]])
     # Thrust vector: gravity compensation plus drag feed-forward.
     f_w = airframe.MASS_KG * (acc + jnp.array([0.0, 0.0, GRAVITY_MPS2])) + cfg.drag_n_s_m * vel_w
@@ -110,7 +110,7 @@ def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_
     max_h = f_w[2] * jnp.tan(tilt_max)
     tilt_sat = horiz > max_h
     f_w = f_w.at[:2].multiply(jnp.minimum(1.0, max_h / jnp.maximum(horiz, 1e-9)))
-    new_int = st.vel_int_m_s2 + jnp.where(sat | tilt_sat, 0.0, cfg.vel_ki * err * dt_s)
+    new_int = st.vel_int_mps2 + jnp.where(sat | tilt_sat, 0.0, cfg.vel_ki * err * dt_s)
     new_int = jnp.clip(new_int, -2.0, 2.0)
     z_b = f_w / jnp.linalg.norm(f_w)
     x_c = jnp.array([jnp.cos(yaw_sp_rad), jnp.sin(yaw_sp_rad), 0.0])
@@ -118,7 +118,7 @@ def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_
     y_b = y_b / jnp.maximum(jnp.linalg.norm(y_b), 1e-9)
     x_b = jnp.cross(y_b, z_b)
     rot_des = jnp.stack([x_b, y_b, z_b], axis=1)
-    return AttitudeCmd(rot_des=rot_des, thrust_w=f_w), st.replace(vel_int_m_s2=new_int)
+    return AttitudeCmd(rot_des=rot_des, thrust_w=f_w), st.replace(vel_int_mps2=new_int)
 
 
 def attitude_rate_control(cfg: ControlConfig, cmd: AttitudeCmd, rot: jax.Array, angvel_b: jax.Array):

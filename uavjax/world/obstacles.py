@@ -22,7 +22,7 @@ Movers (other drones, birds, crane loads)
   Cylinders at a lap altitude moving on a straight back-and-forth path across
   the route (within ``mover_cross_angle_deg`` of the route normal) or on a
   circle centred on the route; both keep ``mover_wall_gap_m`` from the
-  building. With ``mover_sync_speed_m_s > 0`` the phase is chosen so the mover
+  building. With ``mover_sync_speed_mps > 0`` the phase is chosen so the mover
   is at the crossing point when a drone flying the route at that speed would
   be, plus a uniform jitter of ``+-mover_time_jitter_s``. The simulation
   shows them as mocap bodies whose positions come from :func:`mover_pos`.
@@ -68,11 +68,11 @@ class ObstacleConfig:
     mover_path: str = param("mixed", choices=MOVER_PATHS, static=True, doc="straight, circular or either")
     mover_radius_m: tuple = _pair((0.2, 0.5), "mover radius range, m")
     mover_half_h_m: tuple = _pair((0.3, 1.0), "mover half-height range, m")
-    mover_speed_m_s: tuple = _pair((0.5, 1.5), "mover speed range, m/s")
+    mover_speed_mps: tuple = _pair((0.5, 1.5), "mover speed range, m/s")
     mover_extent_m: tuple = _pair((2.0, 5.0), "straight half-length / circle radius range, m")
     mover_cross_angle_deg: float = param(30.0, lo=0.0, hi=80.0, doc="max angle of a straight path to the normal")
     mover_wall_gap_m: float = param(0.5, lo=0.0, doc="min gap between a mover and the building, m")
-    mover_sync_speed_m_s: float = param(0.0, lo=0.0, doc="route speed to time crossings for (0: random phase)")
+    mover_sync_speed_mps: float = param(0.0, lo=0.0, doc="route speed to time crossings for (0: random phase)")
     mover_time_jitter_s: float = param(5.0, lo=0.0, doc="crossing-time jitter (synced movers), s")
 
     def check(self, path: str = "") -> None:
@@ -86,7 +86,7 @@ class ObstacleConfig:
             "ledge_thickness_m",
             "mover_radius_m",
             "mover_half_h_m",
-            "mover_speed_m_s",
+            "mover_speed_mps",
             "mover_extent_m",
         ):
             lo, hi = getattr(self, name)
@@ -108,7 +108,7 @@ class Movers:
     radius_m: jax.Array  # (M,) m, cylinder radius
     half_h_m: jax.Array  # (M,) m, cylinder half-height
     kind: jax.Array  # (M,) int32, STRAIGHT or CIRCULAR
-    speed_m_s: jax.Array  # (M,) m/s, speed along the path
+    speed_mps: jax.Array  # (M,) m/s, speed along the path
     phase: jax.Array  # (M,) path phase at t = 0, fraction of a period in [0, 1)
     sense: jax.Array  # (M,) +1 counter-clockwise / -1 clockwise (circular)
     mask: jax.Array  # (M,) bool
@@ -123,7 +123,7 @@ class Movers:
             radius_m=z + 0.1,
             half_h_m=z + 0.1,
             kind=jnp.zeros((n,), jnp.int32),
-            speed_m_s=z,
+            speed_mps=z,
             phase=z,
             sense=z + 1.0,
             mask=jnp.zeros((n,), bool),
@@ -137,12 +137,12 @@ def _path_length_m(movers: Movers) -> jax.Array:
 
 def _period_s(movers: Movers) -> jax.Array:
     """Path period (M,) s (huge for a mover at rest)."""
-    return _path_length_m(movers) / jnp.maximum(movers.speed_m_s, 1e-9)
+    return _path_length_m(movers) / jnp.maximum(movers.speed_mps, 1e-9)
 
 
 def mover_pos(movers: Movers, t_s) -> jax.Array:
     """Mover centres ``(M, 3)`` m at time ``t_s`` (); masked movers sit at ``FAR_W``."""
-    tau = jnp.mod(movers.phase + t_s * movers.speed_m_s / jnp.maximum(_path_length_m(movers), 1e-9), 1.0)
+    tau = jnp.mod(movers.phase + t_s * movers.speed_mps / jnp.maximum(_path_length_m(movers), 1e-9), 1.0)
     tri = 1.0 - 4.0 * jnp.abs(tau - 0.5)  # -1 at tau 0, +1 at tau 0.5
     straight = movers.center_w + (movers.extent_m * tri)[:, None] * movers.axis_w
     ang = 2 * jnp.pi * tau * movers.sense
@@ -334,11 +334,11 @@ def place_obstacles(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) ->
     return scene
 
 
-def route_arrival_s(route, speed_m_s) -> jax.Array:
-    """Nominal time ``(N,)`` s to reach each waypoint flying the route at ``speed_m_s``."""
+def route_arrival_s(route, speed_mps) -> jax.Array:
+    """Nominal time ``(N,)`` s to reach each waypoint flying the route at ``speed_mps``."""
     p = route.pos_w
     step = jnp.linalg.norm(p[1:] - p[:-1], axis=-1) * (route.mask[1:] & route.mask[:-1])
-    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(step)]) / jnp.maximum(speed_m_s, 1e-6)
+    return jnp.concatenate([jnp.zeros(1), jnp.cumsum(step)]) / jnp.maximum(speed_mps, 1e-6)
 
 
 def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Movers:
@@ -355,7 +355,7 @@ def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Mo
     out = jnp.stack([tang[:, 1], -tang[:, 0]], -1)
     radius = _uniform(ks[2], cfg.mover_radius_m, (n,))
     half_h = _uniform(ks[3], cfg.mover_half_h_m, (n,))
-    speed = _uniform(ks[4], cfg.mover_speed_m_s, (n,))
+    speed = _uniform(ks[4], cfg.mover_speed_mps, (n,))
     extent = _uniform(ks[5], cfg.mover_extent_m, (n,))
     _, _, d_fp = closest_on_polygon(p[:, :2], scene.fp_xy_w, scene.fp_mask)
     room = jnp.maximum(d_fp - radius - cfg.mover_wall_gap_m, 0.1)  # free distance towards the building
@@ -412,7 +412,7 @@ def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Mo
         radius_m=radius,
         half_h_m=half_h,
         kind=kind,
-        speed_m_s=speed,
+        speed_mps=speed,
         phase=jnp.zeros((n,)),
         sense=sense,
         mask=jnp.any(ok) & any_fit,
@@ -424,9 +424,9 @@ def place_movers(key: jax.Array, scene: Scene, route, cfg: ObstacleConfig) -> Mo
     tau_circ = jnp.mod(th_p / (2 * jnp.pi) * sense, 1.0)
     tau_p = jnp.where(is_straight, tau_straight, tau_circ)
     k_ph, k_j = jax.random.split(jax.random.fold_in(key, 1))
-    t_arr = route_arrival_s(route, cfg.mover_sync_speed_m_s)
+    t_arr = route_arrival_s(route, cfg.mover_sync_speed_mps)
     t_cross = t_arr[seg] + s * (t_arr[jnp.minimum(seg + 1, t_arr.shape[0] - 1)] - t_arr[seg])
     t_cross = t_cross + cfg.mover_time_jitter_s * jax.random.uniform(k_j, (n,), minval=-1.0, maxval=1.0)
     synced = jnp.mod(tau_p - t_cross / _period_s(movers), 1.0)
-    phase = jnp.where(cfg.mover_sync_speed_m_s > 0, synced, jax.random.uniform(k_ph, (n,)))
+    phase = jnp.where(cfg.mover_sync_speed_mps > 0, synced, jax.random.uniform(k_ph, (n,)))
     return movers.replace(phase=phase)
