@@ -29,7 +29,7 @@ import numpy as np
 from uavjax.core.config import broadcast
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.experiments import runner, sweepfile
-from uavjax.mission import settings
+from uavjax.mission import pipeline, settings
 from uavjax.perception.cnn import dataset, network
 from uavjax.sensing import camera
 from uavjax.sim import loop
@@ -100,11 +100,12 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
     size = chunk or runner.auto_chunk_size(plan.cfg, n_worlds, devices)
     size = -(-size // len(devices)) * len(devices)
     sp = sweepfile._setting_params(plan)
+    mission = pipeline.Mission(plan.cfg)  # compiled on the first chunk, reused by the rest
     walls, parts = [], []
     for start in range(0, n_worlds, size):
         worlds = np.arange(start, min(start + size, n_worlds))
         t0 = time.perf_counter()
-        cols = runner.run_chunk(plan, worlds, size, devices, sp)
+        cols = runner.run_chunk(plan, worlds, size, devices, sp, mission.run)
         walls.append((len(worlds), time.perf_counter() - t0))
         parts.append(cols)
     cols = {k: np.concatenate([c[k] for c in parts]) for k in parts[0]}
