@@ -31,8 +31,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     # UAVJAX_TIMING=1: the mission's stage wall times (logged by uavjax.mission.pipeline) on stderr.
-    timing = os.environ.get("UAVJAX_TIMING") == "1"
-    logging.basicConfig(level=logging.INFO if timing else logging.WARNING, format="%(message)s", stream=sys.stderr)
+    if os.environ.get("UAVJAX_TIMING") == "1":
+        log = logging.getLogger("uavjax")  # uavjax's own records only, not jax's
+        log.setLevel(logging.INFO)
+        log.addHandler(logging.StreamHandler(sys.stderr))
     try:
         rc = args.func(args)
     except ConfigError as e:
