@@ -30,7 +30,7 @@ HEAVY = (
     "test_sweep.py::test_default_sweep_end_to_end_via_the_cli",
     "test_mission.py",
     "test_avoid.py::test_closed_loop_pole_on_the_route",
-    "test_foundation.py::test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own",
+    "test_loop.py::test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own",
     "test_avoid.py::test_closed_loop_movers_crossing_the_route",
     "test_sweep.py",
 )

@@ -38,7 +38,7 @@ def test_shipped_weights_load_small_and_described(model):
     assert path.exists() and path.stat().st_size < 3_000_000
     assert 10_000 < network.n_params(model) < 200_000
     assert model.tile_px == network.TILE_PX
-    card = (Path(__file__).resolve().parents[1] / "models" / "MODEL_CARD.md").read_text()
+    card = (Path(__file__).resolve().parents[3] / "models" / "MODEL_CARD.md").read_text()
     assert "uavjax cnn train" in card
     meta = network.model_meta(model)
     assert meta["steps"] > 0

@@ -20,7 +20,7 @@ from uavjax.core.config import ConfigError
 from uavjax.core.geometry import wall_frames
 from uavjax.experiments import recording, report, results, runner, schema, sweepfile
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BAD = sorted((ROOT / "tests" / "sweeps_bad").glob("*.toml"))
 
 

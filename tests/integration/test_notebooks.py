@@ -14,7 +14,7 @@ from nbclient import NotebookClient
 
 from uavjax.experiments import recording, results, schema
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NB = ROOT / "notebooks"
 NAMES = ("compare_localisation", "one_mission")
 
