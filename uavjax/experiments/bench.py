@@ -33,6 +33,7 @@ from uavjax.mission import pipeline, settings
 from uavjax.perception.cnn import dataset, network
 from uavjax.sensing import camera
 from uavjax.sim import loop
+from uavjax.sim.types import Waypoints
 from uavjax.vehicle import airframe
 from uavjax.world.scene import sample_scene, sample_scenes
 
@@ -76,7 +77,7 @@ def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dic
     worlds = loop.build_worlds(cfg, scenes)
     home = scenes.home_w
     far = jnp.array([300.0, 300.0, 20.0])  # never reached: every world flies all steps
-    wps = jax.vmap(lambda h: loop.Waypoints.from_list(jnp.stack([h + jnp.array([0.0, 0.0, 2.0]), h + far])))(home)
+    wps = jax.vmap(lambda h: Waypoints.from_list(jnp.stack([h + jnp.array([0.0, 0.0, 2.0]), h + far])))(home)
     state = loop.initial_states(worlds, home)
     params = broadcast(cfg, n_worlds)
     rollout = jax.vmap(loop.make_rollout(cfg, *worlds.ids), in_axes=(worlds.in_axes, 0, 0, 0))

@@ -15,12 +15,13 @@ from uavjax.mission.types import Captures, EstBundle, MissionConfig
 from uavjax.perception.cnn import network
 from uavjax.sensing import camera, sensors
 from uavjax.sim import loop
+from uavjax.sim.types import Hooks, Nav, SimState, Waypoints
 from uavjax.vehicle import airframe
 from uavjax.world.scene import Scene
 
 
-def to_waypoints(route: planning.Route) -> loop.Waypoints:
-    return loop.Waypoints(
+def to_waypoints(route: planning.Route) -> Waypoints:
+    return Waypoints(
         pos_w=route.pos_w, yaw_rad=route.yaw_rad, hover_s=route.hover_s, phase=route.phase, mask=route.mask
     )
 
@@ -72,7 +73,7 @@ def _init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> E
     )
 
 
-def make_hooks(cfg, model: network.CrackCNN | None) -> loop.Hooks:
+def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
 
     ``model`` is the CNN for ``mission.classifier = "cnn"`` (None for ``"truth_mask"``). Whether a
@@ -94,7 +95,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> loop.Hooks:
         nees = estimator.ins_nees(est.ins, x_true, "pos")
         att = estimator.attitude_error_rad(est.quat_wxyz, truth.quat_wxyz)
         if mc.nav_source == "estimate":
-            nv = loop.Nav(pos_w=est.pos_w, vel_w=est.vel_w, quat_wxyz=est.quat_wxyz, angvel_b=truth.angvel_b)
+            nv = Nav(pos_w=est.pos_w, vel_w=est.vel_w, quat_wxyz=est.quat_wxyz, angvel_b=truth.angvel_b)
         else:
             nv = loop.truth_nav(d)
         b = b.replace(
@@ -120,7 +121,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> loop.Hooks:
         frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
         return (frac > params.mission.mask_tile_frac).astype(jnp.float32)
 
-    def slow(params, mx, s: loop.SimState, wps: loop.Waypoints, axis=None):
+    def slow(params, mx, s: SimState, wps: Waypoints, axis=None):
         c: Captures = s.aux
         d = s.data
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
@@ -170,10 +171,10 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> loop.Hooks:
         return s.replace(aux=c)
 
     if cfg.avoid.law == "off":
-        return loop.Hooks(nav=nav, slow=slow)
+        return Hooks(nav=nav, slow=slow)
     m_single, _ = airframe.build_model(0, 0, cfg.sim.dt_s)
     mid, avoid_fn = avoid.make_hooks(cfg.lidar, airframe.quad_body_id(m_single))
-    return loop.Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
+    return Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
 
 
 def load_classifier(cfg) -> network.CrackCNN | None:

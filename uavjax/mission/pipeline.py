@@ -43,6 +43,7 @@ from uavjax.mission.types import Captures, _empty_captures
 from uavjax.perception import localise
 from uavjax.sensing import lidar
 from uavjax.sim import loop
+from uavjax.sim.types import SimState, Trajectory, Worlds
 from uavjax.world import obstacles
 from uavjax.world.scene import Scene
 
@@ -91,7 +92,7 @@ def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
     return jax.vmap(one)(params, scenes, c)
 
 
-def _plan_visits(cfg, tile_px: int, params, scenes, faults, fmask, s1: loop.SimState):
+def _plan_visits(cfg, tile_px: int, params, scenes, faults, fmask, s1: SimState):
     """Fault-visit routes and the state to fly them from (landed at home, fresh buffer)."""
     _, nt = tile_centers(cfg, tile_px)
     _, _, pitch = _camera_angles(params)
@@ -158,8 +159,8 @@ class MissionOutput:
 
     scenes: Scene  # the worlds as flown (obstacles placed)
     routes: planning.Route  # inspection routes
-    traj1: loop.Trajectory  # inspection flight, at the record rate
-    state1: loop.SimState  # state after the inspection flight
+    traj1: Trajectory  # inspection flight, at the record rate
+    state1: SimState  # state after the inspection flight
     caps1: Captures  # inspection captures
     faults: jax.Array  # (W, F, 3) m, faults localised from the inspection captures
     fault_conf: jax.Array  # (W, F) summed tile confidence per fault
@@ -167,14 +168,14 @@ class MissionOutput:
     fault_mask: jax.Array  # (W, F) bool
     fault_mask_other: jax.Array  # (W, F) bool, the other localisation method's faults
     dist_fc_other: jax.Array  # (W, F, C) m, the other method's fault-to-crack distances
-    final: loop.SimState  # state at the end of the mission (after the visits, if flown)
+    final: SimState  # state at the end of the mission (after the visits, if flown)
     coverage: jax.Array  # (W,) fraction of wall area seen sharply by the inspection captures
     unreachable_frac: jax.Array  # (W,) fraction of wall area no stand-off viewpoint can see
     coverage_reachable: jax.Array  # (W,) coverage of the reachable wall area
     dist_fc: jax.Array  # (W, F, C) m, fault-to-crack distances of the inspection faults
     visits: planning.Route | None = None  # fault-visit routes
-    traj2: loop.Trajectory | None = None  # fault-visit flight
-    state2: loop.SimState | None = None  # state after the fault visits
+    traj2: Trajectory | None = None  # fault-visit flight
+    state2: SimState | None = None  # state after the fault visits
     caps2: Captures | None = None  # re-imaging captures at the faults
     faults_refined: jax.Array | None = None  # (W, F, 3) m, faults after pooling the revisit detections
     dist_fc_refined: jax.Array | None = None  # (W, F, C) m, their fault-to-crack distances
@@ -222,7 +223,7 @@ class Mission:
         """The compiled flight loop, built on the first batch (None before)."""
         return self._flight
 
-    def _fly(self, params, worlds: loop.Worlds, route: planning.Route, state: loop.SimState):
+    def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
         if self._flight is None:
             self._flight = loop.Flight(self.cfg, worlds, self.hooks)
         return self._flight(params, worlds, to_waypoints(route), state)

@@ -21,7 +21,7 @@ from uavjax.perception.localise import LocaliseConfig
 from uavjax.sensing.camera import CameraConfig
 from uavjax.sensing.lidar import LidarConfig
 from uavjax.sensing.sensors import SensorsConfig
-from uavjax.sim.loop import FollowConfig, SimConfig
+from uavjax.sim.types import FollowConfig, SimConfig
 from uavjax.vehicle.control import ControlConfig
 from uavjax.world.obstacles import ObstacleConfig
 from uavjax.world.scene import SceneConfig

@@ -16,6 +16,7 @@ from uavjax.core.config import ConfigError, broadcast, from_dict
 from uavjax.guidance import avoid, planning
 from uavjax.sensing import lidar
 from uavjax.sim import loop
+from uavjax.sim.types import FollowConfig, Hooks, Nav, SimConfig, Waypoints
 from uavjax.vehicle import airframe, control
 from uavjax.world import obstacles
 from uavjax.world.scene import SceneConfig, sample_scene
@@ -564,7 +565,7 @@ def test_mover_ray_and_distance_match_geometry():
 
 def test_obstacle_slot_count_errors():
     scene = sample_scene(jax.random.key(0), SceneConfig(n_obstacle_cyls=1))
-    route = loop.Waypoints.from_list([[0.0, 0.0, 2.0], [5.0, 0.0, 2.0]], phase=[phases.INSPECT] * 2)
+    route = Waypoints.from_list([[0.0, 0.0, 2.0], [5.0, 0.0, 2.0]], phase=[phases.INSPECT] * 2)
     with pytest.raises(ConfigError, match="obstacles.n_poles"):
         obstacles.place_obstacles(jax.random.key(1), scene, route, obstacles.ObstacleConfig(n_poles=2))
     with pytest.raises(ConfigError, match="obstacles.n_ledges"):
@@ -577,21 +578,21 @@ def test_obstacle_slot_count_errors():
 @struct.dataclass
 class _Params:
     control: control.ControlConfig
-    follow: loop.FollowConfig
+    follow: FollowConfig
     lidar: lidar.LidarConfig
     avoid: avoid.AvoidConfig
 
 
 @struct.dataclass
 class _Root:
-    sim: loop.SimConfig
+    sim: SimConfig
     scene: SceneConfig
 
 
 # Tiny worlds for the 2-core CI: small box buildings, one lap at 2 m, 200 Hz physics without
 # contact dynamics (a collision is the hull overlapping an obstacle: sim's clearance < 0, or a
 # mover closer than the hull radius), 270-deg lidar at 3 deg / 5 Hz.
-SIM = loop.SimConfig(dt_s=0.005, ctrl_hz=50.0, slow_hz=0.5, record_hz=5.0, max_time_s=60.0, contacts=False)
+SIM = SimConfig(dt_s=0.005, ctrl_hz=50.0, slow_hz=0.5, record_hz=5.0, max_time_s=60.0, contacts=False)
 LIDAR_CL = lidar.LidarConfig(resolution_deg=3.0, rate_hz=5.0)
 SCENE_CL = SceneConfig(
     length_m=(8.0, 10.0),
@@ -618,11 +619,11 @@ def _flight(scenes, wps, movers, acfg, lc=LIDAR_CL, sim_cfg=SIM, key=99, params=
     worlds = loop.build_worlds(root, scenes)
     m, _ = airframe.build_model(0, SCENE_CL.n_obstacle_cyls, sim_cfg.dt_s, sim_cfg.contacts)
     mid, avoid_hook = avoid.make_hooks(lc, airframe.quad_body_id(m))
-    hooks = loop.Hooks(avoid=avoid_hook) if acfg.law == "off" else loop.Hooks(mid=mid, avoid=avoid_hook)
+    hooks = Hooks(avoid=avoid_hook) if acfg.law == "off" else Hooks(mid=mid, avoid=avoid_hook)
     if nav is not None:
         hooks = hooks.replace(nav=nav)
     if params is None:
-        params = broadcast(_Params(control.ControlConfig(), loop.FollowConfig(), lc, acfg), n)
+        params = broadcast(_Params(control.ControlConfig(), FollowConfig(), lc, acfg), n)
     st0 = loop.initial_states(worlds, scenes.home_w)
     keys = jax.random.split(jax.random.key(key), n)
     aux = jax.vmap(lambda k, mv: avoid.ScanAvoidState.init(k, lc.n_beams, lc.max_range_m, mv))(keys, movers)
@@ -633,7 +634,7 @@ def _flight(scenes, wps, movers, acfg, lc=LIDAR_CL, sim_cfg=SIM, key=99, params=
 def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     """One batched flight along the routes; returns per-world numpy metrics."""
     n = scenes.home_w.shape[0]
-    wps = loop.Waypoints(
+    wps = Waypoints(
         pos_w=routes.pos_w, yaw_rad=routes.yaw_rad, hover_s=routes.hover_s, phase=routes.phase, mask=routes.mask
     )
     st, tr = _flight(scenes, wps, movers, acfg, lc)
@@ -765,7 +766,7 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     bias = jnp.asarray(np.c_[drift * u, np.zeros(n)], jnp.float32)  # (W, 3) real minus believed velocity
     yaw = np.arctan2(u[:, 1], u[:, 0])  # facing the wall (inside the lidar's field of view)
     hover = np.c_[home[:, :2], np.full(n, 2.0)]
-    wps = jax.vmap(lambda p, y: loop.Waypoints.from_list(jnp.stack([p, p]), jnp.stack([y, y]), jnp.array([0.0, 40.0])))(
+    wps = jax.vmap(lambda p, y: Waypoints.from_list(jnp.stack([p, p]), jnp.stack([y, y]), jnp.array([0.0, 40.0])))(
         jnp.asarray(hover, jnp.float32), jnp.asarray(yaw, jnp.float32)
     )
     dt_c = 1.0 / SIM.ctrl_hz
@@ -779,7 +780,7 @@ def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     class P(_Params):
         bias: jax.Array
 
-    base = broadcast(_Params(control.ControlConfig(), loop.FollowConfig(), LIDAR_CL, PAPER_CL), n)
+    base = broadcast(_Params(control.ControlConfig(), FollowConfig(), LIDAR_CL, PAPER_CL), n)
     params = P(base.control, base.follow, base.lidar, base.avoid, bias)
     st, tr = _flight(
         scenes,
@@ -813,7 +814,7 @@ def test_mover_contacts_are_scored_on_the_true_position():
     _, avoid_hook = avoid.make_hooks(lc, body_exclude=1)
     params = _AvoidParams(lidar=lc, avoid=avoid.AvoidConfig(law="off"))
     true_w, est_w = jnp.array([3.0, 2.0, 2.0]), jnp.array([8.0, 2.0, 2.0])
-    nav = loop.Nav(pos_w=est_w, vel_w=jnp.zeros(3), quat_wxyz=jnp.array([1.0, 0, 0, 0]), angvel_b=jnp.zeros(3))
+    nav = Nav(pos_w=est_w, vel_w=jnp.zeros(3), quat_wxyz=jnp.array([1.0, 0, 0, 0]), angvel_b=jnp.zeros(3))
 
     def contacts(mover_w):
         mv = obstacles.Movers.empty(1).replace(

@@ -13,6 +13,7 @@ from uavjax.core.config import ConfigError, broadcast, stack
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.mission import settings
 from uavjax.sim import loop
+from uavjax.sim.types import Waypoints
 from uavjax.vehicle import airframe, control
 from uavjax.world.scene import sample_scenes
 
@@ -27,13 +28,13 @@ def _setup(cfg_dict, n_worlds, seed=0):
 def _hover_wps(home, offset, hover_s=60.0):
     """Take off to ``home + (0,0,2)`` then go to ``home + offset`` and hold there."""
     pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), home + offset])
-    return loop.Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
+    return Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
 
 
 def test_hover_holds_altitude_within_2cm():
     cfg, scenes, worlds = _setup({"sim": {"max_time_s": 19.0}}, 1)
     home = scenes.home_w
-    wps = jax.vmap(lambda h: loop.Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
+    wps = jax.vmap(lambda h: Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
     st, tr = loop.fly(cfg, broadcast(cfg, 1), worlds, wps, loop.initial_states(worlds, home))
     t, z = np.asarray(tr.t_s[0]), np.asarray(tr.pos_w[0, :, 2] - home[0, 2])
     hold = (t > 7.9) & (t < 18.1) & np.asarray(tr.valid[0])  # after the climb has settled
@@ -58,7 +59,7 @@ def test_step_response_paper_gains():
     start = jnp.array([0.0, 0.0, 3.0])
     step = jnp.array([5.0, 5.0, 5.0])
     pts = jax.vmap(lambda h: jnp.stack([h + start, h + start + step]))(home)
-    wps = jax.vmap(lambda p: loop.Waypoints.from_list(p, hover_s=jnp.array([4.0, 100.0])))(pts)
+    wps = jax.vmap(lambda p: Waypoints.from_list(p, hover_s=jnp.array([4.0, 100.0])))(pts)
     st, tr = loop.fly(cfg, broadcast(cfg, 1), worlds, wps, loop.initial_states(worlds, home))
     t = np.asarray(tr.t_s[0])
     pos = np.asarray(tr.pos_w[0] - home[0] - start)
@@ -124,7 +125,7 @@ def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
     c0, h0 = scenes.box_center_w[:, 0], scenes.box_half_m[:, 0]
     stand = jnp.stack([c0[:, 0] - h0[:, 0] - 3.0, c0[:, 1], jnp.full((w,), 4.0)], -1)
     pts = jnp.stack([home + jnp.array([0.0, 0.0, 2.0]), stand], 1)
-    wps = jax.vmap(lambda p: loop.Waypoints.from_list(p, hover_s=jnp.array([0.0, 2.0])))(pts)
+    wps = jax.vmap(lambda p: Waypoints.from_list(p, hover_s=jnp.array([0.0, 2.0])))(pts)
     st, tr = loop.fly(cfg, params, worlds, wps, loop.initial_states(worlds, home))
     assert not bool(jnp.any(st.diverged))
     assert bool(jnp.all(st.done))
