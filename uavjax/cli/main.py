@@ -35,6 +35,7 @@ def main(argv=None) -> int:
         log = logging.getLogger("uavjax")  # uavjax's own records only, not jax's
         log.setLevel(logging.INFO)
         log.addHandler(logging.StreamHandler(sys.stderr))
+        log.propagate = False  # a root handler (if a library set one up) would print each record twice
     try:
         rc = args.func(args)
     except ConfigError as e:
