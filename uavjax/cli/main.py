@@ -3,33 +3,45 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
 import sys
+from pathlib import Path
 
+import jax
+
+from uavjax.cli import bench, cnn, mission, sweep
 from uavjax.core.config import ConfigError
-
-# Each module adds its own sub-commands; a module missing in this checkout is skipped.
-_MODULES = ("uavjax.cli.sweep", "uavjax.cli.mission", "uavjax.cli.bench", "uavjax.cli.cnn")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uavjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    for name in _MODULES:
-        try:
-            mod = importlib.import_module(name)
-        except ModuleNotFoundError as e:
-            if e.name != name:
-                raise
-            continue
+    for mod in (sweep, mission, bench, cnn):
         mod.register_cli(sub)
     return p
 
 
+def compile_cache_dir() -> Path | None:
+    """Where compiled programs persist between runs (None: off, with ``UAVJAX_COMPILE_CACHE=0``).
+
+    ``JAX_COMPILATION_CACHE_DIR`` when set, else ``$XDG_CACHE_HOME/uavjax/jax`` (``~/.cache/...``),
+    so a second run of the same sweep loads its programs instead of compiling them.
+    """
+    if os.environ.get("UAVJAX_COMPILE_CACHE") == "0":
+        return None
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"])
+    base = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    return base / "uavjax" / "jax"
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    cache = compile_cache_dir()
+    if cache is not None:
+        jax.config.update("jax_compilation_cache_dir", str(cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     # UAVJAX_TIMING=1: the mission's stage wall times (logged by uavjax.mission.pipeline) on stderr.
     if os.environ.get("UAVJAX_TIMING") == "1":
         log = logging.getLogger("uavjax")  # uavjax's own records only, not jax's
