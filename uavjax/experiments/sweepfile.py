@@ -56,10 +56,9 @@ import numpy as np
 
 from uavjax.core import config as cfgmod
 from uavjax.core.config import ConfigError
-from uavjax.core.geometry import wall_frames
 from uavjax.experiments.schema import METRICS
 from uavjax.mission.settings import Config
-from uavjax.world.scene import Scene, SceneConfig, sample_scene
+from uavjax.world.scene import Scene, SceneConfig, place_cracks, sample_scene
 
 SWEEP_KEYS = (
     "seed",
@@ -396,37 +395,6 @@ def world_keys(plan: Plan, worlds: np.ndarray) -> tuple[jax.Array, jax.Array, ja
     kc = fold2(fold(k_c, b), c)
     kn = fold2(fold2(fold(k_n, b), c), n)
     return kb, kc, kn
-
-
-def place_cracks(key: jax.Array, cfg: SceneConfig, scene: Scene) -> Scene:
-    """Redraw one world's cracks on its own walls from ``key``, building unchanged.
-
-    Same distribution as :func:`uavjax.scene.sample_scene`: wall chosen with
-    probability proportional to its usable length (``crack_margin_m`` off each
-    end), position uniform along it and in height, length, width, angle and
-    shape seed uniform in their ranges.
-    """
-    c = cfg.n_cracks
-    m = cfg.crack_margin_m
-    ks = jax.random.split(key, 7)
-    p0, _, length, tangent, _, wmask = wall_frames(scene.fp_xy_w, scene.fp_mask)
-    usable = jnp.where(wmask, jnp.maximum(length - 2 * m, 0.0), 0.0)
-    wall = jax.random.choice(ks[0], usable.shape[0], (c,), p=usable / usable.sum()).astype(jnp.int32)
-    u_m = m + jax.random.uniform(ks[1], (c,)) * usable[wall]
-    v_m = jax.random.uniform(ks[2], (c,), minval=m, maxval=scene.height_m - m)
-    xy = p0[wall] + tangent[wall] * u_m[:, None]
-    lo_l, hi_l = cfg.crack_len_m
-    lo_w, hi_w = cfg.crack_width_mm
-    return scene.replace(
-        crack_wall=wall,
-        crack_uv_m=jnp.stack([u_m, v_m], axis=-1),
-        crack_center_w=jnp.concatenate([xy, v_m[:, None]], axis=-1),
-        crack_len_m=jax.random.uniform(ks[3], (c,), minval=lo_l, maxval=hi_l),
-        crack_width_m=jax.random.uniform(ks[4], (c,), minval=lo_w, maxval=hi_w) * 1e-3,
-        crack_angle_rad=jax.random.uniform(ks[5], (c,), minval=-jnp.pi, maxval=jnp.pi),
-        crack_seed=jax.random.bits(ks[6], (c,), dtype=jnp.uint32),
-        crack_mask=jnp.ones((c,), bool),
-    )
 
 
 def _world_scene(building_key, crack_key, cfg: SceneConfig) -> Scene:

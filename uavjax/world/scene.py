@@ -137,23 +137,8 @@ def sample_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
     # Home: on the ground, outside the building's bounding box along -x/-y.
     home_w = jnp.array([origin[0] - 8.0, origin[1] - 8.0, 0.0])
 
-    # Cracks on walls, chosen with probability proportional to usable wall length.
-    c = cfg.n_cracks
-    p0, _, length, tangent, normal, wmask = wall_frames(poly, fp_mask)
-    usable = jnp.where(wmask, jnp.maximum(length - 2 * cfg.crack_margin_m, 0.0), 0.0)
-    wall = jax.random.choice(ks[7], MAX_VERTS, (c,), p=usable / usable.sum()).astype(jnp.int32)
-    s = jax.random.uniform(ks[8], (c,))
-    u_m = cfg.crack_margin_m + s * usable[wall]
-    v_m = jax.random.uniform(ks[9], (c,), minval=cfg.crack_margin_m, maxval=h - cfg.crack_margin_m)
-    xy = p0[wall] + tangent[wall] * u_m[:, None]
-    crack_center_w = jnp.concatenate([xy, v_m[:, None]], axis=-1)
-    crack_len = u(ks[10], cfg.crack_len_m, (c,))
-    crack_width = u(ks[11], cfg.crack_width_mm, (c,)) * 1e-3
-    crack_angle = jax.random.uniform(ks[12], (c,), minval=-jnp.pi, maxval=jnp.pi)
-    crack_seed = jax.random.bits(ks[13], (c,), dtype=jnp.uint32)
-
-    nb, nc = cfg.n_obstacle_boxes, cfg.n_obstacle_cyls
-    return Scene(
+    c, nb, nc = cfg.n_cracks, cfg.n_obstacle_boxes, cfg.n_obstacle_cyls
+    building = Scene(
         shape=shape,
         box_center_w=box_center_w,
         box_half_m=box_half_m,
@@ -168,16 +153,51 @@ def sample_scene(key: jax.Array, cfg: SceneConfig) -> Scene:
         obs_cyl_radius_m=jnp.full((nc,), 0.1),
         obs_cyl_half_h_m=jnp.full((nc,), 0.1),
         obs_cyl_mask=jnp.zeros((nc,), bool),
-        crack_wall=wall,
-        crack_uv_m=jnp.stack([u_m, v_m], axis=-1),
-        crack_center_w=crack_center_w,
-        crack_len_m=crack_len,
-        crack_width_m=crack_width,
-        crack_angle_rad=crack_angle,
-        crack_seed=crack_seed,
-        crack_mask=jnp.ones((c,), bool),
+        crack_wall=jnp.zeros((c,), jnp.int32),
+        crack_uv_m=jnp.zeros((c, 2)),
+        crack_center_w=jnp.zeros((c, 3)),
+        crack_len_m=jnp.zeros((c,)),
+        crack_width_m=jnp.zeros((c,)),
+        crack_angle_rad=jnp.zeros((c,)),
+        crack_seed=jnp.zeros((c,), jnp.uint32),
+        crack_mask=jnp.zeros((c,), bool),
         home_w=home_w,
         texture_seed=jax.random.bits(ks[14], (), dtype=jnp.uint32),
+    )
+    return _draw_cracks(ks[7:14], cfg, building)
+
+
+def place_cracks(key: jax.Array, cfg: SceneConfig, scene: Scene) -> Scene:
+    """Redraw one world's cracks on its own walls from ``key``, building unchanged (as
+    :func:`sample_scene` draws them, from other keys)."""
+    return _draw_cracks(jax.random.split(key, 7), cfg, scene)
+
+
+def _draw_cracks(ks: jax.Array, cfg: SceneConfig, scene: Scene) -> Scene:
+    """``cfg.n_cracks`` cracks on ``scene``'s walls from 7 keys ``ks``.
+
+    The wall is chosen with probability proportional to its usable length (``crack_margin_m`` off
+    each end), the position uniform along it and in height, length, width, angle and shape seed
+    uniform in their ranges.
+    """
+    c, m = cfg.n_cracks, cfg.crack_margin_m
+    p0, _, length, tangent, _, wmask = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    usable = jnp.where(wmask, jnp.maximum(length - 2 * m, 0.0), 0.0)
+    wall = jax.random.choice(ks[0], usable.shape[0], (c,), p=usable / usable.sum()).astype(jnp.int32)
+    u_m = m + jax.random.uniform(ks[1], (c,)) * usable[wall]
+    v_m = jax.random.uniform(ks[2], (c,), minval=m, maxval=scene.height_m - m)
+    xy = p0[wall] + tangent[wall] * u_m[:, None]
+    lo_l, hi_l = cfg.crack_len_m
+    lo_w, hi_w = cfg.crack_width_mm
+    return scene.replace(
+        crack_wall=wall,
+        crack_uv_m=jnp.stack([u_m, v_m], axis=-1),
+        crack_center_w=jnp.concatenate([xy, v_m[:, None]], axis=-1),
+        crack_len_m=jax.random.uniform(ks[3], (c,), minval=lo_l, maxval=hi_l),
+        crack_width_m=jax.random.uniform(ks[4], (c,), minval=lo_w, maxval=hi_w) * 1e-3,
+        crack_angle_rad=jax.random.uniform(ks[5], (c,), minval=-jnp.pi, maxval=jnp.pi),
+        crack_seed=jax.random.bits(ks[6], (c,), dtype=jnp.uint32),
+        crack_mask=jnp.ones((c,), bool),
     )
 
 
