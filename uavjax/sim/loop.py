@@ -94,6 +94,19 @@ def physics_step(mx: mjx.Model, d: mjx.Data, thrust_n: jax.Array, drag_n_s_m: ja
     return mjx.step(mx, d.replace(ctrl=thrust_n, xfrc_applied=xfrc))
 
 
+PARK_Z_M = 1000.0  # parking height of idle worlds, far above any geometry
+
+
+def _parked(d: mjx.Data, idle) -> mjx.Data:
+    """``d`` unchanged, or (``idle``) at rest ``PARK_Z_M`` up, where nothing can touch it.
+
+    For worlds whose result is thrown away (see ``make_rollout``): on the ground their landed
+    contacts would keep MJX's batched constraint solver iterating for every world.
+    """
+    qpos = jnp.where(idle, d.qpos.at[2].set(PARK_Z_M), d.qpos)
+    return d.replace(qpos=qpos, qvel=jnp.where(idle, 0.0, d.qvel))
+
+
 def _finite_tree(tree) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
@@ -142,9 +155,9 @@ def make_rollout(
     dt_c = dt * sim.n_sub
     n_boxes = 3 + n_obs_boxes
 
-    def ctrl_tick(mx, params, wps: Waypoints, s: SimState) -> SimState:
+    def ctrl_tick(mx, params, wps: Waypoints, s: SimState, idle) -> SimState:
         cc, fc = params.control, params.follow
-        d0 = s.data
+        d0 = _parked(s.data, idle)
         truth = truth_nav(d0)
         if hooks.nav is None:
             nav, est = truth, s.est
@@ -260,8 +273,8 @@ def make_rollout(
             k, s, _ = c
             return (k < n_slow) & ~(s.done | s.diverged)
 
-        def rec_tick(s, _):
-            s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x), s)
+        def rec_tick(s, idle):
+            s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x, idle), s)
             if hooks.mid is not None:
                 s = s.replace(avoid=hooks.mid(params, mx, s.data, s.avoid, s.tick))
             d = s.data
@@ -281,7 +294,11 @@ def make_rollout(
 
         def body(c):
             k, s, tr = c
-            s, rows = jax.lax.scan(rec_tick, s, None, n_rec)
+            # A world done or diverged before this slow tick has a false loop predicate: under vmap
+            # the batched while keeps its carry whatever the body computes, so it is parked out of
+            # every contact and costs the batch no constraint-solver iterations.
+            idle = s.done | s.diverged
+            s, rows = jax.lax.scan(lambda x, _: rec_tick(x, idle), s, None, n_rec)
             if hooks.slow is not None:
                 s = hooks.slow(params, mx, s, wps, axis)
             tr = jax.tree_util.tree_map(lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 0), tr, rows)
