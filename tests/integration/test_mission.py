@@ -94,8 +94,8 @@ def test_coverage_is_bounded_by_the_reachable_wall(truth_run):
 def _default_camera_coverage(cfg, scenes, caps, every: int = 1):
     """Coverage of the flown captures (true poses) for the default camera and coverage threshold."""
     cam, d = camera.CameraConfig(), settings.from_mapping({}).mission
-    hfov, vfov = jnp.deg2rad(cam.hfov_deg), hooks._vfov_rad(cam)
-    assert abs(float(vfov) - float(hooks._vfov_rad(cfg.camera))) < 1e-6  # same laps as the flight
+    hfov, vfov = jnp.deg2rad(cam.hfov_deg), hooks.vfov_rad(cam)
+    assert abs(float(vfov) - float(hooks.vfov_rad(cfg.camera))) < 1e-6  # same laps as the flight
 
     def one(scene, c):
         keep = c.mask & (jnp.arange(c.mask.shape[0]) % every == 0)

@@ -38,7 +38,7 @@ def _true_state(d, acc_mean) -> sensors.TrueState:
     )
 
 
-def _init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> EstBundle:
+def init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> EstBundle:
     """Sensor and estimator state at the start; ``cfg_align_s`` (static) of at-rest alignment first."""
     k_bias, k_meas, k_run = jax.random.split(key, 3)
     geom = sensors.building_geom(scene)
@@ -194,7 +194,7 @@ def n_tiles(cfg, tile_px: int) -> int:
     return nh * nw
 
 
-def _vfov_rad(cam_cfg):
+def vfov_rad(cam_cfg):
     f = camera.focal_px(cam_cfg)
     return 2.0 * jnp.arctan(0.5 * cam_cfg.height_px / f)
 
@@ -205,8 +205,8 @@ def tile_centers(cfg, tile_px: int):
     return jnp.asarray(centers), n_tiles(cfg, tile_px)
 
 
-def _camera_angles(params):
+def camera_angles(params):
     pitch = jax.vmap(lambda p: jnp.deg2rad(p.camera.mount_pitch_deg))(params)
-    vfov = jax.vmap(lambda p: _vfov_rad(p.camera))(params)
+    vfov = jax.vmap(lambda p: vfov_rad(p.camera))(params)
     hfov = jax.vmap(lambda p: jnp.deg2rad(p.camera.hfov_deg))(params)
     return hfov, vfov, pitch

@@ -30,8 +30,8 @@ from uavjax.core import rotation
 from uavjax.guidance import avoid, planning, visits
 from uavjax.mission import coverage
 from uavjax.mission.hooks import (
-    _camera_angles,
-    _init_estimator,
+    camera_angles,
+    init_estimator,
     load_classifier,
     make_hooks,
     tile_centers,
@@ -39,7 +39,7 @@ from uavjax.mission.hooks import (
     to_waypoints,
 )
 from uavjax.mission.metrics import metrics_table
-from uavjax.mission.types import Captures, _empty_captures
+from uavjax.mission.types import Captures, empty_captures
 from uavjax.perception import localise
 from uavjax.sensing import lidar
 from uavjax.sim import loop
@@ -52,7 +52,7 @@ log = logging.getLogger(__name__)
 
 def _plan(cfg, tile_px: int, params, scenes: Scene, keys):
     """Inspection routes, then obstacles placed around them (poles, ledges, movers)."""
-    _, vfov, pitch = _camera_angles(params)
+    _, vfov, pitch = camera_angles(params)
     routes = jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch)
     k_obs = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
     k_mov = jax.vmap(lambda k: jax.random.fold_in(k, 8))(keys)
@@ -65,8 +65,8 @@ def _prepare(cfg, tile_px: int, params, scenes: Scene, keys, routes, movers, mx_
     """The rest state at home with its estimator (aligned there), capture buffer and scanner state."""
     _, nt = tile_centers(cfg, tile_px)
     state0 = jax.vmap(loop.init_state, in_axes=(None, 0))(mx_single, scenes.home_w)
-    ests = jax.vmap(partial(_init_estimator, cfg_align_s=cfg.estimation.align_s))(params, scenes, state0.data, keys)
-    caps = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
+    ests = jax.vmap(partial(init_estimator, cfg_align_s=cfg.estimation.align_s))(params, scenes, state0.data, keys)
+    caps = jax.vmap(lambda s, r: empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
     state0 = state0.replace(est=ests, aux=caps)
     if cfg.avoid.law != "off":
         n_beams = int(lidar.beam_angles(cfg.lidar).shape[0])
@@ -95,11 +95,11 @@ def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
 def _plan_visits(cfg, tile_px: int, params, scenes, faults, fmask, s1: SimState):
     """Fault-visit routes and the state to fly them from (landed at home, fresh buffer)."""
     _, nt = tile_centers(cfg, tile_px)
-    _, _, pitch = _camera_angles(params)
+    _, _, pitch = camera_angles(params)
     visit_routes = jax.vmap(lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route, f, fm, s.home_w, pi))(
         scenes, params, faults, fmask, pitch
     )
-    caps2 = jax.vmap(lambda s, r: _empty_captures(cfg.mission.max_captures, nt, s, r, True))(scenes, visit_routes)
+    caps2 = jax.vmap(lambda s, r: empty_captures(cfg.mission.max_captures, nt, s, r, True))(scenes, visit_routes)
     s2 = s1.replace(
         wp_idx=jnp.zeros_like(s1.wp_idx),
         hold_s=jnp.zeros_like(s1.hold_s),
@@ -125,7 +125,7 @@ def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fwei
 
 def _evaluate(cfg, tile_px: int, params, scenes, c1: Captures, faults, refined):
     """Coverage by the inspection captures (TRUE poses) and fault-to-crack distances (W, F, C)."""
-    hfov, vfov, pitch = _camera_angles(params)
+    hfov, vfov, pitch = camera_angles(params)
 
     def cov(p, scene, c, h, v, pi):
         yaw = jax.vmap(rotation.yaw_of)(c.true_quat)

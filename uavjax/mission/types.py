@@ -71,7 +71,7 @@ class Captures:
     revisit: jax.Array  # () bool: fault-visit phase (slot = fault index) instead of inspection
 
 
-def _empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, revisit: bool) -> Captures:
+def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, revisit: bool) -> Captures:
     return Captures(
         n=jnp.array(0, jnp.int32),
         overflow=jnp.array(0, jnp.int32),

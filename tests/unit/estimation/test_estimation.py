@@ -629,7 +629,7 @@ def test_at_rest_alignment_estimates_the_gyro_bias():
     _, wg = sensors.imu_weights(cfg.sensors)
     errs, biases = [], []
     for seed in range(8):
-        b = hooks._init_estimator(cfg, scene, d, jax.random.key(seed), cfg_align_s=cfg.estimation.align_s)
+        b = hooks.init_estimator(cfg, scene, d, jax.random.key(seed), cfg_align_s=cfg.estimation.align_s)
         true_bias = np.asarray(wg @ b.sens.gyro_bias_b)
         errs.append(np.linalg.norm(np.asarray(b.est.cf.gyro_bias_b) - true_bias))
         biases.append(np.linalg.norm(true_bias))
@@ -637,7 +637,7 @@ def test_at_rest_alignment_estimates_the_gyro_bias():
     sigma_mean = cfg.sensors.imu1.gyro_noise_rps_rthz * np.sqrt(cfg.sim.ctrl_hz) / np.sqrt(2 * n)  # 2 IMUs fused
     assert max(errs) < 6 * sigma_mean * np.sqrt(3) + 1e-5
     assert np.median(biases) > 10 * max(errs)  # the bias it removes is far larger than what it leaves
-    b0 = hooks._init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
+    b0 = hooks.init_estimator(cfg, scene, d, jax.random.key(0), cfg_align_s=0.0)
     assert float(jnp.abs(b0.est.cf.gyro_bias_b).max()) == 0.0
 
 
