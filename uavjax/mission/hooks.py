@@ -195,6 +195,7 @@ def n_tiles(cfg, tile_px: int) -> int:
 
 
 def vfov_rad(cam_cfg):
+    """Vertical field of view (rad) of a pinhole camera config."""
     f = camera.focal_px(cam_cfg)
     return 2.0 * jnp.arctan(0.5 * cam_cfg.height_px / f)
 
@@ -206,6 +207,7 @@ def tile_centers(cfg, tile_px: int):
 
 
 def camera_angles(params):
+    """``(hfov, vfov, mount pitch)`` rad, each ``(W,)``, of a batched per-world config."""
     pitch = jax.vmap(lambda p: jnp.deg2rad(p.camera.mount_pitch_deg))(params)
     vfov = jax.vmap(lambda p: vfov_rad(p.camera))(params)
     hfov = jax.vmap(lambda p: jnp.deg2rad(p.camera.hfov_deg))(params)
