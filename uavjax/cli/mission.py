@@ -14,12 +14,11 @@ from uavjax.core.config import broadcast
 from uavjax.experiments import recording, sweepfile
 from uavjax.mission import settings
 from uavjax.mission.pipeline import Mission
+from uavjax.mission.types import MissionOutput
 from uavjax.world.scene import sample_scenes
 
-# ----------------------------------------------------------------------------- CLI
 
-
-def captures_csv(path: Path, out: dict, world: int = 0) -> None:
+def captures_csv(path: Path, out: MissionOutput, world: int = 0) -> None:
     """The paper's capture log: image index, time, estimated pose, true pose, probability."""
     c = jax.tree_util.tree_map(lambda x: np.asarray(x)[world], out.caps1)
     with open(path, "w", newline="") as fh:

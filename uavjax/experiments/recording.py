@@ -22,7 +22,7 @@ Time-varying entities are sent with the batched column API
 (``rr.send_columns``); the blueprint opens on each world's 3D view with its
 time series beside it (one tab per world). Nothing spawns a viewer.
 
-``traces`` is a :class:`uavjax.mission.pipeline.MissionOutput` on the host (what
+``traces`` is a :class:`uavjax.mission.types.MissionOutput` on the host (what
 ``Mission.run_with_traces`` returns second), per-world arrays ``(W, ...)``.
 """
 
@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from uavjax.mission.pipeline import MissionOutput
+from uavjax.mission.types import MissionOutput
 
 APP_ID = "uavjax"
 TIMELINE = "t_s"

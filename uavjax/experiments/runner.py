@@ -197,7 +197,7 @@ def fly_worlds(
 
     Returns:
       ``(metrics, scenes)`` or, with ``traces``, ``(metrics, traces, scenes)``:
-      the mission's metric columns (and its :class:`~uavjax.mission.pipeline.MissionOutput`) of the
+      the mission's metric columns (and its :class:`~uavjax.mission.types.MissionOutput`) of the
       ``n`` worlds and their batched scenes (host arrays).
     """
     if fn is None:

@@ -7,7 +7,7 @@ import numpy as np
 
 from uavjax.core import phases
 from uavjax.guidance import avoid
-from uavjax.mission.types import EstBundle
+from uavjax.mission.types import EstBundle, MissionOutput
 from uavjax.perception import localise
 
 
@@ -15,8 +15,8 @@ def _np(x):
     return np.asarray(jax.device_get(x))
 
 
-def metrics_table(cfg, params, out: dict) -> dict[str, np.ndarray]:
-    """Per-world metric columns (W,) from :func:`simulate`'s output (host side)."""
+def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
+    """Per-world metric columns (W,) of a mission batch's output (host arrays)."""
     s1, final = out.state1, out.final
     m = final.metrics
     b: EstBundle = final.est

@@ -10,6 +10,7 @@ from uavjax.core.config import param
 from uavjax.estimation import estimator
 from uavjax.guidance import planning
 from uavjax.sensing import sensors
+from uavjax.sim.types import SimState, Trajectory
 from uavjax.world.scene import Scene
 
 NAV_SOURCES = ("estimate", "truth")
@@ -90,3 +91,34 @@ def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, re
         wp_fault=route.fault_index,
         revisit=jnp.array(revisit),
     )
+
+
+@struct.dataclass
+class MissionOutput:
+    """Everything a batch of missions produced, batched ``(W, ...)`` (host or device arrays).
+
+    The ``*_refined`` / visit fields are None when ``mission.visit_faults`` is off.
+    """
+
+    scenes: Scene  # the worlds as flown (obstacles placed)
+    routes: planning.Route  # inspection routes
+    traj1: Trajectory  # inspection flight, at the record rate
+    state1: SimState  # state after the inspection flight
+    caps1: Captures  # inspection captures
+    faults: jax.Array  # (W, F, 3) m, faults localised from the inspection captures
+    fault_conf: jax.Array  # (W, F) summed tile confidence per fault
+    fault_votes: jax.Array  # (W, F) detections per fault
+    fault_mask: jax.Array  # (W, F) bool
+    fault_mask_other: jax.Array  # (W, F) bool, the other localisation method's faults
+    dist_fc_other: jax.Array  # (W, F, C) m, the other method's fault-to-crack distances
+    final: SimState  # state at the end of the mission (after the visits, if flown)
+    coverage: jax.Array  # (W,) fraction of wall area seen sharply by the inspection captures
+    unreachable_frac: jax.Array  # (W,) fraction of wall area no stand-off viewpoint can see
+    coverage_reachable: jax.Array  # (W,) coverage of the reachable wall area
+    dist_fc: jax.Array  # (W, F, C) m, fault-to-crack distances of the inspection faults
+    visits: planning.Route | None = None  # fault-visit routes
+    traj2: Trajectory | None = None  # fault-visit flight
+    state2: SimState | None = None  # state after the fault visits
+    caps2: Captures | None = None  # re-imaging captures at the faults
+    faults_refined: jax.Array | None = None  # (W, F, 3) m, faults after pooling the revisit detections
+    dist_fc_refined: jax.Array | None = None  # (W, F, C) m, their fault-to-crack distances

@@ -11,13 +11,13 @@ import pytest
 from rerun.chunk import RrdReader
 
 from uavjax.experiments import recording
-from uavjax.mission import pipeline
+from uavjax.mission import types as mission_types
 
 
-def _output(**fields) -> pipeline.MissionOutput:
+def _output(**fields) -> mission_types.MissionOutput:
     """A MissionOutput holding only ``fields`` (the rest None), as the recorder reads it."""
-    names = [f.name for f in dataclasses.fields(pipeline.MissionOutput)]
-    return pipeline.MissionOutput(**{n: fields.get(n) for n in names})
+    names = [f.name for f in dataclasses.fields(mission_types.MissionOutput)]
+    return mission_types.MissionOutput(**{n: fields.get(n) for n in names})
 
 
 def _traces(n_worlds=3, n_ticks=25, n_valid=(25, 18, 7)):
