@@ -12,7 +12,8 @@ def register_cli(sub) -> None:
     p.add_argument(
         "--stages",
         default="mjx_step,closed_loop,crazyflow",
-        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, crazyflow, sweep, "
+        help="comma-separated: mjx_step, closed_loop, closed_loop_nocontact, closed_loop_analytic, "
+        "closed_loop_landed, crazyflow, sweep, "
         "vision (camera frames/s and CNN tiles/s; --worlds is the frame count)",
     )
     p.add_argument("--sweep", default=None, help="sweep TOML file of the sweep stage (default: the built-in one)")

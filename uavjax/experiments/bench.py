@@ -3,7 +3,9 @@
 Stages:
   ``mjx_step``     bare ``mjx.step`` of the quadrotor world, constant rotor commands
   ``closed_loop``  the full flight loop of ``sim.fly`` (PID cascade, mixer, drag,
-                   contacts, metrics, divergence checks), flying a long leg
+                   contacts, metrics, divergence checks), flying a long leg from 2 m up
+  ``closed_loop_nocontact`` / ``_analytic`` / ``_landed``   the same without contacts, on the
+                   analytic body (``sim.physics = "analytic"``), with 1/8 of the worlds landed
   ``crazyflow``    crazyflow's own batched attitude-control sim on the same device,
                    reported with its ratio to ``closed_loop`` (only if installed)
   ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
@@ -66,23 +68,34 @@ def _steps_row(stage: str, n_worlds: int, n_steps: int, compile_s: float, run_s:
     )
 
 
-def bench_closed_loop(n_worlds: int, n_steps: int, contacts: bool = True) -> dict:
-    """World-steps/s of the closed loop over ``n_steps`` physics steps."""
+def bench_closed_loop(
+    n_worlds: int, n_steps: int, contacts: bool = True, physics: str = "mjx", n_landed: int = 0, stage=None
+) -> dict:
+    """World-steps/s of the closed loop over ``n_steps`` physics steps, every world starting 2 m up.
+
+    ``n_landed`` of the worlds start done (landed): they should cost the batch nothing.
+    """
     base = settings.from_mapping({})
     dt = base.sim.dt_s
     per_slow = base.sim.n_sub * base.sim.n_ctrl_per_slow
     n_steps = max(per_slow, (n_steps // per_slow) * per_slow)
-    cfg = settings.from_mapping({"sim": {"max_time_s": n_steps * dt, "contacts": contacts}})
+    cfg = settings.from_mapping({"sim": {"max_time_s": n_steps * dt, "contacts": contacts, "physics": physics}})
     scenes = sample_scenes(jax.random.key(0), cfg.scene, n_worlds)
     worlds = loop.build_worlds(cfg, scenes)
     home = scenes.home_w
     far = jnp.array([300.0, 300.0, 20.0])  # never reached: every world flies all steps
     wps = jax.vmap(lambda h: Waypoints.from_list(jnp.stack([h + jnp.array([0.0, 0.0, 2.0]), h + far])))(home)
     state = loop.initial_states(worlds, home)
+    # Airborne at the first waypoint: no take-off contact in the timed steps.
+    state = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, 2].add(2.0)))
+    state = state.replace(done=jnp.arange(n_worlds) < n_landed)
     params = broadcast(cfg, n_worlds)
     rollout = jax.vmap(loop.make_rollout(cfg, *worlds.ids), in_axes=(worlds.in_axes, 0, 0, 0))
     compile_s, run_s = _timed(rollout, worlds.mx, params, wps, state)
-    return _steps_row("closed_loop" if contacts else "closed_loop_nocontact", n_worlds, n_steps, compile_s, run_s)
+    if stage is None:
+        stage = "closed_loop" if contacts else "closed_loop_nocontact"
+    row = _steps_row(stage, n_worlds, n_steps, compile_s, run_s)
+    return dict(row, physics=physics, contacts=contacts, n_landed=n_landed)
 
 
 def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | None = None) -> dict:
@@ -269,6 +282,10 @@ def run(
                 row = closed = bench_closed_loop(w, n_steps)
             elif stage == "closed_loop_nocontact":
                 row = bench_closed_loop(w, n_steps, contacts=False)
+            elif stage == "closed_loop_analytic":
+                row = bench_closed_loop(w, n_steps, physics="analytic", stage=stage)
+            elif stage == "closed_loop_landed":
+                row = bench_closed_loop(w, n_steps, n_landed=max(1, w // 8), stage=stage)
             elif stage == "crazyflow":
                 row = bench_crazyflow(w, n_steps)
                 if row is None:

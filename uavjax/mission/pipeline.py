@@ -63,7 +63,7 @@ def _plan(cfg, tile_px: int, params, scenes: Scene, keys):
 def _prepare(cfg, tile_px: int, params, scenes: Scene, keys, routes, movers, mx_single):
     """The rest state at home with its estimator (aligned there), capture buffer and scanner state."""
     _, nt = tile_centers(cfg, tile_px)
-    state0 = jax.vmap(loop.init_state, in_axes=(None, 0))(mx_single, scenes.home_w)
+    state0 = jax.vmap(lambda h: loop.init_state(mx_single, h, cfg.sim.physics))(scenes.home_w)
     ests = jax.vmap(partial(init_estimator, cfg_align_s=cfg.estimation.align_s))(params, scenes, state0.data, keys)
     caps = jax.vmap(lambda s, r: empty_captures(cfg.mission.max_captures, nt, s, r, False))(scenes, routes)
     state0 = state0.replace(est=ests, aux=caps)

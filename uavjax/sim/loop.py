@@ -24,20 +24,23 @@ from mujoco import mjx
 from uavjax.core import geometry, rotation
 from uavjax.core.phases import LAND
 from uavjax.sim.types import Hooks, Metrics, Nav, SimConfig, SimState, Trajectory, Waypoints, Worlds
-from uavjax.vehicle import airframe, control
+from uavjax.vehicle import airframe, control, rigid
 
 FLOOR = airframe.FLOOR_GEOM
 
 
-def truth_nav(d: mjx.Data) -> Nav:
+def truth_nav(d: mjx.Data | rigid.RigidState) -> Nav:
     return Nav(pos_w=d.qpos[0:3], vel_w=d.qvel[0:3], quat_wxyz=d.qpos[3:7], angvel_b=d.qvel[3:6])
 
 
-def init_state(mx: mjx.Model, home_w: jax.Array) -> SimState:
-    """A world at rest on the ground at ``home_w`` (3,)."""
-    d = mjx.make_data(mx)
-    qpos = d.qpos.at[0:3].set(home_w + jnp.array([0.0, 0.0, airframe.COLLISION_RADIUS_M]))
-    d = d.replace(qpos=qpos)
+def init_state(mx: mjx.Model, home_w: jax.Array, physics: str = "mjx") -> SimState:
+    """A world at rest on the ground at ``home_w`` (3,); ``physics`` (``sim.physics``) picks the body state."""
+    start_w = home_w + jnp.array([0.0, 0.0, airframe.COLLISION_RADIUS_M])
+    if physics == "analytic":
+        d = rigid.rest_state(start_w)
+    else:
+        d = mjx.make_data(mx)
+        d = d.replace(qpos=d.qpos.at[0:3].set(start_w))
     inf = jnp.array(jnp.inf)
     return SimState(
         data=d,
@@ -97,7 +100,7 @@ def physics_step(mx: mjx.Model, d: mjx.Data, thrust_n: jax.Array, drag_n_s_m: ja
 PARK_Z_M = 1000.0  # parking height of idle worlds, far above any geometry
 
 
-def _parked(d: mjx.Data, idle) -> mjx.Data:
+def _parked(d, idle):
     """``d`` unchanged, or (``idle``) at rest ``PARK_Z_M`` up, where nothing can touch it.
 
     For worlds whose result is thrown away (see ``make_rollout``): on the ground their landed
@@ -154,6 +157,23 @@ def make_rollout(
     dt = sim.dt_s
     dt_c = dt * sim.n_sub
     n_boxes = 3 + n_obs_boxes
+    analytic = sim.physics == "analytic"
+    body = rigid.body_from_model(airframe.build_model(0, 0, dt)[0], dt) if analytic else None
+
+    def step_body(mx, d, f, drag):
+        """One physics step: ``(data, hull touching a geom other than the floor)``."""
+        if not analytic:
+            d = physics_step(mx, d, f, drag, quad_body)
+            return d, hull_contact(d, hull_geom)
+        clear = (lambda p: clearance_m(mx, p, n_boxes, n_obs_cyls)) if sim.contacts else None
+        return rigid.step(body, d, f, drag, clear, floor=sim.contacts)
+
+    def ray_view(mx, d):
+        """``d`` with the geom frames ray casting reads (the analytic state has none of its own)."""
+        if not analytic:
+            return d
+        xmat = jax.vmap(rotation.quat_to_rotmat)(mx.geom_quat)
+        return d.replace(geom_xpos=mx.geom_pos, geom_xmat=xmat)
 
     def ctrl_tick(mx, params, wps: Waypoints, s: SimState, idle) -> SimState:
         cc, fc = params.control, params.follow
@@ -207,9 +227,9 @@ def make_rollout(
             # Motors off once done; also once diverged: the world is frozen (its step is thrown away),
             # and stepping it on its runaway commands slows the whole vmapped batch about tenfold.
             f = jnp.where(done | s.diverged, 0.0, f)
-            d = physics_step(mx, d, f, cc.drag_n_s_m, quad_body)
+            d, touch = step_body(mx, d, f, cc.drag_n_s_m)
             energy = energy + airframe.rotor_power_w(d.act) * dt
-            contact_steps = contact_steps | hull_contact(d, hull_geom)
+            contact_steps = contact_steps | touch
             return (d, energy, contact_steps, acc_sum + d.qacc[0:6]), None
 
         carry0 = (d0, s.metrics.energy_j, jnp.array(False), jnp.zeros(6))
@@ -276,7 +296,7 @@ def make_rollout(
         def rec_tick(s, idle):
             s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x, idle), s)
             if hooks.mid is not None:
-                s = s.replace(avoid=hooks.mid(params, mx, s.data, s.avoid, s.tick))
+                s = s.replace(avoid=hooks.mid(params, mx, ray_view(mx, s.data), s.avoid, s.tick))
             d = s.data
             i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
             est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
@@ -316,12 +336,12 @@ def build_worlds(cfg, scenes) -> Worlds:
     m, mx = airframe.build_model(nb, nc, cfg.sim.dt_s, cfg.sim.contacts)
     mxb, axes = airframe.world_models(mx, scenes)
     ids = (airframe.hull_geom_id(m), airframe.quad_body_id(m), nb, nc)
-    return Worlds(mx=mxb, in_axes=axes, ids=ids, mx_single=mx)
+    return Worlds(mx=mxb, in_axes=axes, ids=ids, mx_single=mx, physics=cfg.sim.physics)
 
 
 def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
     """Batched rest states at ``home_w`` (W, 3)."""
-    return jax.vmap(init_state, in_axes=(None, 0))(worlds.mx_single, home_w)
+    return jax.vmap(lambda h: init_state(worlds.mx_single, h, worlds.physics))(home_w)
 
 
 WORLD_AXIS = "worlds"  # the name of fly's vmap axis over worlds

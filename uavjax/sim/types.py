@@ -26,7 +26,13 @@ class SimConfig:
     slow_hz: float = param(0.5, lo=0.01, static=True, doc="camera tick rate, Hz (captures happen on these ticks)")
     record_hz: float = param(10.0, lo=0.01, static=True, doc="trajectory record / lidar scan rate, Hz")
     max_time_s: float = param(600.0, lo=0.0, lo_open=True, static=True, doc="mission horizon, s")
-    contacts: bool = param(True, static=True, doc="MJX contact dynamics on (collisions are physical)")
+    contacts: bool = param(True, static=True, doc="contact dynamics on (collisions are physical)")
+    physics: str = param(
+        "mjx",
+        choices=("mjx", "analytic"),
+        static=True,
+        doc="body dynamics: MuJoCo MJX, or the same rigid body in closed form with hard contacts (vehicle.rigid)",
+    )
 
     def check(self, path: str = "") -> None:
         p = f"{path}." if path else ""
@@ -200,3 +206,4 @@ class Worlds:
     in_axes: mjx.Model = struct.field(pytree_node=False)
     ids: tuple = struct.field(pytree_node=False)  # (hull_geom, quad_body, n_obs_boxes, n_obs_cyls)
     mx_single: mjx.Model = struct.field(pytree_node=False)
+    physics: str = struct.field(pytree_node=False, default="mjx")  # sim.physics
