@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-.PHONY: setup run test lint bench
+.PHONY: setup run test test-slow lint bench
 setup: $(STAMP)
 
 run: $(STAMP)
@@ -23,7 +23,11 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	# Two workers: XLA:CPU compiles a mission on about one core for minutes; tests/conftest.py says which tests start first.
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder -m "not slow"
+
+# The statistical checks over hundreds of worlds (avoidance laws against poles and movers): ~20 min on 2 cores.
+test-slow: $(STAMP)
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 -m slow
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500

@@ -439,7 +439,6 @@ def test_report_remakes_summary_and_plots(tiny):
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
 
 
-@pytest.mark.slow
 def test_default_sweep_end_to_end_via_the_cli(tmp_path):
     """``uavjax sweep`` (no file: the built-in default) then ``uavjax report``: every output is valid."""
     from uavjax.cli import main

@@ -540,11 +540,19 @@ def ins_update_scan(
     return _gated(cfg, state, 4, z, H, R, on)
 
 
+def _when(due, update, state: INSState) -> INSState:
+    """``update(state)`` where ``due``, else ``state``: an update with ``active`` false changes nothing, so
+    skipping it is exact, and with ``due`` the same in every world (not batched) it is a real branch."""
+    return jax.lax.cond(jnp.asarray(due).astype(bool), update, lambda st: st, state)
+
+
 def ins_update(cfg: EstimationConfig, state: INSState, readings: Readings, quat_wxyz, geom: BuildingGeom) -> INSState:
     """All aiding updates of one tick: baro, range, GPS, pad marker, each where due and switched on."""
-    state = ins_update_baro(cfg, state, readings.baro_alt_m, readings.baro_due)
-    state = ins_update_range(cfg, state, readings.range_m, readings.range_hit, quat_wxyz, geom, readings.range_due)
-    state = ins_update_gps(cfg, state, readings.gps_pos_w, readings.gps_due, geom)
-    state = ins_update_scan(cfg, state, readings.scan_m, readings.scan_hit, quat_wxyz, geom, readings.scan_due)
-    seen = readings.pad_due & readings.pad_seen
-    return ins_update_pad(cfg, state, readings.pad_rel_b, quat_wxyz, geom.pad_w, seen)
+    r = readings
+    state = _when(r.baro_due, lambda st: ins_update_baro(cfg, st, r.baro_alt_m, True), state)
+    state = _when(
+        r.range_due, lambda st: ins_update_range(cfg, st, r.range_m, r.range_hit, quat_wxyz, geom, True), state
+    )
+    state = _when(r.gps_due, lambda st: ins_update_gps(cfg, st, r.gps_pos_w, True, geom), state)
+    state = _when(r.scan_due, lambda st: ins_update_scan(cfg, st, r.scan_m, r.scan_hit, quat_wxyz, geom, True), state)
+    return _when(r.pad_due, lambda st: ins_update_pad(cfg, st, r.pad_rel_b, quat_wxyz, geom.pad_w, r.pad_seen), state)

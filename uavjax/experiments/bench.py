@@ -90,7 +90,7 @@ def bench_closed_loop(
     state = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, 2].add(2.0)))
     state = state.replace(done=jnp.arange(n_worlds) < n_landed)
     params = broadcast(cfg, n_worlds)
-    rollout = jax.vmap(loop.make_rollout(cfg, *worlds.ids), in_axes=(worlds.in_axes, 0, 0, 0))
+    rollout = loop.make_rollout(cfg, *worlds.ids, mx_axes=worlds.in_axes)
     compile_s, run_s = _timed(rollout, worlds.mx, params, wps, state)
     if stage is None:
         stage = "closed_loop" if contacts else "closed_loop_nocontact"

@@ -88,7 +88,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     def nav(params, b: EstBundle, d, tick, acc_mean):
         key, k = jax.random.split(b.key)
         truth = _true_state(d, acc_mean)
-        sstate, readings = sensors.sensors_step(k, params.sensors, b.sens, truth, b.geom, tick, dt_c)
+        sstate, readings = sensors.sensors_step(k, params.sensors, b.sens, truth, b.geom, tick, dt_c, lazy=True)
         est = estimator.estimator_step(params.sensors, params.estimation, b.est, readings, b.geom, dt_c)
         err = estimator.position_error_m(est.pos_w, truth.pos_w)
         x_true = estimator.true_ins_vector(params.sensors, b.sens, truth.pos_w, truth.vel_w)
@@ -121,11 +121,11 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
         return (frac > params.mission.mask_tile_frac).astype(jnp.float32)
 
-    def slow(params, mx, s: SimState, wps: Waypoints, axis=None):
+    def due_now(params, s: SimState, wps: Waypoints):
+        """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""
         c: Captures = s.aux
-        d = s.data
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
-        pos = d.qpos[0:3]
+        pos = s.data.qpos[0:3]
         rc = params.route
         if rc.capture_mode == "time":
             due_lap = s.t_s - c.last_t_s >= rc.capture_interval_s - 1e-3
@@ -138,14 +138,13 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         fault = jnp.where(c.revisit, vp, -1).astype(jnp.int32)
         due = due & ~s.done & ~s.diverged
         key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
-        # Render and classify only at ticks where some world captures: batched, every world renders
-        # then (vmap), but the fault-visit transits and the ticks after all are done cost nothing.
-        any_due = due if axis is None else jax.lax.psum(due.astype(jnp.int32), axis) > 0
-        probs = jax.lax.cond(
-            any_due,
-            lambda: detect(params, c.scene, pos, d.qpos[3:7], d.qvel[0:3], key),
-            lambda: jnp.zeros_like(c.probs[0]),
-        )
+        return due, fault, key
+
+    def store(s: SimState, due, fault, probs):
+        """One world's capture buffer with this tick's capture (where ``due`` and a slot is free)."""
+        c: Captures = s.aux
+        d = s.data
+        pos = d.qpos[0:3]
         # The pose the drone believes (the estimate; the truth under the truth switch).
         est_pos = s.est.nav_pos_w if s.est is not None else pos
         est_q = s.est.nav_quat if s.est is not None else d.qpos[3:7]
@@ -170,11 +169,52 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         )
         return s.replace(aux=c)
 
+    def slow(params, mx, s: SimState, wps: Waypoints, mx_axes=None):
+        """Capture tick of the batch (every argument ``(W, ...)``): render and classify the due worlds only."""
+        due, fault, key = jax.vmap(due_now)(params, s, wps)
+        d = s.data
+        args = (params, s.aux.scene, d.qpos[:, 0:3], d.qpos[:, 3:7], d.qvel[:, 0:3], key)
+        probs = detect_due(detect, args, due, s.aux.probs.shape[-1], mc.render_bucket)
+        return jax.vmap(store)(s, due, fault, probs)
+
     if cfg.avoid.law == "off":
         return Hooks(nav=nav, slow=slow)
     m_single, _ = airframe.build_model(0, 0, cfg.sim.dt_s)
     mid, avoid_fn = avoid.make_hooks(cfg.lidar, airframe.quad_body_id(m_single))
     return Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
+
+
+def bucket_size(n_worlds: int, bucket: int = 0) -> int:
+    """Worlds per render bucket: ``bucket`` if set, else 1 on a CPU (a frame's pixels fill it) or up to 64."""
+    if bucket > 0:
+        return min(bucket, n_worlds)
+    return 1 if jax.default_backend() == "cpu" else min(64, n_worlds)
+
+
+def detect_due(detect, args, due, n_tiles: int, bucket: int = 0):
+    """Tile probabilities ``(W, n_tiles)`` of ``detect(*world_args)`` for the worlds where ``due`` (W,).
+
+    The due worlds are gathered into buckets of :func:`bucket_size` worlds and only as many buckets
+    run as there are due worlds (the rows of the others are zeros or left-overs: never read). A
+    bucket of one world runs unbatched, so the branches inside ``detect`` are real branches.
+    """
+    w = due.shape[0]
+    b = bucket_size(w, bucket)
+    n_pad = -(-w // b) * b
+    order = jnp.argsort(~due, stable=True).astype(jnp.int32)  # due worlds first
+    order = jnp.concatenate([order, jnp.full(n_pad - w, w, jnp.int32)])  # padding: dropped on write
+
+    def one_bucket(j, probs):
+        idx = jax.lax.dynamic_slice_in_dim(order, j * b, b)
+        sub = jax.tree_util.tree_map(lambda a: a[jnp.minimum(idx, w - 1)], args)
+        if b == 1:
+            p = detect(*jax.tree_util.tree_map(lambda a: a[0], sub))[None]
+        else:
+            p = jax.vmap(detect)(*sub)
+        return probs.at[idx].set(p, mode="drop")
+
+    n_buckets = (jnp.sum(due.astype(jnp.int32)) + b - 1) // b
+    return jax.lax.fori_loop(0, n_buckets, one_bucket, jnp.zeros((w, n_tiles), jnp.float32))
 
 
 def load_classifier(cfg) -> network.CrackCNN | None:

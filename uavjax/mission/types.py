@@ -30,6 +30,12 @@ class MissionConfig:
     coverage_max_gsd_m: float = param(0.025, lo=0.0, lo_open=True, doc="sharpest GSD that counts as covered, m/px")
     coverage_grid_m: float = param(0.5, lo=0.05, doc="wall grid cell for coverage, m")
     weights: str = param("", static=True, doc="CNN weights file ('' = the shipped uavjax/perception/cnn/crack_cnn.npz)")
+    render_bucket: int = param(
+        0,
+        lo=0,
+        static=True,
+        doc="worlds rendered and classified together at a capture tick (0: 1 on a CPU, up to 64 elsewhere)",
+    )
 
 
 @struct.dataclass

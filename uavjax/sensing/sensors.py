@@ -511,12 +511,16 @@ def sensors_step(
     step,
     dt,
     true_range=None,
+    lazy: bool = False,
 ) -> tuple[SensorState, Readings]:
     """Sample all sensors at control tick ``step`` (period ``dt`` s), then advance the bias walks.
 
     Args:
       true_range: optional ``(range_m, hit)`` of the beam from another ray caster
         (e.g. ``mjx.ray`` including obstacles); default: :func:`beam_range` on ``geom``.
+      lazy: (static) compute the GPS, range, scan and pad readings only where due (zeros
+        otherwise, which nothing reads); with ``step`` the same in every world (not batched) the
+        skip is a real branch. The noise draws are the same either way.
 
     Returns:
       the advanced sensor state and the :class:`Readings` (the IMUs every tick,
@@ -527,16 +531,31 @@ def sensors_step(
     a2, g2 = _imu(n[6:12], cfg.imu2, state.accel_bias_b[1], state.gyro_bias_b[1], truth, dt)
     mag = _mag(n[12:15], cfg.mag, state.mag_hard_iron_b_uT, truth.quat_wxyz)
     baro = _baro(n[15], cfg.baro, state.baro_bias_m, truth.pos_w)
-    gps = _gps(n[16:19], cfg.gps, state.gps_mp_dir_w, truth.pos_w, building_distance(truth.pos_w, geom))
-    if true_range is None:
-        r0, _, hit = beam_range(truth.pos_w, beam_dir_w(truth.quat_wxyz), geom, cfg.range.max_range_m)
-    else:
-        r0, hit = true_range
-    rng, hit = _range_noise(n[19], cfg.range, r0, hit)
+    due = {name: is_due(step, getattr(cfg, name).rate_hz, dt) for name in ("gps", "range", "scan", "pad")}
+
+    def when(name, fn):
+        return (
+            jax.lax.cond(due[name], fn, lambda: jax.tree_util.tree_map(jnp.zeros_like, jax.eval_shape(fn)))
+            if lazy
+            else fn()
+        )
+
+    gps = when(
+        "gps", lambda: _gps(n[16:19], cfg.gps, state.gps_mp_dir_w, truth.pos_w, building_distance(truth.pos_w, geom))
+    )
+
+    def beam():
+        if true_range is None:
+            r0, _, hit = beam_range(truth.pos_w, beam_dir_w(truth.quat_wxyz), geom, cfg.range.max_range_m)
+        else:
+            r0, hit = true_range
+        return _range_noise(n[19], cfg.range, r0, hit)
+
+    rng, hit = when("range", beam)
     n_pad = jax.random.normal(jax.random.fold_in(key, 1), (3,))  # own draws: the others' streams are unchanged
     n_scan = jax.random.normal(jax.random.fold_in(key, 2), (cfg.scan.n_beams,))
-    r_scan, hit_scan = scan_measure(n_scan, cfg.scan, geom, truth.pos_w, truth.quat_wxyz)
-    pad_rel, pad_seen = _pad(n_pad, cfg.pad, geom.pad_w, truth.pos_w, truth.quat_wxyz)
+    r_scan, hit_scan = when("scan", lambda: scan_measure(n_scan, cfg.scan, geom, truth.pos_w, truth.quat_wxyz))
+    pad_rel, pad_seen = when("pad", lambda: _pad(n_pad, cfg.pad, geom.pad_w, truth.pos_w, truth.quat_wxyz))
     readings = Readings(
         accel_b=jnp.stack([a1, a2]),
         gyro_b=jnp.stack([g1, g2]),
@@ -551,10 +570,10 @@ def sensors_step(
         pad_seen=pad_seen,
         mag_due=is_due(step, cfg.mag.rate_hz, dt),
         baro_due=is_due(step, cfg.baro.rate_hz, dt),
-        gps_due=is_due(step, cfg.gps.rate_hz, dt),
-        range_due=is_due(step, cfg.range.rate_hz, dt),
-        scan_due=is_due(step, cfg.scan.rate_hz, dt),
-        pad_due=is_due(step, cfg.pad.rate_hz, dt),
+        gps_due=due["gps"],
+        range_due=due["range"],
+        scan_due=due["scan"],
+        pad_due=due["pad"],
     )
     return _propagate(n[20:33], cfg, state, dt), readings
 

@@ -144,13 +144,15 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
 
 
 def make_rollout(
-    cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None, axis=None
+    cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None, mx_axes=None
 ):
-    """Single-world rollout ``(mx, params, wps, state) -> (state, Trajectory)``.
+    """Batched rollout ``(mx, params, wps, state) -> (state, Trajectory)`` over worlds (leading ``(W,)`` axis).
 
-    ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the
-    per-world config tree with ``control`` and ``follow`` sections (and what the
-    hooks read). ``axis``: the name of the ``vmap`` axis over worlds, if any (given to the slow hook).
+    ``cfg`` carries the static ``SimConfig`` (``cfg.sim``); ``params`` is the per-world config tree
+    with ``control`` and ``follow`` sections (and what the hooks read), ``mx_axes`` the ``vmap``
+    axes of the per-world model ``mx`` (``Worlds.in_axes``; None: one model for every world).
+    The slow-tick loop runs over the whole batch (its trip count is the slowest world's) and every
+    world's control and physics steps are vmapped inside it; the slow hook sees the batch.
     """
     hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
@@ -175,14 +177,14 @@ def make_rollout(
         xmat = jax.vmap(rotation.quat_to_rotmat)(mx.geom_quat)
         return d.replace(geom_xpos=mx.geom_pos, geom_xmat=xmat)
 
-    def ctrl_tick(mx, params, wps: Waypoints, s: SimState, idle) -> SimState:
+    def ctrl_tick(mx, params, wps: Waypoints, s: SimState, idle, sched) -> SimState:
         cc, fc = params.control, params.follow
         d0 = _parked(s.data, idle)
         truth = truth_nav(d0)
         if hooks.nav is None:
             nav, est = truth, s.est
         else:
-            nav, est = hooks.nav(params, s.est, d0, s.tick, s.acc_mean)
+            nav, est = hooks.nav(params, s.est, d0, sched, s.acc_mean)
         n = jnp.sum(wps.mask)
         i = jnp.minimum(s.wp_idx, n - 1)
         target = wps.pos_w[i]
@@ -275,54 +277,67 @@ def make_rollout(
     n_rec = sim.n_rec_per_slow
     n_ctrl = sim.n_ctrl_per_slow // n_rec
 
+    def rec_tick(mx, params, wps: Waypoints, s: SimState, idle, sched0):
+        s = jax.lax.fori_loop(0, n_ctrl, lambda j, x: ctrl_tick(mx, params, wps, x, idle, sched0 + j), s)
+        if hooks.mid is not None:
+            s = s.replace(avoid=hooks.mid(params, mx, ray_view(mx, s.data), s.avoid, s.tick))
+        d = s.data
+        i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
+        est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
+        row = Trajectory(
+            t_s=s.t_s,
+            pos_w=d.qpos[0:3],
+            vel_w=d.qvel[0:3],
+            quat_wxyz=d.qpos[3:7],
+            target_w=wps.pos_w[i],
+            est_pos_w=est_pos,
+            phase=wps.phase[i],
+            valid=jnp.array(True),
+        )
+        return s, row
+
+    def world_slow_tick(mx, params, wps: Waypoints, s: SimState, idle, k):
+        """One world's record ticks of slow tick ``k`` (the same in every world): ``(state, rows (n_rec, ...))``."""
+        sched0 = k * sim.n_ctrl_per_slow + jnp.arange(n_rec) * n_ctrl  # control tick of the flight, per record tick
+        return jax.lax.scan(lambda x, c0: rec_tick(mx, params, wps, x, idle, c0), s, sched0)
+
+    batched_tick = jax.vmap(world_slow_tick, in_axes=(mx_axes, 0, 0, 0, 0, None))
+
     def rollout(mx, params, wps: Waypoints, state: SimState):
         n_slow = sim.n_slow
         t_all = n_slow * n_rec
+        w = state.t_s.shape[0]
         traj0 = Trajectory(
-            t_s=jnp.zeros(t_all),
-            pos_w=jnp.zeros((t_all, 3)),
-            vel_w=jnp.zeros((t_all, 3)),
-            quat_wxyz=jnp.zeros((t_all, 4)),
-            target_w=jnp.zeros((t_all, 3)),
-            est_pos_w=jnp.zeros((t_all, 3)),
-            phase=jnp.zeros(t_all, jnp.int32),
-            valid=jnp.zeros(t_all, bool),
+            t_s=jnp.zeros((w, t_all)),
+            pos_w=jnp.zeros((w, t_all, 3)),
+            vel_w=jnp.zeros((w, t_all, 3)),
+            quat_wxyz=jnp.zeros((w, t_all, 4)),
+            target_w=jnp.zeros((w, t_all, 3)),
+            est_pos_w=jnp.zeros((w, t_all, 3)),
+            phase=jnp.zeros((w, t_all), jnp.int32),
+            valid=jnp.zeros((w, t_all), bool),
         )
 
         def cond(c):
             k, s, _ = c
-            return (k < n_slow) & ~(s.done | s.diverged)
-
-        def rec_tick(s, idle):
-            s = jax.lax.fori_loop(0, n_ctrl, lambda _, x: ctrl_tick(mx, params, wps, x, idle), s)
-            if hooks.mid is not None:
-                s = s.replace(avoid=hooks.mid(params, mx, ray_view(mx, s.data), s.avoid, s.tick))
-            d = s.data
-            i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
-            est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
-            row = Trajectory(
-                t_s=s.t_s,
-                pos_w=d.qpos[0:3],
-                vel_w=d.qvel[0:3],
-                quat_wxyz=d.qpos[3:7],
-                target_w=wps.pos_w[i],
-                est_pos_w=est_pos,
-                phase=wps.phase[i],
-                valid=jnp.array(True),
-            )
-            return s, row
+            return (k < n_slow) & jnp.any(~(s.done | s.diverged))
 
         def body(c):
             k, s, tr = c
-            # A world done or diverged before this slow tick has a false loop predicate: under vmap
-            # the batched while keeps its carry whatever the body computes, so it is parked out of
-            # every contact and costs the batch no constraint-solver iterations.
-            idle = s.done | s.diverged
-            s, rows = jax.lax.scan(lambda x, _: rec_tick(x, idle), s, None, n_rec)
+            # A world done or diverged before this slow tick keeps its state and record (its new
+            # ones are thrown away below); meanwhile it is parked out of every contact, so it
+            # costs the batch no constraint-solver iterations.
+            idle = s.done | s.diverged  # (W,)
+            s_new, rows = batched_tick(mx, params, wps, s, idle, k)
             if hooks.slow is not None:
-                s = hooks.slow(params, mx, s, wps, axis)
-            tr = jax.tree_util.tree_map(lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 0), tr, rows)
-            return k + 1, s, tr
+                s_new = hooks.slow(params, mx, s_new, wps, mx_axes)
+            put = lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 1)  # noqa: E731
+            tr_new = jax.tree_util.tree_map(put, tr, rows)
+
+            def keep(new, old):
+                return jnp.where(idle.reshape((w,) + (1,) * (new.ndim - 1)), old, new)
+
+            return k + 1, jax.tree_util.tree_map(keep, s_new, s), jax.tree_util.tree_map(keep, tr_new, tr)
 
         _, state, traj = jax.lax.while_loop(cond, body, (jnp.array(0), state, traj0))
         return state, traj
@@ -342,9 +357,6 @@ def build_worlds(cfg, scenes) -> Worlds:
 def initial_states(worlds: Worlds, home_w: jax.Array) -> SimState:
     """Batched rest states at ``home_w`` (W, 3)."""
     return jax.vmap(lambda h: init_state(worlds.mx_single, h, worlds.physics))(home_w)
-
-
-WORLD_AXIS = "worlds"  # the name of fly's vmap axis over worlds
 
 
 def _like_batch(tree, like: jax.Array):
@@ -373,8 +385,8 @@ class Flight:
     """
 
     def __init__(self, cfg, worlds: Worlds, hooks: Hooks | None = None):
-        rollout = make_rollout(cfg, *worlds.ids, hooks=Hooks() if hooks is None else hooks, axis=WORLD_AXIS)
-        self._fn = jax.jit(jax.vmap(rollout, in_axes=(worlds.in_axes, 0, 0, 0), axis_name=WORLD_AXIS))
+        rollout = make_rollout(cfg, *worlds.ids, hooks=Hooks() if hooks is None else hooks, mx_axes=worlds.in_axes)
+        self._fn = jax.jit(rollout)
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""

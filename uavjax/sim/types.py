@@ -180,16 +180,20 @@ class Hooks:
 
     nav(params, state, d, tick, acc_mean) -> (Nav, state)     at every control tick (estimator); acc_mean (6,)
                                                              is qacc averaged over the last tick (what an IMU's
-                                                             delta-velocity output reports, free of aliasing)
+                                                             delta-velocity output reports, free of aliasing);
+                                                             tick: the control tick of this flight, the same in
+                                                             every world (not batched), so schedules on it
+                                                             (sensor rates) can be real branches
     avoid(params, state, nav, true_pos_w, vel_sp_w, target_w, dt) -> (vel_sp_w, state, skip)
                                                              at every control tick; true_pos_w (3,) for scoring
                                                              contacts on the true state;
                                                              skip () bool: the pass-through target is blocked,
                                                              go on to the next waypoint
     mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
-    slow(params, mx, s: SimState, wps, axis) -> SimState     at every slow tick (e.g. camera capture); axis: the
-                                                             vmapped worlds' axis name (None unbatched), for
-                                                             skipping work no world needs this tick
+    slow(params, mx, s: SimState, wps, mx_axes) -> SimState  at every slow tick (e.g. camera capture), on the
+                                                             whole batch: every argument has the leading (W,)
+                                                             axis (mx: where mx_axes, its vmap axes, say so), so
+                                                             it can work on the worlds that need it only
     """
 
     nav: Any = struct.field(pytree_node=False, default=None)

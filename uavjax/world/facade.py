@@ -375,43 +375,46 @@ def wall_albedo(look: WallLook, wall_idx, u_m, v_m, sigma_m, wall_len_m, height_
     sp = gnoise(x * look.speckle_freq, y * look.speckle_freq, seed + jnp.uint32(88))
     a = a * (1.0 + look.speckle_amp * aa_gain(look.speckle_freq, sg) * jnp.tanh(2.5 * sp))
 
-    # board-formed concrete: horizontal plank joints, per-plank tone, stretched wood grain
-    k = jnp.floor(y / look.board_w_m).astype(jnp.int32)
-    plank = 1.0 + look.board_tone_amp * (2.0 * hash01(k, e, look.seed) - 1.0)
-    grain = 0.06 * aa_gain(30.0, sg) * gnoise(x * 1.5, y * 30.0, seed + jnp.uint32(31))
-    cov = line_coverage(_periodic_dist(y, look.board_w_m), look.board_line_w_m, sg)
-    a_board = a * plank * (1.0 + grain) * (1.0 - look.board_line_c * cov)
+    # One material per building: ``lax.switch`` evaluates only its branch where the look is the same
+    # for every sample (one world rendered at a time); under ``vmap`` over worlds it selects among all.
+    def board(a):  # board-formed concrete: horizontal plank joints, per-plank tone, stretched wood grain
+        k = jnp.floor(y / look.board_w_m).astype(jnp.int32)
+        plank = 1.0 + look.board_tone_amp * (2.0 * hash01(k, e, look.seed) - 1.0)
+        grain = 0.06 * aa_gain(30.0, sg) * gnoise(x * 1.5, y * 30.0, seed + jnp.uint32(31))
+        cov = line_coverage(_periodic_dist(y, look.board_w_m), look.board_line_w_m, sg)
+        return a * plank * (1.0 + grain) * (1.0 - look.board_line_c * cov)
 
-    # panel-formed concrete: joint grid and tie holes
-    du = _periodic_dist(x, look.panel_u_m)
-    dv = _periodic_dist(y, look.panel_v_m)
-    jcov = jnp.maximum(line_coverage(du, look.joint_w_m, sg), line_coverage(dv, look.joint_w_m, sg))
-    tu = _periodic_dist(x, 0.5 * look.panel_u_m, 0.25 * look.panel_u_m)
-    tv = _periodic_dist(y, 0.5 * look.panel_v_m, 0.25 * look.panel_v_m)
-    tcov = disk_coverage(jnp.hypot(tu, tv), look.tie_r_m, sg)
-    a_panel = a * (1.0 - look.joint_c * jcov) * (1.0 - look.tie_c * tcov)
+    def panel(a):  # panel-formed concrete: joint grid and tie holes
+        du = _periodic_dist(x, look.panel_u_m)
+        dv = _periodic_dist(y, look.panel_v_m)
+        jcov = jnp.maximum(line_coverage(du, look.joint_w_m, sg), line_coverage(dv, look.joint_w_m, sg))
+        tu = _periodic_dist(x, 0.5 * look.panel_u_m, 0.25 * look.panel_u_m)
+        tv = _periodic_dist(y, 0.5 * look.panel_v_m, 0.25 * look.panel_v_m)
+        tcov = disk_coverage(jnp.hypot(tu, tv), look.tie_r_m, sg)
+        return a * (1.0 - look.joint_c * jcov) * (1.0 - look.tie_c * tcov)
 
-    # plaster / render: a stronger mid-frequency stucco relief
-    stucco = fbm(x, y, seed + jnp.uint32(555), sg, 20.0, 3, 0.6)
-    a_plaster = a * (1.0 + 0.12 * stucco)
+    def plaster(a):  # plaster / render: a stronger mid-frequency stucco relief
+        stucco = fbm(x, y, seed + jnp.uint32(555), sg, 20.0, 3, 0.6)
+        return a * (1.0 + 0.12 * stucco)
 
-    # brick, running bond, with relief: chipped, irregular brick edges and arrises lit from above (sky)
-    # and one side (the camera adds the recessed joints' shading, :func:`wall_relief`)
-    row, col, yy, xx, chip, mcov, ccov = _brick_joints(look, seed, x, y, sg)
-    brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
-    face = a * brick_tone * (1.0 + look.mottle_amp * fbm(x, y, seed + jnp.uint32(11), sg, 15.0, 4, 0.4))
-    edge = 0.5 * look.mortar_m + chip + 0.5 * look.arris_w_m
-    ah = line_coverage(jnp.abs(jnp.abs(yy) - edge), look.arris_w_m, sg) * -jnp.sign(yy)
-    av = line_coverage(jnp.abs(jnp.abs(xx) - edge), look.arris_w_m, sg) * jnp.sign(xx) * look.arris_lr
-    face = face * (1.0 + look.arris_c * (ah + av))
-    mortar = look.base * look.mortar_rel * (1.0 + 0.3 * fbm(x, y, seed + jnp.uint32(3), sg, 60.0, 2, 0.5))
-    a_brick = face * (1.0 - mcov - ccov) + face * look.chip_shade * ccov + mortar * mcov
-    # recessed joints: the brick above shades the top of each bed joint
-    shade_w = look.mortar_m * look.joint_shadow
-    dtop = _periodic_dist(y, brick_pitch_m(look)[0], 0.5 * look.mortar_m - 0.5 * shade_w)
-    a_brick = a_brick * (1.0 - 0.6 * line_coverage(dtop, shade_w, sg))
+    def brick(a):
+        # running bond, with relief: chipped, irregular brick edges and arrises lit from above (sky)
+        # and one side (the camera adds the recessed joints' shading, :func:`wall_relief`)
+        row, col, yy, xx, chip, mcov, ccov = _brick_joints(look, seed, x, y, sg)
+        brick_tone = 1.0 + look.brick_tone_amp * (2.0 * hash01(col, row, seed + jnp.uint32(9)) - 1.0)
+        face = a * brick_tone * (1.0 + look.mottle_amp * fbm(x, y, seed + jnp.uint32(11), sg, 15.0, 4, 0.4))
+        edge = 0.5 * look.mortar_m + chip + 0.5 * look.arris_w_m
+        ah = line_coverage(jnp.abs(jnp.abs(yy) - edge), look.arris_w_m, sg) * -jnp.sign(yy)
+        av = line_coverage(jnp.abs(jnp.abs(xx) - edge), look.arris_w_m, sg) * jnp.sign(xx) * look.arris_lr
+        face = face * (1.0 + look.arris_c * (ah + av))
+        mortar = look.base * look.mortar_rel * (1.0 + 0.3 * fbm(x, y, seed + jnp.uint32(3), sg, 60.0, 2, 0.5))
+        a_brick = face * (1.0 - mcov - ccov) + face * look.chip_shade * ccov + mortar * mcov
+        # recessed joints: the brick above shades the top of each bed joint
+        shade_w = look.mortar_m * look.joint_shadow
+        dtop = _periodic_dist(y, brick_pitch_m(look)[0], 0.5 * look.mortar_m - 0.5 * shade_w)
+        return a_brick * (1.0 - 0.6 * line_coverage(dtop, shade_w, sg))
 
-    a = jnp.select([look.kind == 0, look.kind == 1, look.kind == 2], [a_board, a_panel, a_plaster], a_brick)
+    a = jax.lax.switch(jnp.clip(look.kind, 0, 3), (board, panel, plaster, brick), a)
 
     # stains and run-off streaks
     st = smoothstep(0.05, 0.5, fbm(x, y, seed + jnp.uint32(2000), sg, look.stain_freq, 3, 0.5))
@@ -500,15 +503,27 @@ def wall_relief(look: WallLook, wall_idx, u_m, v_m, sigma_m, sun_uvn):
       there); 1 on the other materials. Zero slopes on flat materials.
     """
     seed = _wall_seed(look, wall_idx)
-    is_brick, is_plaster = look.kind == 3, look.kind == 2
+    is_brick = look.kind == 3
 
-    def height(x, y):
-        hb, offsets = _brick_height_and_offsets(look, seed, x, y, sigma_m)
-        return jnp.where(is_brick, hb, jnp.where(is_plaster, _stucco_height(look, seed, x, y, sigma_m), 0.0)), offsets
+    def slopes(height):
+        """Slopes of ``height(x, y) -> (h, offsets)`` and its offsets."""
+        _, d_h, offsets = jax.linearize(height, u_m, v_m, has_aux=True)
+        one, zero = jnp.ones_like(u_m), jnp.zeros_like(u_m)
+        return d_h(one, zero), d_h(zero, one), offsets
 
-    _, d_h, (yy, xx) = jax.linearize(height, u_m, v_m, has_aux=True)
-    one, zero = jnp.ones_like(u_m), jnp.zeros_like(u_m)
-    gu, gv = d_h(one, zero), d_h(zero, one)
+    def brick(_):
+        return slopes(lambda x, y: _brick_height_and_offsets(look, seed, x, y, sigma_m))
+
+    def plaster(_):
+        gu, gv, _ = slopes(lambda x, y: (_stucco_height(look, seed, x, y, sigma_m), None))
+        return gu, gv, (jnp.zeros_like(u_m), jnp.zeros_like(u_m))
+
+    def flat(_):
+        return jnp.zeros_like(u_m), jnp.zeros_like(u_m), (jnp.zeros_like(u_m), jnp.zeros_like(u_m))
+
+    # Only the building's material where the look is the same for every sample (see wall_albedo).
+    branch = jnp.where(is_brick, 0, jnp.where(look.kind == 2, 1, 2))
+    gu, gv, (yy, xx) = jax.lax.switch(branch, (brick, plaster, flat), None)
     scale = jnp.minimum(1.0, MAX_RELIEF_SLOPE / jnp.maximum(jnp.hypot(gu, gv), 1e-9))
     m = look.mortar_m
     sn = jnp.maximum(sun_uvn[..., 2], 1e-3)
@@ -757,11 +772,21 @@ def crack_coverage(geom: CrackGeom, crack_wall, wall_idx, u_m, v_m, sigma_m):
         return z, z, z
     # keep XLA from fusing (and re-computing) the producers of u, v, sigma into the N x C x S loop
     u_m, v_m, sigma_m, wall_idx = jax.lax.optimization_barrier((u_m, v_m, sigma_m, wall_idx))
+    seg_ok = geom.valid[:, :-1] & geom.valid[:, 1:]
+    on = (crack_wall[None, :] == wall_idx[:, None]) & jnp.any(seg_ok, axis=-1)[None, :]  # (N, C)
+    # Off the cracked walls everything below is masked to zero: a frame that sees none of them
+    # skips it (a real branch when one world is rendered at a time).
+    z = jnp.zeros_like(u_m)
+    return jax.lax.cond(jnp.any(on), lambda: _crack_coverage(geom, on, u_m, v_m, sigma_m, seg_ok), lambda: (z, z, z))
+
+
+def _crack_coverage(geom: CrackGeom, on, u_m, v_m, sigma_m, seg_ok):
+    """:func:`crack_coverage` where some sample is on a cracked wall; ``on`` (N, C): sample on crack's wall."""
+    c = geom.uv_m.shape[0]
     p = jnp.stack([u_m, v_m], axis=-1)  # (N, 2)
     a = geom.uv_m[:, :-1]  # (C, S, 2)
     ab = geom.uv_m[:, 1:] - a
     l2 = jnp.maximum(jnp.sum(ab * ab, -1), 1e-18)  # (C, S)
-    seg_ok = geom.valid[:, :-1] & geom.valid[:, 1:]
     # pass 1 (fused over N x C x S): squared distance to every segment, argmin per crack
     apx = p[:, None, None, 0] - a[None, ..., 0]
     apy = p[:, None, None, 1] - a[None, ..., 1]
@@ -799,7 +824,6 @@ def crack_coverage(geom: CrackGeom, crack_wall, wall_idx, u_m, v_m, sigma_m):
     cov = line_coverage(d_eff, w, s_tot)
     core = line_coverage(d_eff, 0.5 * w, s_tot)
     halo = line_coverage(d_eff, 3.0 * w + 0.002, jnp.sqrt(sig * sig + (0.5 * w) ** 2))
-    on = (crack_wall[None, :] == wall_idx[:, None]) & any_ok
     cov = jnp.where(on, cov, 0.0)
     dark = jnp.where(on, geom.depth[None] * (0.55 * cov + 0.45 * core) + 0.12 * halo, 0.0)
     wn = jnp.where(on & (d < w + 4 * sig), w, 0.0)

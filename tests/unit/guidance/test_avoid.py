@@ -747,7 +747,6 @@ class _Drift:
     est_pos_w: jax.Array  # (3,) the drifting estimate (the trajectory records it)
 
 
-@pytest.mark.slow
 def test_safety_stop_brakes_a_drone_whose_velocity_estimate_is_wrong():
     """The estimate run-away near a wall (issue 3): the drone believes it hovers while it drifts at
     1.5 m/s towards the building (its estimated velocity is off by that much, its estimated position
