@@ -748,3 +748,57 @@ def test_scan_inlier_fraction_drops_a_scan_mostly_off_the_known_walls():
     out = inertial.ins_update_scan(strict, ins0, r, hit, q, geom)
     assert int(out.n_accepted[4]) == 0 and int(out.n_rejected[4]) == 0
     np.testing.assert_allclose(out.pos_w, truth)
+
+
+def test_due_sensors_as_real_branches_match_the_masked_updates():
+    """The loop's control tick is the same in every world, so the slow sensors and their Kalman updates
+    run as real branches (``sensors_step(lazy=True)``, ``lax.cond`` in ``ins_update``); given a tick that
+    differs per world (batched), the same code runs every update masked, as before. Both give the
+    same filter: the branches compile into separate XLA computations, so float32 rounding may differ
+    (then by a few ulps; that is the only source of the mission-level differences in CHANGELOG.md)."""
+    dt, n_steps, n = 0.02, 400, 4
+    sens = sensors.SensorsConfig()
+    cfg = inertial.matched_estimation_config(sens).replace(use_baro=1.0, use_range=1.0, use_gps=1.0, use_scan=1.0)
+    geom = box_geom()
+
+    def truth_at(t, ph):
+        pos_fn = lambda t: (
+            jnp.array([-6.0, 15.0, 5.0])
+            + jnp.stack(  # noqa: E731
+                [0.5 * jnp.sin(0.4 * t + ph), 2.0 * jnp.sin(0.2 * t), 0.5 * jnp.sin(0.3 * t)]
+            )
+        )
+        quat_fn = lambda t: rotation.quat_from_euler(
+            0.03 * jnp.sin(t + ph), 0.02 * jnp.sin(0.7 * t), 0.1 * jnp.sin(0.3 * t)
+        )  # noqa: E731
+        p, v = ddt(pos_fn, t)
+        acc = ddt(lambda tt: ddt(pos_fn, tt)[1], t)[1]
+        w, wd = body_rates(quat_fn, t)
+        return sensors.TrueState(pos_w=p, vel_w=v, quat_wxyz=quat_fn(t), angvel_b=w, acc_w=acc, angacc_b=wd)
+
+    def run(batched_tick: bool):
+        def world(key, ph, offset):
+            ks, kl = jax.random.split(key)
+            ss = sensors.init_sensor_state(ks, sens)
+            ss, rd = sensors.sensors_step(kl, sens, ss, truth_at(0.0, ph), geom, 0, dt)
+            st = estimator.estimator_init(sens, cfg, rd, truth_at(0.0, ph).pos_w)
+
+            def body(carry, k):
+                st, ss = carry
+                tick = k + offset if batched_tick else k  # offset: a zero that is batched
+                truth = truth_at(k * dt, ph)
+                ss, rd = sensors.sensors_step(jax.random.fold_in(kl, k), sens, ss, truth, geom, tick, dt, lazy=True)
+                return (estimator.estimator_step(sens, cfg, st, rd, geom, dt), ss), None
+
+            (st, _), _ = jax.lax.scan(body, (st, ss), jnp.arange(1, n_steps))
+            return st
+
+        keys = jax.random.split(jax.random.key(3), n)
+        return jax.jit(jax.vmap(world))(keys, jnp.linspace(0.0, 2.0, n), jnp.zeros(n, jnp.int32))
+
+    a, b = run(False), run(True)
+    np.testing.assert_array_equal(np.asarray(a.ins.n_accepted), np.asarray(b.ins.n_accepted))
+    assert np.asarray(a.ins.n_accepted).min(axis=0)[list(inertial.AIDING_SENSORS).index("scan")] > 0
+    dx = np.abs(np.asarray(a.ins.x) - np.asarray(b.ins.x)).max()
+    print("max state difference, branches vs masked:", dx)
+    assert dx < 1e-4
