@@ -6,10 +6,11 @@ Three nested rates, by construction rather than by branching:
       control tick (``ctrl_hz``, e.g. 50 Hz): navigation state, waypoint follower,
                     position PID, velocity loop
         physics step (``1/dt_s``, e.g. 500 Hz): attitude + rate loops, mixer,
-                    drag, ``mjx.step``
+                    drag, ``mjx.step`` (or ``vehicle.rigid.step``: ``sim.physics``)
 
-The slow-tick loop is a ``lax.while_loop`` that stops when every world is done
-(or at ``max_time_s``); a world that is done idles with its motors off. A
+The slow-tick loop is a ``lax.while_loop`` over the whole batch that stops when
+every world is done (or at ``max_time_s``), with each world's faster ticks
+vmapped inside it; a world that is done keeps its state, parked out of contact. A
 world whose state goes non-finite (or leaves the flight envelope) is frozen at
 its last good state and flagged ``diverged``; no operation mixes worlds, so it
 cannot poison the others.
