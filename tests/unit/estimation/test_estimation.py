@@ -753,7 +753,7 @@ def test_scan_inlier_fraction_drops_a_scan_mostly_off_the_known_walls():
 def test_due_sensors_as_real_branches_match_the_masked_updates():
     """The loop's control tick is the same in every world, so the slow sensors and their Kalman updates
     run as real branches (``sensors_step(lazy=True)``, ``lax.cond`` in ``ins_update``); given a tick that
-    differs per world (batched), the same code runs every update masked, as before. Both give the
+    differs per world (batched), the same code runs every update masked. Both give the
     same filter: the branches compile into separate XLA computations, so float32 rounding may differ
     (then by a few ulps; that is the only source of the mission-level differences in CHANGELOG.md)."""
     dt, n_steps, n = 0.02, 400, 4

@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from uavjax.core import geometry
 from uavjax.core.config import broadcast
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.mission import settings
@@ -89,9 +90,7 @@ def test_wall_contact_stops_the_hull_at_the_surface():
 
 
 def rigid_clearance(p, c, h):
-    q = jnp.abs(p - c) - h
-    sdf = jnp.linalg.norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q), 0.0)
-    return sdf - airframe.COLLISION_RADIUS_M
+    return geometry.box_sdf_m(p, c, h) - airframe.COLLISION_RADIUS_M
 
 
 def test_closed_loop_trajectories_agree_over_20s():
