@@ -207,7 +207,7 @@ def test_drone_position_error_is_about_the_standoff(truth_run):
         return localise.cluster(pts, w, cfg.localise.cluster_radius_m, cfg.route.max_faults, 1.0)
 
     probs = jnp.max(jnp.asarray(c.probs), axis=1, keepdims=True)
-    faults, _, _, fmask, _ = jax.vmap(one)(scenes, probs, c.est_pos_w, c.est_quat, c.mask)
+    faults, _, _, fmask, _, _ = jax.vmap(one)(scenes, probs, c.est_pos_w, c.est_quat, c.mask)
     dist = jax.vmap(localise.fault_crack_distances)(scenes, faults)
     res = localise.match_metrics(
         np.asarray(dist), np.asarray(fmask), np.asarray(scenes.crack_mask), np.full(N_WORLDS, 2.0 * cfg.route.buffer_m)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import sys
 from pathlib import Path
 
 import jax
@@ -12,7 +13,7 @@ import numpy as np
 
 from uavjax.core.config import broadcast
 from uavjax.experiments import recording, sweepfile
-from uavjax.mission import settings
+from uavjax.mission import settings, sizing
 from uavjax.mission.pipeline import Mission
 from uavjax.mission.types import MissionOutput
 from uavjax.world.scene import sample_scenes
@@ -65,8 +66,11 @@ def _mission_cmd(args) -> int:
     cfg = settings.from_mapping(data)
 
     scenes = sample_scenes(jax.random.key(args.seed), cfg.scene, 1)
+    cfg, _ = sizing.fit(cfg, sizing.world_needs(cfg, broadcast(cfg, 1), scenes))
     params = broadcast(cfg, 1)
     metrics, out = Mission(cfg).run_with_traces(params, scenes, jax.random.key(args.seed + 1))
+    for line in sizing.overflow_warnings(sizing.overflow_counts(metrics), 1):
+        print(f"warning: {line}", file=sys.stderr)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
     summary = {k: (v[0].item() if np.ndim(v) else v) for k, v in metrics.items()}

@@ -28,13 +28,16 @@ summary, plots and recording. ``--resume`` works the same way.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import math
 import os
 import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +49,10 @@ from uavjax.core import config as cfgmod
 from uavjax.core.config import ConfigError
 from uavjax.experiments.schema import METRICS, building_columns
 from uavjax.experiments.sweepfile import Plan, _check_worlds, _setting_params, load_sweep, versions, world_inputs
-from uavjax.mission import pipeline
+from uavjax.mission import pipeline, sizing
 from uavjax.mission.settings import Config
+
+log = logging.getLogger(__name__)
 
 CPU_CHUNK_CAP = 256  # worlds per chunk on CPU: bounds the work lost on a kill
 GPU_CHUNK_CAP_PER_DEVICE = 65536
@@ -86,12 +91,21 @@ def estimate_world_bytes(cfg: Config) -> int:
     """Rough device memory one world needs during a mission (bytes).
 
     The trajectory records (``n_slow`` rows of ~64 floats, kept for the
-    traces) plus a fixed allowance for the MJX model/data fields, sensor
-    and estimator state and the loop's temporaries, times a safety factor 4.
+    traces), the two capture buffers (``max_captures`` rows of ~128 floats:
+    tile probabilities and poses), the route (``max_waypoints`` rows of ~16)
+    and the coverage grid (``coverage_max_cells`` x ~16), plus a fixed
+    allowance for the MJX model/data fields, sensor and estimator state and
+    the loop's temporaries, times a safety factor 4.
     """
     sim = cfg.sim
     n_slow = int(math.ceil(sim.max_time_s * sim.slow_hz))
-    return 4 * (4 * n_slow * 64 + 256 * 1024)
+    buffers = (
+        n_slow * 64
+        + 2 * cfg.mission.max_captures * 128
+        + cfg.route.max_waypoints * 16
+        + cfg.mission.coverage_max_cells * 16
+    )
+    return 4 * (4 * buffers + 256 * 1024)
 
 
 def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None) -> int:
@@ -112,6 +126,11 @@ def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None)
         stats = None
     if stats and stats.get("bytes_limit"):
         per_dev = int(0.5 * stats["bytes_limit"] // per_world)
+        if per_dev < 1:
+            raise ConfigError(
+                f"one world needs ~{per_world / 2**20:.0f} MiB (sim.max_time_s, mission.max_captures, "
+                f"route.max_waypoints), more than half of the device's {stats['bytes_limit'] / 2**20:.0f} MiB"
+            )
         cap = n_dev * max(1, min(per_dev, GPU_CHUNK_CAP_PER_DEVICE))
     else:
         try:
@@ -125,6 +144,38 @@ def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None)
     n_chunks = max(1, math.ceil(n_worlds / cap))
     size = math.ceil(n_worlds / n_chunks)
     return math.ceil(size / n_dev) * n_dev
+
+
+def _head(x, k: int):
+    return x[:k]
+
+
+def size_plan(plan: Plan, batch: int = 1024) -> tuple[Plan, dict]:
+    """The plan with its buffers sized for every world of the sweep (:func:`uavjax.mission.sizing.fit`).
+
+    Plans every world's route (no flight), in batches of ``batch`` worlds padded to one
+    shape. Returns ``(plan, report)``; the report also goes into the sweep's manifest.
+    """
+    n = plan.n_worlds
+    size = min(batch, n)
+    needs = []
+    for start in range(0, n, size):
+        w = np.arange(start, min(start + size, n))
+        padded = np.concatenate([w, np.full(size - len(w), w[-1], np.int64)])
+        params, scenes, _ = world_inputs(plan, padded)
+        got = sizing.world_needs(plan.cfg, params, scenes)
+        needs.append(jax.tree_util.tree_map(partial(_head, k=len(w)), got))
+    cfg, report = sizing.fit(plan.cfg, sizing.concat(needs))
+    changed = {k: v["after"] for k, v in report["buffers"].items() if v["after"] != v["before"]}
+    if changed:
+
+        def resize(c):
+            for path, value in changed.items():
+                c = sizing._set(c, path, value)
+            return c
+
+        plan = dataclasses.replace(plan, cfg=resize(plan.cfg), setting_cfgs=[resize(c) for c in plan.setting_cfgs])
+    return plan, report
 
 
 def chunk_path(out_dir: Path, k: int) -> Path:
@@ -338,7 +389,7 @@ def run_sweep(
     from tqdm.auto import tqdm
 
     t_start = time.perf_counter()
-    plan = load_sweep(path)
+    plan, sized = size_plan(load_sweep(path))
     out = Path(out_dir)
     record = _check_worlds(list(record), plan.n_worlds, "--record")
     devices = _local_devices()
@@ -367,6 +418,7 @@ def run_sweep(
     (out / "chunks").mkdir(parents=True, exist_ok=True)
 
     manifest = _manifest(plan, chunk, n_chunks, devices)
+    manifest["sizing"] = sized
     if old is not None:
         manifest["started"] = old.get("started", manifest["started"])
         manifest["timings"] = old.get("timings", manifest["timings"])
@@ -436,6 +488,10 @@ def run_sweep(
         raise RuntimeError(f"{out}: chunk files are missing after the run")
     table = results.build_table(plan, cols)
     results.write_table(table, out)
+    counts = sizing.overflow_counts({c: table[c].to_numpy() for c in table.columns})
+    manifest["overflow"] = counts
+    for line in sizing.overflow_warnings(counts, len(table)):
+        log.warning("uavjax sweep: %s", line)
     summary = results.summarize(table, [a.path for a in plan.axes], seed=plan.seed)
     results.write_summary(summary, out)
     if make_plots:

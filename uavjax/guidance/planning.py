@@ -122,6 +122,7 @@ class Route:
     fault_index: jax.Array  # (N,) int32, fault seen from this viewpoint, -1 elsewhere
     mask: jax.Array  # (N,) bool, valid waypoints
     n: jax.Array  # () int32, number of valid waypoints
+    n_needed: jax.Array  # () int32, waypoints the whole route needs (more than N: overflow)
     overflow: jax.Array  # () bool, the route needed more than N waypoints (it is truncated)
     n_laps: jax.Array  # () int32, inspection laps (0 for a fault-visit route)
     laps_capped: jax.Array  # () bool, more than max_laps laps were needed (the roof line is not reached)
@@ -332,26 +333,42 @@ def _bucket_of(first, n_out: int):
     return jnp.maximum(jax.lax.cummax(marks, axis=0), 0)
 
 
+def _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
+    """Valid key points first (stable) and the waypoints each leg from them becomes.
+
+    Each valid leg gets ``ceil(length / spacing)`` pieces; a zero-length leg is
+    dropped unless its start point carries a hover, a fault or a phase change; the
+    last valid key point is one waypoint. Returns ``(order (K,), nsub (K,) int32)``:
+    ``sum(nsub)`` is the route's waypoint count.
+    """
+    order = jnp.argsort(~kp_valid, stable=True)
+    pos, phase = kp_pos[order], kp_phase[order]
+    hover, fault = kp_hover[order], kp_fault[order]
+    nk = jnp.sum(kp_valid)
+    i = jnp.arange(pos.shape[0])
+    nxt = jnp.minimum(i + 1, nk - 1)
+    ln = jnp.linalg.norm(pos[nxt] - pos, axis=-1)
+    sticky = (hover > 0) | (fault >= 0) | (phase[nxt] != phase)
+    pieces = jnp.ceil(ln / spacing_m - 1e-5).astype(jnp.int32)
+    nsub = jnp.where(ln > 1e-3, jnp.maximum(pieces, 1), sticky.astype(jnp.int32))
+    nsub = jnp.where(i < nk - 1, nsub, (i == nk - 1).astype(jnp.int32))
+    return order, nsub
+
+
 def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int):
     """Densify a padded polyline of key points into ``n_max`` waypoints.
 
-    Each valid leg gets ``ceil(length / spacing)`` pieces; a zero-length leg is
-    dropped unless its start point carries a hover, a fault or a phase change.
-    Interior points take the phase of the leg's end and capture only where both
-    ends capture. Returns the route fields (without yaw) and the overflow flag.
+    Legs are split as :func:`_pieces` says. Interior points take the phase of the
+    leg's end and capture only where both ends capture. Returns the route fields
+    (without yaw), the overflow flag and ``n_needed`` (waypoints the route needs).
     """
-    order = jnp.argsort(~kp_valid, stable=True)
+    order, nsub = _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m)
     pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
     hover, fault = kp_hover[order], kp_fault[order]
     nk = jnp.sum(kp_valid)
     i = jnp.arange(pos.shape[0])
     nxt = jnp.minimum(i + 1, nk - 1)
     seg = pos[nxt] - pos
-    ln = jnp.linalg.norm(seg, axis=-1)
-    sticky = (hover > 0) | (fault >= 0) | (phase[nxt] != phase)
-    pieces = jnp.ceil(ln / spacing_m - 1e-5).astype(jnp.int32)
-    nsub = jnp.where(ln > 1e-3, jnp.maximum(pieces, 1), sticky.astype(jnp.int32))
-    nsub = jnp.where(i < nk - 1, nsub, (i == nk - 1).astype(jnp.int32))
     cum = jnp.cumsum(nsub)
     total = cum[-1]
     n_valid = jnp.minimum(total, n_max)
@@ -373,8 +390,28 @@ def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacin
         fault_index=jnp.where(mask & at_key, fault[j], -1).astype(jnp.int32),
         mask=mask,
         n=n_valid.astype(jnp.int32),
+        n_needed=total.astype(jnp.int32),
         overflow=total > n_max,
     )
+
+
+def _lap_span(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
+    """First and last lap altitude (m), the lap spacing limit (m) and the laps needed (int32)."""
+    d = cfg.buffer_m
+    half = 0.5 * vfov_rad
+    lim = 0.5 * jnp.pi - 1e-3
+    below = d * jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim))
+    above = d * jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
+    step = jnp.maximum((1.0 - cfg.overlap) * (below + above), 1e-3)
+    z0 = jnp.asarray(cfg.min_alt_m, jnp.float32)
+    z_top = jnp.maximum(height_m - above, z0)
+    need = 1 + jnp.ceil((z_top - z0) / step - 1e-4).astype(jnp.int32)
+    return z0, z_top, need
+
+
+def laps_needed(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
+    """Inspection laps () int32 a building of ``height_m`` needs (whatever ``max_laps`` is)."""
+    return _lap_span(height_m, cfg, vfov_rad, mount_pitch_rad)[2]
 
 
 def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
@@ -389,32 +426,18 @@ def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
       alt_m (max_laps,) m (padding repeats the last lap); n_laps () int32; capped () bool
       (more than ``max_laps`` laps needed: they are spread over the same span, further apart).
     """
-    d = cfg.buffer_m
-    half = 0.5 * vfov_rad
-    lim = 0.5 * jnp.pi - 1e-3
-    below = d * jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim))
-    above = d * jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
-    step = jnp.maximum((1.0 - cfg.overlap) * (below + above), 1e-3)
-    z0 = jnp.asarray(cfg.min_alt_m, jnp.float32)
-    z_top = jnp.maximum(height_m - above, z0)
-    need = 1 + jnp.ceil((z_top - z0) / step - 1e-4).astype(jnp.int32)
+    z0, z_top, need = _lap_span(height_m, cfg, vfov_rad, mount_pitch_rad)
     n_laps = jnp.clip(need, 1, cfg.max_laps)
     lap = jnp.minimum(jnp.arange(cfg.max_laps), n_laps - 1)
     alt = z0 + (z_top - z0) * lap / jnp.maximum(n_laps - 1, 1)
     return alt, n_laps, need > cfg.max_laps
 
 
-def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> Route:
-    """Inspection route of one world: take-off, laps around the buffered footprint, return, land.
+def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> dict:
+    """Key points of one world's inspection route before densifying (see :func:`plan_inspection`).
 
-    Args:
-      scene: one world's :class:`uavjax.scene.Scene`.
-      cfg: route parameters.
-      vfov_rad: () camera vertical field of view, rad.
-      mount_pitch_rad: () camera pitch below body +x, rad (positive = down).
-
-    Returns:
-      :class:`Route` with ``cfg.max_waypoints`` slots.
+    Returns a dict: ``pos_w (K, 3)``, ``valid (K,)``, ``phase (K,)`` int32, ``capture (K,)``
+    bool, with ``K = 3 + max_laps * (P + 2)``; ``n_laps`` () int32, ``laps_capped`` () bool.
     """
     _check_camera(vfov_rad, mount_pitch_rad)
     poly, pmask = buffer_footprint(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.corner_style, cfg.corner_points)
@@ -435,19 +458,48 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
     laps_ok = ((jnp.arange(nl) < n_laps)[:, None] & lap_ok[None]).reshape(-1)
     up = jnp.array([home[0], home[1], cfg.takeoff_alt_m])
     down = jnp.array([home[0], home[1], cfg.land_alt_m])
-    kp = jnp.concatenate([up[None], laps, up[None], down[None]])
     nkl = laps.shape[0]
-    valid = jnp.concatenate([jnp.ones(1, bool), laps_ok, jnp.ones(2, bool)])
-    phase = jnp.concatenate([jnp.full(1, TAKEOFF), jnp.full(nkl, INSPECT), jnp.array([RETURN, LAND])]).astype(jnp.int32)
-    cap = jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)])
+    return dict(
+        pos_w=jnp.concatenate([up[None], laps, up[None], down[None]]),
+        valid=jnp.concatenate([jnp.ones(1, bool), laps_ok, jnp.ones(2, bool)]),
+        phase=jnp.concatenate([jnp.full(1, TAKEOFF), jnp.full(nkl, INSPECT), jnp.array([RETURN, LAND])]).astype(
+            jnp.int32
+        ),
+        capture=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)]),
+        n_laps=n_laps.astype(jnp.int32),
+        laps_capped=capped,
+    )
+
+
+def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> Route:
+    """Inspection route of one world: take-off, laps around the buffered footprint, return, land.
+
+    Args:
+      scene: one world's :class:`uavjax.scene.Scene`.
+      cfg: route parameters.
+      vfov_rad: () camera vertical field of view, rad.
+      mount_pitch_rad: () camera pitch below body +x, rad (positive = down).
+
+    Returns:
+      :class:`Route` with ``cfg.max_waypoints`` slots.
+    """
+    kp = inspection_keypoints(scene, cfg, vfov_rad, mount_pitch_rad)
+    nk = kp["pos_w"].shape[0]
     f = _assemble(
-        kp, valid, phase, cap, jnp.zeros(kp.shape[0]), jnp.full(kp.shape[0], -1), cfg.spacing_m, cfg.max_waypoints
+        kp["pos_w"],
+        kp["valid"],
+        kp["phase"],
+        kp["capture"],
+        jnp.zeros(nk),
+        jnp.full(nk, -1),
+        cfg.spacing_m,
+        cfg.max_waypoints,
     )
     yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
     return Route(
         yaw_rad=yaw,
-        n_laps=n_laps.astype(jnp.int32),
-        laps_capped=capped,
+        n_laps=kp["n_laps"],
+        laps_capped=kp["laps_capped"],
         fault_skipped=jnp.zeros(cfg.max_faults, bool),
         **f,
     )
@@ -457,9 +509,10 @@ def assert_fits(route: Route, path: str = "max_waypoints") -> None:
     """Host-side check: raise ConfigError if any (batched) route overflowed its waypoint slots."""
     over = np.asarray(route.overflow)
     if np.any(over):
+        need = int(np.max(np.asarray(route.n_needed)))
         raise ConfigError(
-            f"{path}: {int(over.sum())} route(s) need more than {route.mask.shape[-1]} waypoints; "
-            f"raise {path} or spacing_m"
+            f"{path}: {int(over.sum())} route(s) need more than {route.mask.shape[-1]} waypoints "
+            f"(up to {need}); set {path} >= {need} or raise spacing_m"
         )
 
 

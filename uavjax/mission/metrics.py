@@ -89,7 +89,17 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     for k, name in enumerate(phases.PHASE_NAMES):
         cols[f"time_{name}_s"] = _np(m.phase_time_s[:, k])
     cols["n_captures"] = _np(out.caps1.n)
+    # Overflow counters (sizing.OVERFLOW_COLUMNS): non-zero means data was dropped.
     cols["capture_overflow"] = _np(out.caps1.overflow)
     cols["route_overflow"] = _np(out.routes.overflow)
+    cols["laps_capped"] = _np(out.routes.laps_capped)
+    cols["fault_overflow"] = _np(out.fault_dropped)
+    cols["coverage_overflow"] = _np(out.coverage_overflow)
+    if out.visits is not None:
+        cols["visit_route_overflow"] = _np(out.visits.overflow)
+        cols["visit_capture_overflow"] = _np(out.caps2.overflow)
+    else:
+        cols["visit_route_overflow"] = np.zeros_like(cols["route_overflow"])
+        cols["visit_capture_overflow"] = np.zeros_like(cols["capture_overflow"])
     cols["n_laps"] = _np(out.routes.n_laps)
     return cols

@@ -27,7 +27,7 @@ import numpy as np
 
 from uavjax.core import rotation
 from uavjax.guidance import avoid, planning, visits
-from uavjax.mission import coverage
+from uavjax.mission import coverage, sizing
 from uavjax.mission.hooks import (
     camera_angles,
     init_estimator,
@@ -78,7 +78,7 @@ def _prepare(cfg, tile_px: int, params, scenes: Scene, keys, routes, movers, mx_
 
 
 def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
-    """Faults ``(W, F, 3)``, confidence, votes, mask and summed weight from the inspection captures."""
+    """Faults ``(W, F, 3)``, confidence, votes, mask, summed weight and dropped count from the inspection captures."""
     centers, _ = tile_centers(cfg, tile_px)
     nf = cfg.route.max_faults
 
@@ -140,13 +140,15 @@ def _evaluate(cfg, tile_px: int, params, scenes, c1: Captures, faults, refined):
             p.mission.coverage_grid_m,
             cfg.camera.width_px,
             route_cfg=p.route,
+            max_points=cfg.mission.coverage_max_cells,
+            max_columns=cfg.mission.coverage_max_columns,
         )
-        return r["coverage"], r["unreachable_frac"], r["coverage_reachable"]
+        return r["coverage"], r["unreachable_frac"], r["coverage_reachable"], r["overflow"]
 
-    cov_frac, unreach, cov_reach = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
+    cov_frac, unreach, cov_reach, cov_over = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
     d0 = jax.vmap(localise.fault_crack_distances)(scenes, faults)
     d1 = jax.vmap(localise.fault_crack_distances)(scenes, refined)
-    return cov_frac, unreach, cov_reach, d0, d1
+    return cov_frac, unreach, cov_reach, cov_over, d0, d1
 
 
 def _distances(cfg, tile_px: int, scenes, faults):
@@ -200,13 +202,14 @@ class Mission:
         """The batched mission up to the matching: planning, both flights, localisation, coverage."""
         cfg = self.cfg
         routes, scenes, movers = _timed("plan", self._plan, params, scenes, keys)
+        sizing.check_routes(routes)
         worlds = loop.build_worlds(cfg, scenes)
         state0 = _timed("prepare", self._prepare, params, scenes, keys, routes, movers, worlds.mx_single)
         s1, tr1 = _timed("fly inspection", self._fly, params, worlds, routes, state0)
         c1: Captures = s1.aux
-        faults, conf, votes, fmask, fweight = _timed("localise", self._localise, params, scenes, c1)
+        faults, conf, votes, fmask, fweight, fdropped = _timed("localise", self._localise, params, scenes, c1)
         params_o = params.replace(localise=params.localise.replace(method=self.other_method))
-        faults_o, _, _, fmask_o, _ = self._localise_other(params_o, scenes, c1)
+        faults_o, _, _, fmask_o, _, _ = self._localise_other(params_o, scenes, c1)
         visit = {}
         refined, final = faults, s1
         if cfg.mission.visit_faults:
@@ -215,7 +218,9 @@ class Mission:
             refined = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
             visit = dict(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
             final = s2
-        cov, unreach, cov_reach, d0, d1 = _timed("evaluate", self._evaluate, params, scenes, c1, faults, refined)
+        cov, unreach, cov_reach, cov_over, d0, d1 = _timed(
+            "evaluate", self._evaluate, params, scenes, c1, faults, refined
+        )
         if cfg.mission.visit_faults:
             visit["dist_fc_refined"] = d1
         return MissionOutput(
@@ -228,12 +233,14 @@ class Mission:
             fault_conf=conf,
             fault_votes=votes,
             fault_mask=fmask,
+            fault_dropped=fdropped,
             fault_mask_other=fmask_o,
             dist_fc_other=self._distances(scenes, faults_o),
             final=final,
             coverage=cov,
             unreachable_frac=unreach,
             coverage_reachable=cov_reach,
+            coverage_overflow=cov_over,
             dist_fc=d0,
             **visit,
         )
@@ -248,7 +255,6 @@ class Mission:
         single = key.ndim == (0 if typed else 1)
         keys = jax.random.split(key, w) if single else key
         out = self.simulate(params, scenes, keys)
-        planning.assert_fits(out.routes, "route.max_waypoints")
         out = jax.device_get(out)
         return _timed("metrics", metrics_table, self.cfg, params, out), out
 

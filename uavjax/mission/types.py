@@ -23,6 +23,13 @@ class MissionConfig:
     classifier: str = param("cnn", choices=CLASSIFIERS, static=True, doc="crack detector: the CNN or the true mask")
     visit_faults: bool = param(True, static=True, doc="fly the second (fault-visit) phase")
     max_captures: int = param(256, lo=1, hi=1 << 16, static=True, doc="capture buffer slots per world")
+    auto_size: bool = param(
+        True,
+        static=True,
+        doc="raise buffer sizes the planned mission needs more of before flight (off: refuse the run instead)",
+    )
+    coverage_max_cells: int = param(8192, lo=1, hi=1 << 22, static=True, doc="coverage grid cells per world")
+    coverage_max_columns: int = param(1024, lo=1, hi=1 << 18, static=True, doc="coverage grid columns per world")
     mask_tile_frac: float = param(0.002, lo=0.0, hi=1.0, doc="truth_mask detector: crack pixel fraction of a tile")
     revisit_radius_m: float = param(
         0.6, lo=0.0, lo_open=True, doc="distance to a viewpoint that triggers re-imaging, m"
@@ -115,12 +122,14 @@ class MissionOutput:
     fault_conf: jax.Array  # (W, F) summed tile confidence per fault
     fault_votes: jax.Array  # (W, F) detections per fault
     fault_mask: jax.Array  # (W, F) bool
+    fault_dropped: jax.Array  # (W,) int32, qualifying clusters left out (more than max_faults)
     fault_mask_other: jax.Array  # (W, F) bool, the other localisation method's faults
     dist_fc_other: jax.Array  # (W, F, C) m, the other method's fault-to-crack distances
     final: SimState  # state at the end of the mission (after the visits, if flown)
     coverage: jax.Array  # (W,) fraction of wall area seen sharply by the inspection captures
     unreachable_frac: jax.Array  # (W,) fraction of wall area no stand-off viewpoint can see
     coverage_reachable: jax.Array  # (W,) coverage of the reachable wall area
+    coverage_overflow: jax.Array  # (W,) bool, the wall grid did not fit mission.coverage_max_cells / _columns
     dist_fc: jax.Array  # (W, F, C) m, fault-to-crack distances of the inspection faults
     visits: planning.Route | None = None  # fault-visit routes
     traj2: Trajectory | None = None  # fault-visit flight

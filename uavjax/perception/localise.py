@@ -91,13 +91,23 @@ def detection_points(cfg: LocaliseConfig, cam_cfg, scene: Scene, probs, est_pos_
     return pts.reshape(-1, 3), w.reshape(-1)
 
 
-def cluster(points_w, weight, radius_m, n_faults: int, min_votes):
-    """Greedy leader clustering of weighted points into at most ``n_faults`` faults.
+def cluster(points_w, weight, radius_m, n_faults: int, min_votes, n_candidates: int | None = None):
+    """Greedy leader clustering of weighted points into at most ``n_faults`` faults, the best supported kept.
+
+    Leader clustering (seed = the heaviest free point, members = free points within
+    ``radius_m``) forms up to ``n_candidates`` clusters (default ``max(4 n_faults, 64)``).
+    Those with ``min_votes`` members compete for the ``n_faults`` slots by summed
+    member weight (support: many confident tiles beat one), and the winners keep
+    their discovery order, so with no competition the result is plain leader
+    clustering's.
 
     Returns:
       faults_w (F, 3), confidence (F,) (max member weight), votes (F,), mask (F,),
-      weight (F,) (summed member weight, what :func:`refine` pools the revisit with).
+      weight (F,) (summed member weight, what :func:`refine` pools the revisit with),
+      dropped () int32 (qualifying clusters left out for want of slots; +1 when weighted
+      points were still unclustered after ``n_candidates`` clusters).
     """
+    k = max(4 * n_faults, 64) if n_candidates is None else max(n_candidates, n_faults)
 
     def body(free, _):
         w_free = jnp.where(free, weight, 0.0)
@@ -109,8 +119,14 @@ def cluster(points_w, weight, radius_m, n_faults: int, min_votes):
         votes = jnp.sum(near)
         return free & ~near, (center, jnp.max(wm), votes, ok & (votes >= min_votes), jnp.sum(wm))
 
-    _, (faults, conf, votes, mask, wsum) = jax.lax.scan(body, weight > 0, None, n_faults)
-    return faults, conf, votes, mask, wsum
+    free, (faults, conf, votes, mask, wsum) = jax.lax.scan(body, weight > 0, None, k)
+    _, top = jax.lax.top_k(jnp.where(mask, wsum, -1.0), n_faults)
+    chosen = jnp.zeros(k, bool).at[top].set(True) & mask
+    idx = jnp.arange(k)
+    order = jnp.argsort(jnp.where(chosen, idx, k + idx))[:n_faults]
+    left = jnp.any(free & (weight > 0))
+    dropped = jnp.sum(mask & ~chosen).astype(jnp.int32) + left.astype(jnp.int32)
+    return faults[order], conf[order], votes[order], chosen[order], wsum[order], dropped
 
 
 def refine(cfg: LocaliseConfig, faults_w, fault_mask, fault_weight, points_w, weight, owner):

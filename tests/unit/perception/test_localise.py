@@ -10,13 +10,40 @@ from uavjax.perception import localise
 def test_cluster_weighted_mean_and_weight():
     pts = jnp.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [5.0, 0.0, 0.0], [9.0, 9.0, 9.0]])
     w = jnp.array([1.0, 3.0, 0.5, 0.0])  # the last point is no detection
-    f, conf, votes, mask, wsum = localise.cluster(pts, w, 2.0, 3, 1.0)
+    f, conf, votes, mask, wsum, dropped = localise.cluster(pts, w, 2.0, 3, 1.0)
+    assert int(dropped) == 0
     np.testing.assert_allclose(f[0], [0.225, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(f[1], [5.0, 0.0, 0.0], atol=1e-6)
     np.testing.assert_array_equal(mask, [True, True, False])
     np.testing.assert_allclose(wsum, [4.0, 0.5, 0.0])
     np.testing.assert_allclose(conf[:2], [3.0, 0.5])
     np.testing.assert_array_equal(votes[:2], [2, 1])
+
+
+def test_cluster_keeps_the_best_supported_when_slots_run_out():
+    # Five single-tile false alarms (probability 0.99) found before two cracks seen by 3 and 4
+    # tiles (0.9 each): with 2 slots the cracks win on summed weight, in discovery order.
+    lone = [[10.0 * i, 50.0, 0.0] for i in range(5)]
+    crack_a = [[0.0, 0.0, 0.0], [0.2, 0.0, 0.0], [0.0, 0.2, 0.0]]
+    crack_b = [[20.0, 0.0, 0.0], [20.2, 0.0, 0.0], [20.0, 0.2, 0.0], [20.1, 0.1, 0.0]]
+    pts = jnp.array(lone + crack_a + crack_b)
+    w = jnp.array([0.99] * 5 + [0.9] * 7)
+    f, conf, votes, mask, wsum, dropped = localise.cluster(pts, w, 1.0, 2, 1.0)
+    assert bool(mask.all()) and int(dropped) == 5
+    np.testing.assert_array_equal(votes, [3, 4])
+    np.testing.assert_allclose(f[:, 0], [0.2 / 3, 20.075], atol=1e-5)
+    # With slots for all, every cluster is kept in the order leader clustering found it.
+    f7, _, votes7, mask7, _, dropped7 = localise.cluster(pts, w, 1.0, 7, 1.0)
+    assert bool(mask7.all()) and int(dropped7) == 0
+    np.testing.assert_array_equal(votes7, [1, 1, 1, 1, 1, 3, 4])
+    # Clusters short of min_votes take no slot: the two cracks fill 2 of 3, the third is empty.
+    _, _, votes3, mask3, _, dropped3 = localise.cluster(pts, w, 1.0, 3, 2.0)
+    np.testing.assert_array_equal(mask3, [True, True, False])
+    np.testing.assert_array_equal(votes3[:2], [3, 4])
+    assert int(dropped3) == 0
+    # More qualifying clusters than candidates: the leftover points are counted too.
+    _, _, _, _, _, dropped_c = localise.cluster(pts, w, 1.0, 2, 1.0, n_candidates=4)
+    assert int(dropped_c) == 2 + 1
 
 
 def test_refine_pools_revisit_with_inspection():
