@@ -73,8 +73,11 @@ def _mission_cmd(args) -> int:
         print(f"warning: {line}", file=sys.stderr)
     outdir = Path(args.out)
     outdir.mkdir(parents=True, exist_ok=True)
-    summary = {k: (v[0].item() if np.ndim(v) else v) for k, v in metrics.items()}
-    summary = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in summary.items()}
+    finite = lambda x: None if isinstance(x, float) and not np.isfinite(x) else x  # noqa: E731
+    summary = {
+        k: ([finite(x) for x in np.asarray(v[0]).tolist()] if np.ndim(v) > 1 else finite(np.asarray(v[0]).item()))
+        for k, v in metrics.items()
+    }
     summary["seed"] = args.seed
     (outdir / "summary.json").write_text(json.dumps(summary, indent=2))
     captures_csv(outdir / "captures.csv", out)

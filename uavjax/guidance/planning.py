@@ -82,6 +82,10 @@ class RouteConfig:
     capture_mode: str = param("time", choices=CAPTURE_MODES, static=True, doc="capture by time or by distance")
     capture_interval_s: float = param(2.0, lo=0.0, lo_open=True, doc="time between captures, s (paper: 10)")
     capture_spacing_m: float = param(4.0, lo=0.0, lo_open=True, doc="distance between captures, m")
+    court_pass: bool = param(True, static=True, doc="fly into a court the buffered footprint bridges, every lap")
+    court_min_standoff_m: float = param(
+        3.25, lo=0.0, lo_open=True, doc="smallest wall stand-off of a court pass (above avoid.threshold_m), m"
+    )
 
     def check(self, path: str = "") -> None:
         """Validate the values (called once, at load); raises ConfigError naming the field."""
@@ -93,6 +97,10 @@ class RouteConfig:
             if meta.get("choices") is not None:
                 if v not in meta["choices"]:
                     raise ConfigError(f"{where}: {v!r} is not one of {list(meta['choices'])}")
+                continue
+            if isinstance(f.default, bool):
+                if not isinstance(v, (bool, np.bool_)):
+                    raise ConfigError(f"{where}: expected true or false, got {v!r}")
                 continue
             if meta.get("static") and isinstance(f.default, int):
                 if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
@@ -355,12 +363,13 @@ def _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
     return order, nsub
 
 
-def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int):
+def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int, kp_yaw=None):
     """Densify a padded polyline of key points into ``n_max`` waypoints.
 
-    Legs are split as :func:`_pieces` says. Interior points take the phase of the
-    leg's end and capture only where both ends capture. Returns the route fields
-    (without yaw), the overflow flag and ``n_needed`` (waypoints the route needs).
+    Legs are split as :func:`_pieces` says. Interior points take the phase (and the
+    set yaw) of the leg's end and capture only where both ends capture. Returns the
+    route fields (without yaw; with ``kp_yaw (K,)``, NaN = none set, a ``yaw_rad`` of
+    the set yaws), the overflow flag and ``n_needed`` (waypoints the route needs).
     """
     order, nsub = _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m)
     pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
@@ -382,7 +391,12 @@ def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacin
     mask = jnp.arange(n_max) < n_valid
     phase_w = jnp.where(at_key, phase[j], phase[jn])
     cap_w = jnp.where(at_key, cap[j], cap[j] & cap[jn])
+    extra = {}
+    if kp_yaw is not None:
+        yaw = kp_yaw[order]
+        extra["yaw_rad"] = jnp.where(mask, jnp.where(at_key, yaw[j], yaw[jn]), jnp.nan)
     return dict(
+        **extra,
         pos_w=wp,
         phase=jnp.where(mask, phase_w, DONE).astype(jnp.int32),
         capture=mask & cap_w,
@@ -433,11 +447,59 @@ def lap_altitudes(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
     return alt, n_laps, need > cfg.max_laps
 
 
+def court(fp_xy_w, fp_mask, buffer_m, min_standoff_m) -> dict:
+    """The court of a footprint that its buffer bridges, and the pass that inspects it.
+
+    A court is an edge whose two end vertices are both concave (its base; a U's inner
+    wall) between two side walls (the neighbouring edges). The buffered footprint
+    bridges it when it is narrower than ``2 buffer_m``; a pass then flies from the
+    mouth down the centreline to ``standoff`` from the base, ``standoff = min(buffer_m,
+    width / 2, depth)``, and back, facing one side wall going in, the base at the end
+    and the other side wall coming out. It is flown iff ``standoff >= min_standoff_m``
+    (keep that above the avoidance threshold so the law does not fight the pass).
+    One court per footprint (the first; a U has one).
+
+    Returns a dict: ``ok`` () bool, ``mouth_xy (2,)`` (centre of the mouth), ``end_xy (2,)``,
+    ``yaw_in``, ``yaw_base``, ``yaw_out`` () rad, ``standoff_m`` (), ``walls (3,)`` int32 (side,
+    base, side edge indices), ``width_m`` ().
+    """
+    p0, _, length, tang, nrm, em = wall_frames(fp_xy_w, fp_mask)
+    n = jnp.sum(fp_mask)
+    idx = jnp.arange(fp_xy_w.shape[0])
+    prev = jnp.where(idx == 0, n - 1, idx - 1)
+    nxt = jnp.where(idx + 1 < n, idx + 1, 0)
+    concave = (cross2(tang[prev], tang) < -1e-6) & em & em[prev]  # at vertex i, between edges i-1 and i
+    base_ok = em & concave & concave[nxt]
+    b = jnp.argmax(base_ok)
+    s1, s2 = prev[b], nxt[b]
+    width = length[b]
+    depth = jnp.minimum(length[s1], length[s2])
+    standoff = jnp.minimum(jnp.minimum(buffer_m, 0.5 * width), depth)
+    mid = p0[b] + 0.5 * width * tang[b]
+    face = lambda v: jnp.arctan2(-v[1], -v[0])  # noqa: E731 - yaw looking against an outward normal
+    return dict(
+        ok=base_ok[b] & (width < 2.0 * buffer_m) & (standoff >= min_standoff_m),
+        mouth_xy=mid + depth * nrm[b],
+        end_xy=mid + standoff * nrm[b],
+        yaw_in=face(nrm[s1]),
+        yaw_base=face(nrm[b]),
+        yaw_out=face(nrm[s2]),
+        standoff_m=standoff,
+        walls=jnp.stack([s1, b, s2]).astype(jnp.int32),
+        width_m=width,
+    )
+
+
+_DETOUR = 5  # key points of a court pass per lap: mouth, end (in), end (base, hover), end (out), mouth
+
+
 def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> dict:
     """Key points of one world's inspection route before densifying (see :func:`plan_inspection`).
 
     Returns a dict: ``pos_w (K, 3)``, ``valid (K,)``, ``phase (K,)`` int32, ``capture (K,)``
-    bool, with ``K = 3 + max_laps * (P + 2)``; ``n_laps`` () int32, ``laps_capped`` () bool.
+    bool, ``yaw_rad (K,)`` (NaN: face the nearest wall; set on a court pass), ``hover_s (K,)``,
+    with ``K = 3 + max_laps * (P + 2) * (1 + 5 if court_pass)``; ``n_laps`` () int32,
+    ``laps_capped`` () bool.
     """
     _check_camera(vfov_rad, mount_pitch_rad)
     poly, pmask = buffer_footprint(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.corner_style, cfg.corner_points)
@@ -451,14 +513,34 @@ def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_r
     lap_ok = k <= n + 1
     alt, n_laps, capped = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
     nl = cfg.max_laps
+    nan = jnp.full(npoly + 2, jnp.nan)
+    yaw, hover = nan, jnp.zeros(npoly + 2)
+    if cfg.court_pass:
+        # The pass leaves the lap where the lap passes nearest the mouth: after ring slot k_m.
+        c = court(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.court_min_standoff_m)
+        pm, em, _ = closest_on_polygon(c["mouth_xy"], poly, pmask)
+        t_e = poly[(e + 1) % n] - poly[e]
+        after_q = dot2(pm - poly[e], t_e) >= dot2(q - poly[e], t_e)
+        k_m = jnp.where(em == e, jnp.where(after_q, 0, n), (em - e) % n)
+        det_xy = jnp.stack([pm, c["end_xy"], c["end_xy"], c["end_xy"], pm])
+        det_yaw = jnp.stack([jnp.nan, c["yaw_in"], c["yaw_base"], c["yaw_out"], c["yaw_out"]])
+        interval = jnp.where(cfg.capture_mode == "time", cfg.capture_interval_s, 0.0)
+        det_hover = jnp.zeros(_DETOUR).at[2].set(jnp.maximum(interval, 1.0))
+        on = c["ok"] & lap_ok & (k == k_m)  # (npoly+2,)
+        lap_xy = jnp.concatenate([lap_xy[:, None], jnp.broadcast_to(det_xy, (npoly + 2, _DETOUR, 2))], 1)
+        lap_ok = jnp.concatenate([lap_ok[:, None], jnp.broadcast_to(on[:, None], (npoly + 2, _DETOUR))], 1)
+        yaw = jnp.concatenate([nan[:, None], jnp.broadcast_to(det_yaw, (npoly + 2, _DETOUR))], 1)
+        hover = jnp.concatenate([hover[:, None], jnp.broadcast_to(det_hover, (npoly + 2, _DETOUR))], 1)
+        lap_xy, lap_ok, yaw, hover = lap_xy.reshape(-1, 2), lap_ok.reshape(-1), yaw.reshape(-1), hover.reshape(-1)
+    m = lap_xy.shape[0]
     laps = jnp.concatenate(
-        [jnp.broadcast_to(lap_xy, (nl, npoly + 2, 2)), jnp.broadcast_to(alt[:, None, None], (nl, npoly + 2, 1))],
-        axis=-1,
+        [jnp.broadcast_to(lap_xy, (nl, m, 2)), jnp.broadcast_to(alt[:, None, None], (nl, m, 1))], axis=-1
     ).reshape(-1, 3)
     laps_ok = ((jnp.arange(nl) < n_laps)[:, None] & lap_ok[None]).reshape(-1)
     up = jnp.array([home[0], home[1], cfg.takeoff_alt_m])
     down = jnp.array([home[0], home[1], cfg.land_alt_m])
     nkl = laps.shape[0]
+    one_nan = jnp.full(1, jnp.nan)
     return dict(
         pos_w=jnp.concatenate([up[None], laps, up[None], down[None]]),
         valid=jnp.concatenate([jnp.ones(1, bool), laps_ok, jnp.ones(2, bool)]),
@@ -466,6 +548,8 @@ def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_r
             jnp.int32
         ),
         capture=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)]),
+        yaw_rad=jnp.concatenate([one_nan, jnp.tile(yaw, nl), one_nan, one_nan]),
+        hover_s=jnp.concatenate([jnp.zeros(1), jnp.tile(hover, nl), jnp.zeros(2)]),
         n_laps=n_laps.astype(jnp.int32),
         laps_capped=capped,
     )
@@ -490,12 +574,15 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
         kp["valid"],
         kp["phase"],
         kp["capture"],
-        jnp.zeros(nk),
+        kp["hover_s"],
         jnp.full(nk, -1),
         cfg.spacing_m,
         cfg.max_waypoints,
+        kp_yaw=kp["yaw_rad"],
     )
+    set_yaw = f.pop("yaw_rad")
     yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)
+    yaw = jnp.where(jnp.isnan(set_yaw), yaw, set_yaw)
     return Route(
         yaw_rad=yaw,
         n_laps=kp["n_laps"],

@@ -22,9 +22,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from uavjax.core.geometry import cross2, dot2, wall_frames
-from uavjax.guidance.planning import RouteConfig, buffer_footprint, facing_yaw
+from uavjax.core.geometry import closest_on_polygon, cross2, dot2, wall_frames
+from uavjax.guidance.planning import RouteConfig, buffer_footprint, court, facing_yaw
 from uavjax.world.scene import Scene
+
+_COURT_SAMPLES = 16  # points along a court pass's centreline for unreachable_frac
 
 
 def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1024):
@@ -32,7 +34,8 @@ def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1
 
     Returns a dict: ``point_w (G,3)`` cell centres, ``normal_w (G,3)``, ``area_m2 (G,)``,
     ``column (G,)`` int32, ``mask (G,)``; ``col_xy (C,2)``, ``col_normal (C,2)``,
-    ``col_width_m (C,)``, ``col_mask (C,)``; ``overflow`` () bool (grid larger than the static sizes).
+    ``col_width_m (C,)``, ``col_mask (C,)``, ``col_wall (C,)`` (footprint edge of the column);
+    ``overflow`` () bool (grid larger than the static sizes).
     """
     p0, _, length, tang, nrm, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
     nu = jnp.where(wm, jnp.maximum(jnp.ceil(length / grid_m - 1e-5), 1), 0).astype(jnp.int32)
@@ -62,6 +65,7 @@ def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1
         col_normal=nrm[e],
         col_width_m=jnp.where(col_mask, width, 0.0),
         col_mask=col_mask,
+        col_wall=e.astype(jnp.int32),
         overflow=(ncol > max_columns) | (ncol * nv > max_points),
     )
 
@@ -91,16 +95,28 @@ def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
 
 def _reachable_columns(scene, grid, route_cfg, hfov, vfov, pitch, pix, max_gsd, n_samples: int, chunk: int):
     """Wall columns (C,) visible from some point of the buffered lap polygon (horizontal view, planned yaw)."""
-    poly, pm = buffer_footprint(
+    poly, pmask = buffer_footprint(
         scene.fp_xy_w, scene.fp_mask, route_cfg.buffer_m, route_cfg.corner_style, route_cfg.corner_points
     )
-    a, _, length, tang, _, em = wall_frames(poly, pm)
+    a, _, length, tang, _, em = wall_frames(poly, pmask)
     ln = jnp.where(em, length, 0.0)
     cum = jnp.cumsum(ln)
     s = (jnp.arange(n_samples) + 0.5) / n_samples * cum[-1]
     e = jnp.clip(jnp.searchsorted(cum, s, side="right", method="compare_all"), 0, poly.shape[0] - 1)
     samples = jnp.concatenate([a[e] + (s - (cum[e] - ln[e]))[:, None] * tang[e], poly])
     yaw = facing_yaw(samples, scene.fp_xy_w, scene.fp_mask)
+    if route_cfg.court_pass:
+        # The court pass (planning.court): its centreline facing either side wall, its end the base.
+        c = court(scene.fp_xy_w, scene.fp_mask, route_cfg.buffer_m, route_cfg.court_min_standoff_m)
+        pm, _, _ = closest_on_polygon(c["mouth_xy"], poly, pmask)
+        t = jnp.linspace(0.0, 1.0, _COURT_SAMPLES)[:, None]
+        line = pm + t * (c["end_xy"] - pm)
+        c_xy = jnp.concatenate([line, line, c["end_xy"][None]])
+        c_yaw = jnp.concatenate(
+            [jnp.full(_COURT_SAMPLES, c["yaw_in"]), jnp.full(_COURT_SAMPLES, c["yaw_out"]), c["yaw_base"][None]]
+        )
+        samples = jnp.concatenate([samples, jnp.where(c["ok"], c_xy, samples[:1])])
+        yaw = jnp.concatenate([yaw, jnp.where(c["ok"], c_yaw, yaw[:1])])
     look = jnp.stack([jnp.cos(yaw), jnp.sin(yaw)], axis=-1)
     elev = jnp.maximum(jnp.abs(pitch) - 0.5 * vfov, 0.0)
     col, cn = grid["col_xy"], grid["col_normal"]
@@ -168,7 +184,8 @@ def coverage(
       (fraction of the wall area that no point of the buffered lap polygon sees sharply,
       horizontally, within the planned yaw's hfov: a bound the captures cannot beat),
       ``coverage_reachable`` () (the seen fraction of the wall area the lap polygon can see),
-      ``overflow`` (); with ``return_grid`` also ``seen`` (G,) and ``grid`` (see :func:`wall_grid`).
+      ``coverage_wall`` (V,) (the same per footprint edge, NaN for padding), ``overflow`` ();
+      with ``return_grid`` also ``seen`` (G,) and ``grid`` (see :func:`wall_grid`).
     """
     route_cfg = RouteConfig() if route_cfg is None else route_cfg
     grid = wall_grid(scene, grid_m, max_points, max_columns)
@@ -202,8 +219,13 @@ def coverage(
         cov_reach = seen_reach / jnp.maximum(wall_area - unreach, 1e-9)
     else:
         unreach = cov_reach = jnp.full((), jnp.nan)
+    n_walls = scene.fp_xy_w.shape[0]
+    wall_of = grid["col_wall"][grid["column"]]
+    per_wall = jax.ops.segment_sum(area, wall_of, n_walls)
+    seen_wall = jax.ops.segment_sum(jnp.where(seen, area, 0.0), wall_of, n_walls)
     out = dict(
         coverage=seen_area / jnp.maximum(wall_area, 1e-9),
+        coverage_wall=jnp.where(per_wall > 0, seen_wall / jnp.maximum(per_wall, 1e-9), jnp.nan),
         seen_area_m2=seen_area,
         wall_area_m2=wall_area,
         unreachable_frac=unreach / jnp.maximum(wall_area, 1e-9),

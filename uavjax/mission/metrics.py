@@ -52,6 +52,7 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     cols["coverage"] = _np(out.coverage)
     cols["unreachable_frac"] = _np(out.unreachable_frac)
     cols["coverage_reachable"] = _np(out.coverage_reachable)
+    cols["coverage_wall"] = _np(out.coverage_wall)  # (W, V): results columns coverage_wall[0..V-1]
     cols["collisions"] = _np(m.collisions)
     cols["min_clearance_m"] = _np(m.min_clearance_m)
     av = final.avoid

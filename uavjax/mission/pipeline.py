@@ -143,12 +143,12 @@ def _evaluate(cfg, tile_px: int, params, scenes, c1: Captures, faults, refined):
             max_points=cfg.mission.coverage_max_cells,
             max_columns=cfg.mission.coverage_max_columns,
         )
-        return r["coverage"], r["unreachable_frac"], r["coverage_reachable"], r["overflow"]
+        return r["coverage"], r["unreachable_frac"], r["coverage_reachable"], r["overflow"], r["coverage_wall"]
 
-    cov_frac, unreach, cov_reach, cov_over = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
+    cov_frac, unreach, cov_reach, cov_over, cov_wall = jax.vmap(cov)(params, scenes, c1, hfov, vfov, pitch)
     d0 = jax.vmap(localise.fault_crack_distances)(scenes, faults)
     d1 = jax.vmap(localise.fault_crack_distances)(scenes, refined)
-    return cov_frac, unreach, cov_reach, cov_over, d0, d1
+    return cov_frac, unreach, cov_reach, cov_over, cov_wall, d0, d1
 
 
 def _distances(cfg, tile_px: int, scenes, faults):
@@ -218,7 +218,7 @@ class Mission:
             refined = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
             visit = dict(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
             final = s2
-        cov, unreach, cov_reach, cov_over, d0, d1 = _timed(
+        cov, unreach, cov_reach, cov_over, cov_wall, d0, d1 = _timed(
             "evaluate", self._evaluate, params, scenes, c1, faults, refined
         )
         if cfg.mission.visit_faults:
@@ -241,6 +241,7 @@ class Mission:
             unreachable_frac=unreach,
             coverage_reachable=cov_reach,
             coverage_overflow=cov_over,
+            coverage_wall=cov_wall,
             dist_fc=d0,
             **visit,
         )

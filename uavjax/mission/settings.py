@@ -10,6 +10,7 @@ import tomllib
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from flax import struct
 
 from uavjax.core.config import ConfigError, from_dict, param
@@ -49,6 +50,15 @@ class Config:
             n, slots = getattr(self.obstacles, need), getattr(self.scene, have)
             if n > slots:
                 raise ConfigError(f"obstacles.{need}: {n} {what} need scene.{have} >= that (is {slots})")
+        if self.route.court_pass and self.avoid.law != "off":
+            # A court pass at a stand-off under the avoidance threshold would have the law push
+            # the drone back out of the court it was sent into.
+            reach = np.max(np.asarray(self.avoid.threshold_m) + np.asarray(self.avoid.release_m))
+            if np.any(np.asarray(self.route.court_min_standoff_m) <= reach):
+                raise ConfigError(
+                    f"route.court_min_standoff_m: must be above avoid.threshold_m + release_m ({reach:g} m), "
+                    f"got {self.route.court_min_standoff_m!r} (or set route.court_pass = false)"
+                )
 
 
 def from_mapping(data: dict[str, Any] | None) -> Config:

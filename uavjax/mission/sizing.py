@@ -88,7 +88,7 @@ def _one_world(p, scene: Scene, vfov, pitch, *, max_time_s: float, n_slow: int, 
     rc = p.route.replace(max_laps=_PLAN_LAPS)
     kp = planning.inspection_keypoints(scene, rc, vfov, pitch)
     nk = kp["pos_w"].shape[0]
-    order, nsub = planning._pieces(kp["pos_w"], kp["valid"], kp["phase"], jnp.zeros(nk), jnp.full(nk, -1), rc.spacing_m)
+    order, nsub = planning._pieces(kp["pos_w"], kp["valid"], kp["phase"], kp["hover_s"], jnp.full(nk, -1), rc.spacing_m)
     pos, cap = kp["pos_w"][order], kp["capture"][order]
     nv = jnp.sum(kp["valid"])
     leg = jnp.arange(nk - 1) < nv - 1
@@ -96,7 +96,8 @@ def _one_world(p, scene: Scene, vfov, pitch, *, max_time_s: float, n_slow: int, 
     horiz = jnp.linalg.norm(d[:, :2], axis=-1)
     vert = jnp.abs(d[:, 2])
     leg_s = jnp.maximum(horiz / p.control.max_speed_mps, vert / p.control.max_climb_mps)
-    inspection_s = jnp.sum(jnp.where(leg, leg_s, 0.0)) + _TAKEOFF_LAND_S
+    hover = jnp.sum(jnp.where(kp["valid"], kp["hover_s"], 0.0))
+    inspection_s = jnp.sum(jnp.where(leg, leg_s, 0.0)) + hover + _TAKEOFF_LAND_S
     length = jnp.where(leg, jnp.linalg.norm(d, axis=-1), 0.0)
     route_m = jnp.sum(length)
     cap_m = jnp.sum(jnp.where(leg & cap[:-1] & cap[1:], length, 0.0))

@@ -130,6 +130,7 @@ class MissionOutput:
     unreachable_frac: jax.Array  # (W,) fraction of wall area no stand-off viewpoint can see
     coverage_reachable: jax.Array  # (W,) coverage of the reachable wall area
     coverage_overflow: jax.Array  # (W,) bool, the wall grid did not fit mission.coverage_max_cells / _columns
+    coverage_wall: jax.Array  # (W, V) coverage of each footprint edge's wall (NaN for padding edges)
     dist_fc: jax.Array  # (W, F, C) m, fault-to-crack distances of the inspection faults
     visits: planning.Route | None = None  # fault-visit routes
     traj2: Trajectory | None = None  # fault-visit flight

@@ -204,7 +204,8 @@ def _yaw_errors_on_straight(pos, yaw, fp):
 @pytest.mark.parametrize("style", planning.CORNER_STYLES)
 def test_inspection_route(style):
     scn = _mixed_scenes() if style == "manhattan" else take(_mixed_scenes(), np.arange(40, 56))
-    cfg = planning.RouteConfig(corner_style=style)
+    # The laps alone (each traces the shapely buffer); court passes: test_court.py.
+    cfg = planning.RouteConfig(corner_style=style, court_pass=False)
     vfov, pitch = vfov_of(CAM_A), math.radians(5.0)
     route = np_tree(_plan_batch(scn, cfg, vfov, pitch))
     assert route.pos_w.shape == (scn.shape.shape[0], cfg.max_waypoints, 3)
