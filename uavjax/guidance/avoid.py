@@ -645,11 +645,13 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
         ranges = scan(params.lidar, mx, d, pos, yaw, key, body_exclude, extra)
         return st.replace(ranges_m=ranges, fresh=jnp.array(True), **closing_rate(st, ranges))
 
-    def avoid(params, st: ScanAvoidState, nav, true_pos_w, vel_sp_w, target_w, dt_s):
+    def avoid(params, st: ScanAvoidState, nav, true_pos_w, vel_sp_w, target_w, dt_s, scale=1.0):
+        """``scale`` multiplies the threshold: a route's narrow court pass flies under a lower one."""
         yaw = yaw_of(nav.quat_wxyz)
         goal = target_w - nav.pos_w
+        a_law = params.avoid.replace(threshold_m=params.avoid.threshold_m * scale)
         vel, a_st, active = command(
-            params.avoid, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
+            a_law, st.avoid, st.ranges_m, angles, vel_sp_w, yaw, goal, dt_s, st.fresh, nav.vel_w
         )
         if params.avoid.law != "off":  # "off" stays the no-avoidance baseline
             a_cfg = params.avoid
@@ -666,7 +668,7 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
             )
         # A pass-through waypoint within the threshold of a return can't be reached while the law
         # keeps the drone that far away: the follower skips it (sim.Hooks.avoid's ``skip``).
-        clear_m = params.avoid.threshold_m
+        clear_m = a_law.threshold_m
         skip = active & target_blocked(st.ranges_m, angles, nav.pos_w, yaw, target_w, clear_m, params.lidar.max_range_m)
         t = st.t_s + dt_s
         if st.movers.mask.shape[0]:

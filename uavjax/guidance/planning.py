@@ -84,7 +84,7 @@ class RouteConfig:
     capture_spacing_m: float = param(4.0, lo=0.0, lo_open=True, doc="distance between captures, m")
     court_pass: bool = param(True, static=True, doc="fly into a court the buffered footprint bridges, every lap")
     court_min_standoff_m: float = param(
-        3.25, lo=0.0, lo_open=True, doc="smallest wall stand-off of a court pass (above avoid.threshold_m), m"
+        2.0, lo=0.0, lo_open=True, doc="smallest wall stand-off of a court pass (above avoid.stop_m), m"
     )
 
     def check(self, path: str = "") -> None:
@@ -135,6 +135,7 @@ class Route:
     n_laps: jax.Array  # () int32, inspection laps (0 for a fault-visit route)
     laps_capped: jax.Array  # () bool, more than max_laps laps were needed (the roof line is not reached)
     fault_skipped: jax.Array  # (max_faults,) bool, faults with no collision-free path (visits only)
+    avoid_scale: jax.Array  # (N,) avoidance threshold scale: a court pass's stand-off / buffer_m, else 1
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -363,13 +364,14 @@ def _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
     return order, nsub
 
 
-def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int, kp_yaw=None):
+def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int, kp_more=None):
     """Densify a padded polyline of key points into ``n_max`` waypoints.
 
-    Legs are split as :func:`_pieces` says. Interior points take the phase (and the
-    set yaw) of the leg's end and capture only where both ends capture. Returns the
-    route fields (without yaw; with ``kp_yaw (K,)``, NaN = none set, a ``yaw_rad`` of
-    the set yaws), the overflow flag and ``n_needed`` (waypoints the route needs).
+    Legs are split as :func:`_pieces` says. Interior points take the phase of the
+    leg's end and capture only where both ends capture. Returns the route fields
+    (without yaw), the overflow flag and ``n_needed`` (waypoints the route needs);
+    ``kp_more`` ``{name: (values (K,), fill)}`` adds fields carried like the phase
+    (interior points take the leg end's value; ``fill`` on padding).
     """
     order, nsub = _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m)
     pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
@@ -392,9 +394,9 @@ def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacin
     phase_w = jnp.where(at_key, phase[j], phase[jn])
     cap_w = jnp.where(at_key, cap[j], cap[j] & cap[jn])
     extra = {}
-    if kp_yaw is not None:
-        yaw = kp_yaw[order]
-        extra["yaw_rad"] = jnp.where(mask, jnp.where(at_key, yaw[j], yaw[jn]), jnp.nan)
+    for name, (values, fill) in (kp_more or {}).items():
+        v = values[order]
+        extra[name] = jnp.where(mask, jnp.where(at_key, v[j], v[jn]), fill)
     return dict(
         **extra,
         pos_w=wp,
@@ -455,8 +457,11 @@ def court(fp_xy_w, fp_mask, buffer_m, min_standoff_m) -> dict:
     bridges it when it is narrower than ``2 buffer_m``; a pass then flies from the
     mouth down the centreline to ``standoff`` from the base, ``standoff = min(buffer_m,
     width / 2, depth)``, and back, facing one side wall going in, the base at the end
-    and the other side wall coming out. It is flown iff ``standoff >= min_standoff_m``
-    (keep that above the avoidance threshold so the law does not fight the pass).
+    and the other side wall coming out, stopping to image (:func:`_court_detour`). It is
+    flown iff ``standoff >= min_standoff_m`` (keep that above the safety stop's range).
+    In the court the avoidance threshold is scaled by ``standoff / buffer_m`` (the route's
+    ``avoid_scale``), as far under the
+    walls there as it is under them on the laps.
     One court per footprint (the first; a U has one).
 
     Returns a dict: ``ok`` () bool, ``mouth_xy (2,)`` (centre of the mouth), ``end_xy (2,)``,
@@ -490,7 +495,47 @@ def court(fp_xy_w, fp_mask, buffer_m, min_standoff_m) -> dict:
     )
 
 
-_DETOUR = 5  # key points of a court pass per lap: mouth, end (in), end (base, hover), end (out), mouth
+_COURT_STOPS = 8  # camera stops along each side wall of a court pass (a deeper court's are spread)
+
+
+def _court_detour(c: dict, poly, pmask, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> dict:
+    """Key points of one lap's court pass (``2 S + 3``, ``S = _COURT_STOPS``), masked.
+
+    From the lap polygon's point nearest the mouth: stops down the centreline facing the
+    first side wall, the end facing the base, stops back up facing the other side wall,
+    and back to the lap. Stops are at most the image's footprint at the court stand-off
+    times ``(1 - overlap)`` apart (the laps' rule, applied along the wall); in capture
+    mode "time" each holds one capture interval (two where the camera turns), so each
+    is imaged.
+    """
+    leave, edge, _ = closest_on_polygon(c["mouth_xy"], poly, pmask)
+    half = 0.5 * vfov_rad
+    lim = 0.5 * jnp.pi - 1e-3
+    span = jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim)) + jnp.tan(jnp.clip(half + mount_pitch_rad, -lim, lim))
+    step = jnp.maximum((1.0 - cfg.overlap) * c["standoff_m"] * span, 1e-3)
+    length = jnp.linalg.norm(c["end_xy"] - c["mouth_xy"])
+    n_st = jnp.clip(jnp.ceil(length / step - 1e-4).astype(jnp.int32) + 1, 2, _COURT_STOPS)
+    k = jnp.arange(_COURT_STOPS)
+    t = jnp.minimum(k / jnp.maximum(n_st - 1, 1), 1.0)[:, None]
+    stops = c["mouth_xy"] + t * (c["end_xy"] - c["mouth_xy"])
+    back = k[::-1]
+    hold = jnp.where(cfg.capture_mode == "time", cfg.capture_interval_s, 0.0)
+    # Where the camera turns (the first stop, the three at the end) it holds two intervals: the
+    # camera ticks once per interval, and the turn must be done before one comes.
+    turn_in = jnp.where((k == 0) | (k == n_st - 1), 2.0 * hold, hold)
+    turn_out = jnp.where(back == n_st - 1, 2.0 * hold, hold)
+    s_c = jnp.minimum(c["standoff_m"] / cfg.buffer_m, 1.0)
+    full = lambda v: jnp.full(_COURT_STOPS, v)  # noqa: E731
+    cat = lambda *xs: jnp.concatenate([jnp.atleast_1d(jnp.asarray(x, jnp.float32)) for x in xs])  # noqa: E731
+    return dict(
+        xy=jnp.concatenate([leave[None], stops, c["end_xy"][None], stops[back], leave[None]]),
+        valid=jnp.concatenate([jnp.ones(1, bool), k < n_st, jnp.ones(1, bool), back < n_st, jnp.ones(1, bool)]),
+        yaw_rad=cat(jnp.nan, full(c["yaw_in"]), c["yaw_base"], full(c["yaw_out"]), c["yaw_out"]),
+        hover_s=cat(0.0, turn_in, jnp.maximum(2.0 * hold, 1.0), turn_out, 0.0),
+        avoid_scale=cat(1.0, full(s_c), s_c, full(s_c), 1.0),
+        leave_xy=leave,
+        leave_edge=edge,
+    )
 
 
 def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -> dict:
@@ -498,6 +543,7 @@ def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_r
 
     Returns a dict: ``pos_w (K, 3)``, ``valid (K,)``, ``phase (K,)`` int32, ``capture (K,)``
     bool, ``yaw_rad (K,)`` (NaN: face the nearest wall; set on a court pass), ``hover_s (K,)``,
+    ``avoid_scale (K,)`` (the avoidance threshold's scale: a court pass's stand-off / buffer),
     with ``K = 3 + max_laps * (P + 2) * (1 + 5 if court_pass)``; ``n_laps`` () int32,
     ``laps_capped`` () bool.
     """
@@ -514,24 +560,23 @@ def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_r
     alt, n_laps, capped = lap_altitudes(scene.height_m, cfg, vfov_rad, mount_pitch_rad)
     nl = cfg.max_laps
     nan = jnp.full(npoly + 2, jnp.nan)
-    yaw, hover = nan, jnp.zeros(npoly + 2)
+    yaw, hover, scale = nan, jnp.zeros(npoly + 2), jnp.ones(npoly + 2)
     if cfg.court_pass:
-        # The pass leaves the lap where the lap passes nearest the mouth: after ring slot k_m.
         c = court(scene.fp_xy_w, scene.fp_mask, cfg.buffer_m, cfg.court_min_standoff_m)
-        pm, em, _ = closest_on_polygon(c["mouth_xy"], poly, pmask)
+        d = _court_detour(c, poly, pmask, cfg, vfov_rad, mount_pitch_rad)
+        # The pass leaves the lap where the lap passes nearest the mouth: after ring slot k_m.
         t_e = poly[(e + 1) % n] - poly[e]
-        after_q = dot2(pm - poly[e], t_e) >= dot2(q - poly[e], t_e)
-        k_m = jnp.where(em == e, jnp.where(after_q, 0, n), (em - e) % n)
-        det_xy = jnp.stack([pm, c["end_xy"], c["end_xy"], c["end_xy"], pm])
-        det_yaw = jnp.stack([jnp.nan, c["yaw_in"], c["yaw_base"], c["yaw_out"], c["yaw_out"]])
-        interval = jnp.where(cfg.capture_mode == "time", cfg.capture_interval_s, 0.0)
-        det_hover = jnp.zeros(_DETOUR).at[2].set(jnp.maximum(interval, 1.0))
-        on = c["ok"] & lap_ok & (k == k_m)  # (npoly+2,)
-        lap_xy = jnp.concatenate([lap_xy[:, None], jnp.broadcast_to(det_xy, (npoly + 2, _DETOUR, 2))], 1)
-        lap_ok = jnp.concatenate([lap_ok[:, None], jnp.broadcast_to(on[:, None], (npoly + 2, _DETOUR))], 1)
-        yaw = jnp.concatenate([nan[:, None], jnp.broadcast_to(det_yaw, (npoly + 2, _DETOUR))], 1)
-        hover = jnp.concatenate([hover[:, None], jnp.broadcast_to(det_hover, (npoly + 2, _DETOUR))], 1)
-        lap_xy, lap_ok, yaw, hover = lap_xy.reshape(-1, 2), lap_ok.reshape(-1), yaw.reshape(-1), hover.reshape(-1)
+        after_q = dot2(d["leave_xy"] - poly[e], t_e) >= dot2(q - poly[e], t_e)
+        k_m = jnp.where(d["leave_edge"] == e, jnp.where(after_q, 0, n), (d["leave_edge"] - e) % n)
+        nd = d["xy"].shape[0]
+        i = jnp.arange(npoly + 2 + nd)
+        det = (i > k_m) & (i <= k_m + nd)
+        j_d = jnp.clip(i - k_m - 1, 0, nd - 1)
+        j_r = jnp.clip(jnp.where(i <= k_m, i, i - nd), 0, npoly + 1)
+        pick = lambda a, b: jnp.where(det.reshape((-1,) + (1,) * (a.ndim - 1)), a[j_d], b[j_r])  # noqa: E731
+        lap_xy = pick(d["xy"], lap_xy)
+        lap_ok = jnp.where(det, d["valid"][j_d] & c["ok"], lap_ok[j_r])
+        yaw, hover, scale = pick(d["yaw_rad"], yaw), pick(d["hover_s"], hover), pick(d["avoid_scale"], scale)
     m = lap_xy.shape[0]
     laps = jnp.concatenate(
         [jnp.broadcast_to(lap_xy, (nl, m, 2)), jnp.broadcast_to(alt[:, None, None], (nl, m, 1))], axis=-1
@@ -550,6 +595,7 @@ def inspection_keypoints(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_r
         capture=jnp.concatenate([jnp.zeros(1, bool), jnp.ones(nkl, bool), jnp.zeros(2, bool)]),
         yaw_rad=jnp.concatenate([one_nan, jnp.tile(yaw, nl), one_nan, one_nan]),
         hover_s=jnp.concatenate([jnp.zeros(1), jnp.tile(hover, nl), jnp.zeros(2)]),
+        avoid_scale=jnp.concatenate([jnp.ones(1), jnp.tile(scale, nl), jnp.ones(2)]),
         n_laps=n_laps.astype(jnp.int32),
         laps_capped=capped,
     )
@@ -578,7 +624,7 @@ def plan_inspection(scene: Scene, cfg: RouteConfig, vfov_rad, mount_pitch_rad) -
         jnp.full(nk, -1),
         cfg.spacing_m,
         cfg.max_waypoints,
-        kp_yaw=kp["yaw_rad"],
+        kp_more={"yaw_rad": (kp["yaw_rad"], jnp.nan), "avoid_scale": (kp["avoid_scale"], 1.0)},
     )
     set_yaw = f.pop("yaw_rad")
     yaw = facing_yaw(f["pos_w"][:, :2], scene.fp_xy_w, scene.fp_mask)

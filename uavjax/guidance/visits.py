@@ -236,5 +236,6 @@ def plan_fault_visits(scene: Scene, cfg: RouteConfig, faults_w, fault_mask, star
         n_laps=jnp.zeros((), jnp.int32),
         laps_capped=jnp.zeros((), bool),
         fault_skipped=fault_mask & ~reachable,
+        avoid_scale=jnp.ones(cfg.max_waypoints),
         **f,
     )

@@ -22,7 +22,12 @@ from uavjax.world.scene import Scene
 
 def to_waypoints(route: planning.Route) -> Waypoints:
     return Waypoints(
-        pos_w=route.pos_w, yaw_rad=route.yaw_rad, hover_s=route.hover_s, phase=route.phase, mask=route.mask
+        pos_w=route.pos_w,
+        yaw_rad=route.yaw_rad,
+        hover_s=route.hover_s,
+        phase=route.phase,
+        mask=route.mask,
+        avoid_scale=route.avoid_scale,
     )
 
 

@@ -51,13 +51,19 @@ class Config:
             if n > slots:
                 raise ConfigError(f"obstacles.{need}: {n} {what} need scene.{have} >= that (is {slots})")
         if self.route.court_pass and self.avoid.law != "off":
-            # A court pass at a stand-off under the avoidance threshold would have the law push
-            # the drone back out of the court it was sent into.
-            reach = np.max(np.asarray(self.avoid.threshold_m) + np.asarray(self.avoid.release_m))
-            if np.any(np.asarray(self.route.court_min_standoff_m) <= reach):
+            # In a court pass the threshold scales with the stand-off (threshold x standoff / buffer):
+            # under the walls only if it is under them on the laps; the safety stop does not scale.
+            a, r = self.avoid, self.route
+            reach = np.asarray(a.threshold_m) + np.asarray(a.release_m)
+            if np.any(reach >= np.asarray(r.buffer_m)):
                 raise ConfigError(
-                    f"route.court_min_standoff_m: must be above avoid.threshold_m + release_m ({reach:g} m), "
-                    f"got {self.route.court_min_standoff_m!r} (or set route.court_pass = false)"
+                    f"avoid.threshold_m: threshold + release_m ({np.max(reach):g} m) must be below route.buffer_m "
+                    f"({r.buffer_m!r}) for court passes (or set route.court_pass = false)"
+                )
+            if np.any(np.asarray(r.court_min_standoff_m) <= np.asarray(a.stop_m)):
+                raise ConfigError(
+                    f"route.court_min_standoff_m: must be above avoid.stop_m ({a.stop_m!r} m), "
+                    f"got {r.court_min_standoff_m!r} (or set route.court_pass = false)"
                 )
 
 

@@ -132,7 +132,8 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
     """Planned yaw (rad) at the route point nearest ``pos_w`` (3,) m, on the ``back`` segments before target ``i``.
 
     The target is a carrot up to ``accept_m`` ahead; taking its yaw would turn the camera early
-    by the carrot's angle on every corner arc (~45 deg at a 3 m carrot on a 4 m radius).
+    by the carrot's angle on every corner arc (~45 deg at a 3 m carrot on a 4 m radius). A target
+    at the same place as the waypoint before it gives its own yaw (a turn on the spot).
     """
     k = jnp.maximum(i - back + jnp.arange(back), 0)  # segment starts (back,)
     a, b = wps.pos_w[k], wps.pos_w[jnp.minimum(k + 1, i)]
@@ -141,7 +142,11 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
     dist = jnp.linalg.norm(a + t[:, None] * ab - pos_w, axis=-1)
     j = jnp.argmin(dist)
     ya, yb = wps.yaw_rad[k[j]], wps.yaw_rad[jnp.minimum(k[j] + 1, i)]
-    return rotation.wrap_angle(ya + t[j] * rotation.wrap_angle(yb - ya))
+    along = rotation.wrap_angle(ya + t[j] * rotation.wrap_angle(yb - ya))
+    # A target at its predecessor's place is a turn on the spot (a court pass's end, two faults
+    # seen from one viewpoint): the camera takes the target's yaw.
+    on_spot = (i > 0) & (jnp.linalg.norm(wps.pos_w[i] - wps.pos_w[jnp.maximum(i - 1, 0)]) < 1e-4)
+    return jnp.where(on_spot, wps.yaw_rad[i], along)
 
 
 def make_rollout(
@@ -217,7 +222,8 @@ def make_rollout(
         vel_sp, cst = control.position_pid(cc, s.ctrl, nav.pos_w, nav.vel_w, target, jnp.zeros(3), dt_c)
         avoid = s.avoid
         if hooks.avoid is not None:
-            vel_sp, avoid, skip = hooks.avoid(params, s.avoid, nav, truth.pos_w, vel_sp, target, dt_c)
+            scale = 1.0 if wps.avoid_scale is None else wps.avoid_scale[i]
+            vel_sp, avoid, skip = hooks.avoid(params, s.avoid, nav, truth.pos_w, vel_sp, target, dt_c, scale)
             wp_idx = jnp.where(skip & ~precise & ~is_last & ~complete, wp_idx + 1, wp_idx)
         yaw_sp = route_yaw(wps, i, nav.pos_w)
         att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, yaw_sp, dt_c)

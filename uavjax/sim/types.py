@@ -101,6 +101,7 @@ class Waypoints:
     hover_s: jax.Array  # (N,) s, hold time at the waypoint (0: pass through)
     phase: jax.Array  # (N,) int32, mission phase label
     mask: jax.Array  # (N,) bool
+    avoid_scale: jax.Array | None = None  # (N,) avoidance threshold scale (a court pass: < 1); None: 1
 
     @classmethod
     def from_list(cls, pos_w, yaw_rad=None, hover_s=None, phase=None, n_max=None):
@@ -184,7 +185,8 @@ class Hooks:
                                                              tick: the control tick of this flight, the same in
                                                              every world (not batched), so schedules on it
                                                              (sensor rates) can be real branches
-    avoid(params, state, nav, true_pos_w, vel_sp_w, target_w, dt) -> (vel_sp_w, state, skip)
+    avoid(params, state, nav, true_pos_w, vel_sp_w, target_w, dt, scale) -> (vel_sp_w, state, skip)
+        (``scale``: the waypoint's avoidance threshold scale, Waypoints.avoid_scale)
                                                              at every control tick; true_pos_w (3,) for scoring
                                                              contacts on the true state;
                                                              skip () bool: the pass-through target is blocked,

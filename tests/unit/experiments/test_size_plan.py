@@ -20,7 +20,7 @@ max_captures = 16
 buildings = 6
 
 [sweep.axes]
-"route.buffer_m" = [3.0, 5.0]
+"route.buffer_m" = [3.5, 5.0]
 """
 
 
@@ -38,7 +38,7 @@ def test_size_plan_raises_every_setting_and_keeps_worlds(tmp_path):
     w = laps["world"]
     _, scenes, _ = sweepfile.world_inputs(plan, np.arange(plan.n_worlds))
     heights = np.asarray(scenes.height_m)
-    assert plan.settings[plan.world_index(np.array([w]))["setting"][0]]["route.buffer_m"] == 3.0
+    assert plan.settings[plan.world_index(np.array([w]))["setting"][0]]["route.buffer_m"] == 3.5
     assert heights[w] == heights[plan.world_index(np.arange(plan.n_worlds))["setting"] == 0].max()
     # The same worlds as before sizing, with the sized static fields in their parameters.
     params, scenes2, keys = sweepfile.world_inputs(sized, np.arange(plan.n_worlds))

@@ -40,7 +40,8 @@ def _one(tree):
 def _route(cfg, scenes):
     params = broadcast(cfg, 1)
     _, vfov, pitch = hooks.camera_angles(params)
-    return _one(jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch))
+    plan = jax.jit(jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi)))
+    return _one(plan(scenes, params, vfov, pitch))
 
 
 TOWER = ("rect", 10.0, 10.0, 45.0)
@@ -104,7 +105,7 @@ def test_visit_route_bound_holds_for_max_faults_spread_over_the_walls(building):
     idx = np.argsort(np.arange(len(pts)) % 2, kind="stable")[:16]
     z = np.where(np.arange(16) % 2, 0.8 * building[3], 1.0)
     faults = jnp.asarray(np.concatenate([pts[idx], z[:, None]], axis=1), jnp.float32)
-    route = visits.plan_fault_visits(s0, fitted.route, faults, jnp.ones(16, bool), s0.home_w)
+    route = jax.jit(visits.plan_fault_visits)(s0, fitted.route, faults, jnp.ones(16, bool), s0.home_w)
     assert not bool(route.overflow)
     assert int(route.n_needed) <= int(needs.visit_waypoints[0]) <= fitted.route.max_waypoints
 
