@@ -171,7 +171,7 @@ def size_plan(plan: Plan, batch: int = 1024) -> tuple[Plan, dict]:
 
         def resize(c):
             for path, value in changed.items():
-                c = sizing._set(c, path, value)
+                c = sizing.set_path(c, path, value)
             return c
 
         plan = dataclasses.replace(plan, cfg=resize(plan.cfg), setting_cfgs=[resize(c) for c in plan.setting_cfgs])

@@ -342,7 +342,7 @@ def _bucket_of(first, n_out: int):
     return jnp.maximum(jax.lax.cummax(marks, axis=0), 0)
 
 
-def _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
+def leg_pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
     """Valid key points first (stable) and the waypoints each leg from them becomes.
 
     Each valid leg gets ``ceil(length / spacing)`` pieces; a zero-length leg is
@@ -367,13 +367,13 @@ def _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m):
 def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacing_m, n_max: int, kp_more=None):
     """Densify a padded polyline of key points into ``n_max`` waypoints.
 
-    Legs are split as :func:`_pieces` says. Interior points take the phase of the
+    Legs are split as :func:`leg_pieces` says. Interior points take the phase of the
     leg's end and capture only where both ends capture. Returns the route fields
     (without yaw), the overflow flag and ``n_needed`` (waypoints the route needs);
     ``kp_more`` ``{name: (values (K,), fill)}`` adds fields carried like the phase
     (interior points take the leg end's value; ``fill`` on padding).
     """
-    order, nsub = _pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m)
+    order, nsub = leg_pieces(kp_pos, kp_valid, kp_phase, kp_hover, kp_fault, spacing_m)
     pos, phase, cap = kp_pos[order], kp_phase[order], kp_capture[order]
     hover, fault = kp_hover[order], kp_fault[order]
     nk = jnp.sum(kp_valid)

@@ -71,24 +71,26 @@ class Needs:
     route_m: jax.Array  # m, planned inspection route length
 
 
-def _get(cfg, path: str):
+def get_path(cfg, path: str):
     for part in path.split("."):
         cfg = getattr(cfg, part)
     return cfg
 
 
-def _set(cfg, path: str, value):
+def set_path(cfg, path: str, value):
     head, _, rest = path.partition(".")
     if not rest:
         return cfg.replace(**{head: value})
-    return cfg.replace(**{head: _set(getattr(cfg, head), rest, value)})
+    return cfg.replace(**{head: set_path(getattr(cfg, head), rest, value)})
 
 
 def _one_world(p, scene: Scene, vfov, pitch, *, max_time_s: float, n_slow: int, capture_mode: str, n_faults: int):
     rc = p.route.replace(max_laps=_PLAN_LAPS)
     kp = planning.inspection_keypoints(scene, rc, vfov, pitch)
     nk = kp["pos_w"].shape[0]
-    order, nsub = planning._pieces(kp["pos_w"], kp["valid"], kp["phase"], kp["hover_s"], jnp.full(nk, -1), rc.spacing_m)
+    order, nsub = planning.leg_pieces(
+        kp["pos_w"], kp["valid"], kp["phase"], kp["hover_s"], jnp.full(nk, -1), rc.spacing_m
+    )
     pos, cap = kp["pos_w"][order], kp["capture"][order]
     nv = jnp.sum(kp["valid"])
     leg = jnp.arange(nk - 1) < nv - 1
@@ -182,7 +184,7 @@ def required(cfg, needs: Needs) -> dict[str, tuple[int, int]]:
 
 def _hi(cfg, path: str):
     section, _, name = path.rpartition(".")
-    obj = _get(cfg, section)
+    obj = get_path(cfg, section)
     f = {f.name: f for f in obj.__dataclass_fields__.values()}[name]
     return f.metadata.get("hi")
 
@@ -198,7 +200,7 @@ def fit(cfg, needs: Needs, world_ids=None) -> tuple[object, dict]:
     report: dict = {"buffers": {}}
     for path, quantum in SIZED:
         need, w = required(cfg, needs)[path]
-        have = int(_get(cfg, path))
+        have = int(get_path(cfg, path))
         new = have
         if need > have:
             if not cfg.mission.auto_size:
@@ -215,7 +217,7 @@ def fit(cfg, needs: Needs, world_ids=None) -> tuple[object, dict]:
                         "the building is beyond what one mission can plan (split it, or raise the spacing)"
                     )
                 new = int(hi)
-            cfg = _set(cfg, path, new)
+            cfg = set_path(cfg, path, new)
             log.info("%s: %d -> %d (world %d needs %d)", path, have, new, int(world_ids[w]), need)
         report["buffers"][path] = {"need": need, "world": int(world_ids[w]), "before": have, "after": new}
     t = needs.inspection_s

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from buildings import fixed_building
 from shapely.geometry import LineString, Point, Polygon
 
 from uavjax.core import phases
@@ -16,15 +17,8 @@ from uavjax.world import scene as sc
 
 
 def _u(lx=30.0, ly=24.0, h=8.0, arm=0.38, shape="U"):
-    kw = dict(
-        shape_probs=tuple(1.0 if s == shape else 0.0 for s in sc.SHAPES),
-        length_m=(lx, lx),
-        width_m=(ly, ly),
-        height_m=(h, h),
-        arm_frac=(arm, arm),
-        offset_m=0.0,
-    )
-    return jax.tree_util.tree_map(lambda x: x[0], sc.sample_scenes(jax.random.key(5), sc.SceneConfig(**kw), 1))
+    scenes = sc.sample_scenes(jax.random.key(5), fixed_building(shape, lx, ly, h, arm), 1)
+    return jax.tree_util.tree_map(lambda x: x[0], scenes)
 
 
 def _cfg(**route):

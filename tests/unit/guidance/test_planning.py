@@ -12,6 +12,7 @@ import networkx as nx
 import numpy as np
 import pytest
 import shapely
+from buildings import fixed_building
 from shapely.geometry import LineString, Polygon
 from wall_reference import wall_yaw_errors
 
@@ -458,15 +459,7 @@ def test_tour_order_vs_brute_force():
 
 
 def _box_scene(shape, lx, ly, h, arm=0.4):
-    kw = dict(
-        shape_probs=tuple(1.0 if s == shape else 0.0 for s in sc.SHAPES),
-        length_m=(lx, lx),
-        width_m=(ly, ly),
-        height_m=(h, h),
-        arm_frac=(arm, arm),
-        offset_m=0.0,
-    )
-    return sc.sample_scene(jax.random.PRNGKey(11), sc.SceneConfig(**kw))
+    return sc.sample_scene(jax.random.PRNGKey(11), fixed_building(shape, lx, ly, h, arm))
 
 
 def _single(pos, yaw):

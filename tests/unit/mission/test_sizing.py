@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from buildings import fixed_building
 
 from uavjax.core import phases
 from uavjax.core.config import ConfigError, broadcast
@@ -21,16 +22,7 @@ SMALL_BUFFERS = {
 
 
 def _building(shape: str, lx: float, ly: float, h: float, arm: float = 0.3):
-    kw = dict(
-        shape_probs=tuple(1.0 if s == shape else 0.0 for s in sc.SHAPES),
-        length_m=(lx, lx),
-        width_m=(ly, ly),
-        height_m=(h, h),
-        arm_frac=(arm, arm),
-        offset_m=0.0,
-        n_cracks=2,
-    )
-    return sc.sample_scenes(jax.random.key(5), sc.SceneConfig(**kw), 1)
+    return sc.sample_scenes(jax.random.key(5), fixed_building(shape, lx, ly, h, arm, n_cracks=2), 1)
 
 
 def _one(tree):
