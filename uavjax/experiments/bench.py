@@ -107,7 +107,7 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
     With ``save``, the chunks' result columns go to that ``.npz`` file (the sweep's chunk format).
     """
 
-    plan = sweepfile.load_sweep(path)
+    plan, _ = runner.size_plan(sweepfile.load_sweep(path))  # buffers sized as the sweep runner does
     if not 1 <= n_worlds <= plan.n_worlds:
         raise ValueError(f"--worlds {n_worlds}: the sweep {plan.source} has {plan.n_worlds} worlds")
     devices = runner._local_devices()
