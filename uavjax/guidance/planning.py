@@ -28,6 +28,14 @@ Inspection route (:func:`plan_inspection`)
   leg is densified to at most ``spacing_m`` between waypoints. Yaw (body +x =
   camera) faces the nearest wall point, so it turns smoothly along chamfers
   and arcs; at a concave corner vertex it takes the bisector.
+
+Court pass (:func:`court`)
+  A court narrower than two stand-offs (a U's) is bridged by the buffered
+  footprint, so its walls would be out of reach; every lap then leaves the
+  polygon at the mouth, flies down the court's centreline at a reduced
+  stand-off with camera stops facing each side wall and the base, and rejoins
+  the lap (``route.court_pass``). The avoidance threshold scales with that
+  stand-off there (``Route.avoid_scale``).
 """
 
 from __future__ import annotations
@@ -411,13 +419,17 @@ def _assemble(kp_pos, kp_valid, kp_phase, kp_capture, kp_hover, kp_fault, spacin
     )
 
 
+def _frame_extent(vfov_rad, mount_pitch_rad):
+    """How far a frame reaches below and above the camera's height on a wall 1 m away (m, m)."""
+    half = 0.5 * vfov_rad
+    lim = 0.5 * jnp.pi - 1e-3
+    return jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim)), jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
+
+
 def _lap_span(height_m, cfg: RouteConfig, vfov_rad, mount_pitch_rad):
     """First and last lap altitude (m), the lap spacing limit (m) and the laps needed (int32)."""
     d = cfg.buffer_m
-    half = 0.5 * vfov_rad
-    lim = 0.5 * jnp.pi - 1e-3
-    below = d * jnp.tan(jnp.clip(mount_pitch_rad + half, -lim, lim))
-    above = d * jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim))
+    below, above = (d * e for e in _frame_extent(vfov_rad, mount_pitch_rad))
     step = jnp.maximum((1.0 - cfg.overlap) * (below + above), 1e-3)
     z0 = jnp.asarray(cfg.min_alt_m, jnp.float32)
     z_top = jnp.maximum(height_m - above, z0)
@@ -460,9 +472,8 @@ def court(fp_xy_w, fp_mask, buffer_m, min_standoff_m) -> dict:
     and the other side wall coming out, stopping to image (:func:`_court_detour`). It is
     flown iff ``standoff >= min_standoff_m`` (keep that above the safety stop's range).
     In the court the avoidance threshold is scaled by ``standoff / buffer_m`` (the route's
-    ``avoid_scale``), as far under the
-    walls there as it is under them on the laps.
-    One court per footprint (the first; a U has one).
+    ``avoid_scale``), as far under the walls there as it is under them on the laps. One
+    court per footprint (the first; a U has one).
 
     Returns a dict: ``ok`` () bool, ``mouth_xy (2,)`` (centre of the mouth), ``end_xy (2,)``,
     ``yaw_in``, ``yaw_base``, ``yaw_out`` () rad, ``standoff_m`` (), ``walls (3,)`` int32 (side,
@@ -509,10 +520,8 @@ def _court_detour(c: dict, poly, pmask, cfg: RouteConfig, vfov_rad, mount_pitch_
     is imaged.
     """
     leave, edge, _ = closest_on_polygon(c["mouth_xy"], poly, pmask)
-    half = 0.5 * vfov_rad
-    lim = 0.5 * jnp.pi - 1e-3
-    span = jnp.tan(jnp.clip(half - mount_pitch_rad, -lim, lim)) + jnp.tan(jnp.clip(half + mount_pitch_rad, -lim, lim))
-    step = jnp.maximum((1.0 - cfg.overlap) * c["standoff_m"] * span, 1e-3)
+    below, above = _frame_extent(vfov_rad, mount_pitch_rad)
+    step = jnp.maximum((1.0 - cfg.overlap) * c["standoff_m"] * (below + above), 1e-3)
     length = jnp.linalg.norm(c["end_xy"] - c["mouth_xy"])
     n_st = jnp.clip(jnp.ceil(length / step - 1e-4).astype(jnp.int32) + 1, 2, _COURT_STOPS)
     k = jnp.arange(_COURT_STOPS)
