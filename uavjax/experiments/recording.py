@@ -129,6 +129,8 @@ def _info_text(name: str, info: Mapping[str, Any] | None) -> str:
     for k, v in (info or {}).items():
         if isinstance(v, float | np.floating):
             v = f"{float(v):.4g}"
+        elif isinstance(v, list):
+            v = ", ".join(f"{float(x):.4g}" for x in v)
         lines.append(f"- **{k}**: {v}")
     return "\n".join(lines)
 
@@ -285,7 +287,8 @@ def record_mission(
     name = name or f"world_{world}"
     info = {}
     if metrics is not None:
-        info = {k: (np.asarray(v)[world].item() if np.ndim(v) else v) for k, v in metrics.items()}
+        # A (W,) column gives a number, a (W, K) one (coverage_wall) a list.
+        info = {k: (np.asarray(v)[world].tolist() if np.ndim(v) else v) for k, v in metrics.items()}
     rec = _stream(path, recording_id=f"mission-{world}")
     rec.send_blueprint(_blueprint([name]))
     sent = log_world(rec, name, trace_arrays(traces, world), info)

@@ -75,7 +75,8 @@ def test_record_sweep_reads_back(tmp_path):
 def test_record_content_matches_the_traces(tmp_path):
     tr = _traces()
     path = tmp_path / "one.rrd"
-    recording.record_mission(path, tr, world=1, metrics={"recall": np.array([0.0, 0.5, 1.0])})
+    walls = np.array([[0.1, 0.2], [0.25, 0.75], [0.3, 0.4]])  # a per-wall column, (W, K)
+    recording.record_mission(path, tr, world=1, metrics={"recall": np.array([0.0, 0.5, 1.0]), "coverage_wall": walls})
     by_entity = {}
     for ch in RrdReader(str(path)).stream().to_chunks():
         by_entity.setdefault(ch.entity_path, []).append(ch.to_record_batch())
@@ -94,6 +95,7 @@ def test_record_content_matches_the_traces(tmp_path):
     assert len(faults) == 2
     text = by_entity["/world_1/info"][0].column("TextDocument:text").to_pylist()[0][0]
     assert "recall" in text and "0.5" in text
+    assert "**coverage_wall**: 0.25, 0.75" in text
 
 
 def test_trace_arrays_skip_what_the_mission_did_not_produce():
