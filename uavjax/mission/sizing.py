@@ -198,8 +198,9 @@ def fit(cfg, needs: Needs, world_ids=None) -> tuple[object, dict]:
     """
     world_ids = np.arange(len(needs.laps)) if world_ids is None else np.asarray(world_ids)
     report: dict = {"buffers": {}}
+    needed = required(cfg, needs)
     for path, quantum in SIZED:
-        need, w = required(cfg, needs)[path]
+        need, w = needed[path]
         have = int(get_path(cfg, path))
         new = have
         if need > have:
