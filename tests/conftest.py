@@ -27,7 +27,7 @@ def _drop_compiled_programs():
 # module-scoped fixture in one worker (test_notebooks' one_mission stays late: it reuses the
 # program test_sweep's tiny runs leave in the persistent cache).
 HEAVY = (
-    "test_sweep.py::test_default_sweep_end_to_end_via_the_cli",
+    "test_default_closed_loop.py",
     "test_mission.py",
     "test_avoid.py::test_closed_loop_pole_on_the_route",
     "test_loop.py::test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own",

@@ -60,7 +60,9 @@ def test_bad_file_fails_before_running(tmp_path):
 
 def test_shipped_sweeps_validate():
     files = sorted((ROOT / "sweeps").glob("*.toml"))
-    assert {"pid_gains", "filter_noise", "sensor_suites", "paper"} <= {f.stem for f in files}
+    assert {"pid_gains", "filter_noise_aided", "imu_noise", "sensor_suites", "paper", "paper_literal"} <= {
+        f.stem for f in files
+    }
     for f in files:
         plan = sweepfile.load_sweep(f)
         assert plan.n_worlds >= 1
@@ -319,7 +321,8 @@ def test_tiny_sweep_outputs(tiny):
     assert m["timings"]["worlds_per_s"] > 0 and len(m["timings"]["chunks"]) == 2
     s = pd.read_csv(out / "summary.csv")
     assert set(s["setting"]) == {0, 1} and {"mean", "mean_lo", "mean_hi", "median", "p95"} <= set(s.columns)
-    assert len(s) == 2 * len(results.metric_columns(table, ["control.pid.kp"]))
+    # Every metric column, and the pooled per-crack error (cracks.parquet).
+    assert len(s) == 2 * (len(results.metric_columns(table, ["control.pid.kp"])) + 1)
     for p in ("loc_err_cdf.png", "rates.png", "loc_err_median_m_vs_control.pid.kp.png"):
         assert (out / "plots" / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     counts = recording.read_recording(out / "recording.rrd")
@@ -380,11 +383,19 @@ def test_four_host_devices_give_the_same_table(tiny):
     assert len(m["devices"]) == 4 and m["chunk_size"] == 4
     # Same worlds, same keys: equal up to float32 rounding (XLA partitions the program
     # differently over 4 devices, so the last bits may differ); everything discrete exactly.
+    # Peaks of fast signals (tilt, thrust, hover response) amplify those last bits: a peak is one
+    # sample of a 50 Hz signal that the rounding shifts; settling is counted in 0.02 s control ticks.
+    peaks = {"tilt_max_deg", "thrust_peak_n", "rotor_thrust_peak_n", "overshoot_max_m", "overshoot_mean_m"}
+    settles = {"settle_max_s", "settle_mean_s"}
     other = results.read_table(out)
     assert list(other.columns) == list(table.columns)
     for c in table.columns:
         a, b = table[c].to_numpy(), other[c].to_numpy()
-        if a.dtype.kind == "f":
+        if c in peaks:
+            np.testing.assert_allclose(b, a, rtol=2e-3, atol=1e-3, err_msg=c)
+        elif c in settles:
+            np.testing.assert_allclose(b, a, atol=0.1, err_msg=c)
+        elif a.dtype.kind == "f":
             np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-4, err_msg=c)
         else:
             np.testing.assert_array_equal(b, a, err_msg=c)
@@ -437,34 +448,3 @@ def test_report_remakes_summary_and_plots(tiny):
     written = report.report(out)
     assert out / "summary.csv" in written and (out / "plots" / "rates.png").exists()
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
-
-
-def test_default_sweep_end_to_end_via_the_cli(tmp_path):
-    """``uavjax sweep`` (no file: the built-in default) then ``uavjax report``: every output is valid."""
-    from uavjax.cli import main
-    from uavjax.perception.cnn import network
-
-    try:
-        network.load_model(None)
-    except FileNotFoundError as e:
-        pytest.skip(f"the default sweep uses the CNN: {e}")
-    out = tmp_path / "default"
-    assert main.main(["sweep", "--out", str(out), "--no-progress"]) == 0
-    plan = sweepfile.load_sweep(None)
-    table = results.read_table(out)
-    assert len(table) == plan.n_worlds and set(schema.METRICS) <= set(table.columns)
-    assert table["mission_time_s"].notna().all() and table["coverage"].between(0, 1).all()
-    m = runner.read_manifest(out)
-    assert m["status"] == "done" and m["sweep_file"].endswith("default_sweep.toml")
-    s = pd.read_csv(out / "summary.csv")
-    assert set(s["control.pid.kp"]) == {0.5, 1.0}
-    pngs = sorted((out / "plots").glob("*.png"))
-    assert len(pngs) >= 3 and all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
-    counts = recording.read_recording(out / "recording.rrd")
-    assert recording.has_blueprint(out / "recording.rrd")
-    for label, w in m["recorded"].items():
-        if label != "record":
-            assert any(f"{label}" in k and k.endswith(f"_w{w}/drone/true") for k in counts), (label, w)
-    (out / "summary.csv").unlink()
-    assert main.main(["report", str(out)]) == 0
-    pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), s)

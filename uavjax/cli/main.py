@@ -1,4 +1,4 @@
-"""``uavjax`` command line: sweep, report, mission, bench, cnn."""
+"""``uavjax`` command line: sweep, report, mission, figure6, bench, cnn."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
     for mod in (sweep, mission, bench, cnn):
         mod.register_cli(sub)
+    mission.register_figure6_cli(sub)
     return p
 
 

@@ -5,8 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from uavjax.core.config import ConfigError
-from uavjax.experiments import report
+from uavjax.experiments import report, results
 from uavjax.experiments.runner import init_distributed, run_sweep
+from uavjax.experiments.sweepfile import parse_override
 
 # --------------------------------------------------------------------------------------------------
 # CLI
@@ -32,9 +33,12 @@ def cmd_sweep(args) -> int:
         record=_parse_record(args.record or ""),
         progress=not args.no_progress,
         fly_only=args.fly_only,
+        recording=not args.no_recording,
+        overrides=[parse_override(t) for t in args.set or []],
     )
     if table is not None:
-        print(f"{len(table)} worlds -> {out}/results.parquet, summary.csv, plots/, recording.rrd")
+        rec = "" if args.no_recording else ", recording.rrd"
+        print(f"{len(table)} worlds -> {out}/results.parquet, cracks.parquet, summary.csv, plots/{rec}")
     elif args.fly_only:
         print(f"chunks -> {out}/chunks; `uavjax sweep FILE --out {out} --resume` writes the tables")
     return 0
@@ -48,6 +52,15 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_compare(args) -> int:
+    """``uavjax compare DIR_A DIR_B ...``: one table of sweeps flown on the same worlds, paired to the first."""
+    table = results.compare_sweeps(args.dirs, metrics=args.metrics.split(",") if args.metrics else None)
+    if args.out:
+        results._atomic(Path(args.out), lambda t: table.to_csv(t, index=False))
+    print(results.compare_markdown(table))
+    return 0
+
+
 def register_cli(subparsers) -> None:
     """Add the ``sweep`` and ``report`` commands to an ``argparse`` subparsers object."""
     p = subparsers.add_parser("sweep", help="run a parameter sweep (default: the built-in small sweep)")
@@ -57,6 +70,14 @@ def register_cli(subparsers) -> None:
     p.add_argument("--chunk", type=int, default=None, help="worlds per chunk (default: from a memory estimate)")
     p.add_argument("--record", default=None, metavar="W,...", help="extra world indices to record with rerun")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--set",
+        action="append",
+        metavar="KEY=VALUE",
+        help="set a key of the sweep file before it is validated, VALUE in TOML syntax (repeatable), "
+        "e.g. --set sweep.buildings=4 --set mission.classifier=truth_mask",
+    )
+    p.add_argument("--no-recording", action="store_true", help="write no recording.rrd (no re-flight)")
     p.add_argument(
         "--fly-only",
         action="store_true",
@@ -75,3 +96,10 @@ def register_cli(subparsers) -> None:
     r = subparsers.add_parser("report", help="re-make summary.csv and plots from a sweep directory")
     r.add_argument("dir", help="sweep output directory")
     r.set_defaults(func=cmd_report)
+    c = subparsers.add_parser(
+        "compare", help="sweeps flown on the same worlds side by side, with paired differences to the first"
+    )
+    c.add_argument("dirs", nargs="+", help="sweep output directories (the first is the reference)")
+    c.add_argument("--metrics", default=None, help="comma-separated metric columns (default: a headline set)")
+    c.add_argument("--out", default=None, help="also write the table as CSV here")
+    c.set_defaults(func=cmd_compare)

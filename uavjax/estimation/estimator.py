@@ -115,6 +115,10 @@ def estimator_step(
 
 # --------------------------------------------------------------------------- metrics
 
+#: Position NEES (3 dof) of an error on the filter's 3-sigma ellipsoid: the chi-square quantile of the
+#: probability a 1-D Gaussian lies within 3 sigma (0.9973), so a consistent filter is inside 99.73 %.
+NEES_POS_3SIGMA = 14.1564
+
 
 def true_ins_vector(sens: SensorsConfig, sstate: SensorState, pos_w, vel_w) -> jax.Array:
     """True value ``(10,)`` of the Kalman state from the truth and the sensor error state."""

@@ -83,6 +83,9 @@ def make_plots(
     paths = [p for p in (_plot_cdf(plt, df, axes, out, metric), _plot_rates(plt, df, axes, out, seed)) if p]
     for a in axes:
         paths.append(_plot_vs_axis(plt, df, a, out, metric, seed))
+    paired = _plot_paired(plt, summary, axes, out)
+    if paired:
+        paths.append(paired)
     grid_axes = [a for a in axes if a.get("kind") == "grid"] if mode == "grid" else []
     for i in range(min(len(grid_axes), 4)):
         for j in range(i + 1, min(len(grid_axes), 4)):
@@ -192,6 +195,58 @@ def _plot_heatmap(plt, df, a: dict, b: dict, out: Path, metric: str) -> Path:
     fig.colorbar(im, ax=ax, label=f"mean {metric}")
     ax.set_title(f"mean {metric}", fontsize=9)
     return _save(plt, fig, out / f"heatmap_{pa}__{pb}.png")
+
+
+PAIRED_METRICS = (
+    "crack_err_m",
+    "loc_err_median_m",
+    "recall",
+    "false_alarms",
+    "coverage",
+    "mission_time_s",
+    "route_dev_rmse_m",
+    "est_pos_rmse_m",
+)
+
+
+def _plot_paired(plt, summary: pd.DataFrame, axes, out: Path, max_settings: int = 24) -> Path | None:
+    """Each setting's difference to the reference setting: paired CI (dark) vs unpaired CI (light)."""
+    if "diff_mean" not in summary.columns:
+        return None
+    paths = [a["path"] for a in axes]
+    ref = int(summary["ref_setting"].dropna().iloc[0])
+    mets = [m for m in PAIRED_METRICS if m in set(summary["metric"])]
+    rows = summary[(summary["setting"] != ref) & summary["metric"].isin(mets)]
+    sets = sorted(rows["setting"].unique())[:max_settings]
+    if not sets or not mets:
+        return None
+    ncol = min(4, len(mets))
+    nrow = -(-len(mets) // ncol)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 0.35 * len(sets) * nrow + 1.6 * nrow), squeeze=False)
+    label = {}
+    for _, r in summary[summary["metric"] == mets[0]].iterrows():
+        label[r["setting"]] = _label(r, paths) if paths else f"setting {r['setting']}"
+    for ax, m in zip(axs.flat, mets, strict=False):
+        g = rows[rows["metric"] == m].set_index("setting")
+        y = np.arange(len(sets))
+        for k, st in enumerate(sets):
+            if st not in g.index:
+                continue
+            r = g.loc[st]
+            ax.plot([r["diff_unpaired_lo"], r["diff_unpaired_hi"]], [k, k], color="tab:gray", lw=6, alpha=0.35)
+            ax.plot([r["diff_lo"], r["diff_hi"]], [k, k], color="tab:blue", lw=2.5)
+            ax.plot([r["diff_mean"]], [k], "o", color="tab:blue", ms=4)
+        ax.axvline(0.0, color="k", lw=0.8)
+        ax.set_yticks(y, [label.get(st, str(st)) for st in sets], fontsize=7)
+        ax.set_title(m, fontsize=9)
+        ax.grid(alpha=0.3, axis="x")
+    for ax in list(axs.flat)[len(mets) :]:
+        ax.axis("off")
+    fig.suptitle(
+        f"Difference to {label.get(ref, ref)} (same buildings, cracks, seeds): paired 95% CI (blue) vs unpaired (grey)",
+        fontsize=9,
+    )
+    return _save(plt, fig, out / "paired.png")
 
 
 def _plot_rates(plt, df, axes, out: Path, seed: int) -> Path:

@@ -5,7 +5,10 @@ Running (:func:`run_sweep`) writes into ``DIR``::
     manifest.json          config, expanded axes, versions, devices, chunk size, timings
     chunks/chunk_00000.npz one per finished chunk (written atomically; --resume skips them)
     results.parquet/.csv   one row per world
-    summary.csv            per setting and metric: mean, median, p95, bootstrap 95% CIs
+    cracks.parquet/.csv    one row per true crack of every world (matched or not, its error)
+    summary.csv            per setting and metric: mean, median, p95, bootstrap 95% CIs, worlds
+                           without a value, seeds and effective sample size, and the paired
+                           difference to the reference setting (``sweep.reference``)
     plots/*.png            see :mod:`uavjax.experiments.plots`
     recording.rrd          rerun recording of the best, median and worst worlds
 
@@ -340,7 +343,15 @@ def read_manifest(out_dir: str | Path) -> dict[str, Any]:
 
 
 def _clear_outputs(out: Path) -> None:
-    for name in ("results.parquet", "results.csv", "summary.csv", "recording.rrd", "manifest.json"):
+    for name in (
+        "results.parquet",
+        "results.csv",
+        "cracks.parquet",
+        "cracks.csv",
+        "summary.csv",
+        "recording.rrd",
+        "manifest.json",
+    ):
         (out / name).unlink(missing_ok=True)
     for sub in ("chunks", "plots"):
         if (out / sub).is_dir():
@@ -360,6 +371,7 @@ def run_sweep(
     make_plots: bool = True,
     recording: bool = True,
     fly_only: bool = False,
+    overrides: Sequence[tuple[str, Any]] = (),
 ):
     """Run a sweep file (``None``: the built-in default) into ``out_dir``.
 
@@ -382,6 +394,8 @@ def run_sweep(
       fly_only: fly and write the chunks, then stop (no tables, plots or recording, so no
         pandas/pyarrow/rerun needed: for a GPU machine without them; a later ``resume`` run
         elsewhere finds every chunk finished and writes the outputs).
+      overrides: ``(dotted key, value)`` pairs set in the sweep file before it is validated
+        (:func:`uavjax.experiments.sweepfile.load_sweep`; ``uavjax sweep --set``).
 
     Returns:
       The results table (``pandas.DataFrame``, one row per world); ``None`` with ``fly_only``.
@@ -389,7 +403,7 @@ def run_sweep(
     from tqdm.auto import tqdm
 
     t_start = time.perf_counter()
-    plan, sized = size_plan(load_sweep(path))
+    plan, sized = size_plan(load_sweep(path, overrides))
     out = Path(out_dir)
     record = _check_worlds(list(record), plan.n_worlds, "--record")
     devices = _local_devices()
@@ -419,6 +433,10 @@ def run_sweep(
 
     manifest = _manifest(plan, chunk, n_chunks, devices)
     manifest["sizing"] = sized
+    manifest["warnings"] = list(plan.warnings)
+    if pid == 0:
+        for line in plan.warnings:
+            log.warning("uavjax sweep: %s", line)
     if old is not None:
         manifest["started"] = old.get("started", manifest["started"])
         manifest["timings"] = old.get("timings", manifest["timings"])
@@ -492,7 +510,10 @@ def run_sweep(
     manifest["overflow"] = counts
     for line in sizing.overflow_warnings(counts, len(table)):
         log.warning("uavjax sweep: %s", line)
-    summary = results.summarize(table, [a.path for a in plan.axes], seed=plan.seed)
+    axis_paths = [a.path for a in plan.axes]
+    cracks = results.crack_table(table, axis_paths)
+    results.write_cracks(cracks, out)
+    summary = results.summarize(table, axis_paths, seed=plan.seed, reference=plan.reference, cracks=cracks)
     results.write_summary(summary, out)
     if make_plots:
         axes = [a.to_json() for a in plan.axes]

@@ -45,6 +45,7 @@ import itertools
 import json
 import math
 import platform
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -70,6 +71,8 @@ SWEEP_KEYS = (
     "axes",
     "rank_by",
     "record",
+    "reference",
+    "allow_inert",
 )
 MODES = ("grid", "random")
 BUILTIN = Path(__file__).with_name("default_sweep.toml")
@@ -111,6 +114,8 @@ class Plan:
     axes: list[Axis]
     settings: list[dict[str, float]]  # swept values of each setting
     setting_cfgs: list[Config]
+    reference: int = 0  # the setting paired differences are taken against
+    warnings: list[str] = dataclasses.field(default_factory=list)  # axes that can change only a few columns
 
     @property
     def worlds_per_setting(self) -> int:
@@ -152,6 +157,7 @@ class Plan:
             "samples": self.samples,
             "rank_by": self.rank_by,
             "record": list(self.record),
+            "reference": self.reference,
             "n_settings": len(self.settings),
             "n_worlds": self.n_worlds,
         }
@@ -350,7 +356,92 @@ def parse_sweep(raw: Mapping[str, Any], source: str = "<mapping>", text: str | N
     if not isinstance(rec, list) or not all(isinstance(w, int) and not isinstance(w, bool) for w in rec):
         raise ConfigError(f"sweep.record: expected a list of world indices, got {rec!r}")
     plan.record = tuple(_check_worlds(rec, plan.n_worlds, "sweep.record"))
+    plan.reference = _reference(sweep.get("reference", 0), settings)
+    plan.warnings = _check_inert(axes, setting_cfgs, sweep.get("allow_inert", []))
     return plan
+
+
+#: Filter settings that act only through one aiding sensor's update (else every update).
+_AIDED_BY = {
+    "r_baro_m": ("baro",),
+    "q_baro_bias_m_rthz": ("baro",),
+    "p0_baro_bias_m": ("baro",),
+    "baro_reset_after": ("baro",),
+    "r_range_m": ("range",),
+    "range_pointing_sigma_rad": ("range", "scan"),
+    "r_scan_m": ("scan",),
+    "scan_min_points": ("scan",),
+    "scan_inlier_frac": ("scan",),
+    "r_pad_m": ("pad",),
+    "r_pad_per_m": ("pad",),
+    "gps_cov_m2": ("gps",),
+    "gps_multipath_m": ("gps",),
+    "gps_multipath_scale_m": ("gps",),
+    "gps_reset_after": ("gps",),
+    "reset_vel_sigma_mps": ("gps",),
+}
+_ALL_AIDING = ("baro", "range", "gps", "pad", "scan")
+
+
+def inert_reason(path: str, cfg: Config) -> tuple[str, str] | None:
+    """Why axis ``path`` cannot change the flight in setting ``cfg``: ``(severity, message)`` or None.
+
+    ``"refuse"``: a Kalman-filter noise or gate setting whose updates are all switched off: the
+    state estimate (and so the flight, the captures and the localisation) does not depend on it;
+    only the covariance does (``nees_mean``). ``"warn"``: under ``mission.nav_source = "truth"``
+    the estimator and its sensors change only the estimate's own columns (``est_*``, ``nees_mean``).
+    """
+    parts = path.split(".")
+    if cfg.mission.nav_source == "truth" and parts[0] in ("estimation", "sensors"):
+        return "warn", 'mission.nav_source is "truth": it changes only the estimate\'s columns (est_*, nees_mean)'
+    if parts[0] != "estimation" or len(parts) != 2 or parts[1].startswith("use_"):
+        return None
+    needs = _AIDED_BY.get(parts[1], _ALL_AIDING)
+    if any(float(np.max(getattr(cfg.estimation, f"use_{s}"))) > 0 for s in needs):
+        return None
+    on = " / ".join(f"estimation.use_{s}" for s in needs)
+    return "refuse", (
+        f"only the Kalman filter's covariance depends on it with {on} = 0 (no update uses it): the estimate, the "
+        "flight and every metric but nees_mean are the same in each setting"
+    )
+
+
+def _check_inert(axes: list[Axis], setting_cfgs: list[Config], allow: Any) -> list[str]:
+    """Refuse (ConfigError) an axis that cannot act in any setting, unless ``sweep.allow_inert`` names it
+    (or is true); return the warnings (allowed inert axes, truth-navigation axes)."""
+    if not (isinstance(allow, bool) or (isinstance(allow, list) and all(isinstance(a, str) for a in allow))):
+        raise ConfigError(f"sweep.allow_inert: expected true or a list of axis paths, got {allow!r}")
+    warnings = []
+    for a in axes:
+        reasons = [inert_reason(a.path, c) for c in setting_cfgs]
+        if any(r is None for r in reasons):
+            continue
+        severity, msg = reasons[0]
+        if severity == "refuse" and not (allow is True or (isinstance(allow, list) and a.path in allow)):
+            raise ConfigError(
+                f"sweep.axes.{a.path}: cannot change the mission: {msg}. Switch an aiding sensor on, sweep the true "
+                f"sensor noise ([sensors]) instead, or add it to sweep.allow_inert for a filter-consistency study"
+            )
+        warnings.append(f"sweep.axes.{a.path}: {msg}")
+    return warnings
+
+
+def _reference(spec: Any, settings: list[dict[str, Any]]) -> int:
+    """``sweep.reference``: a setting index, or a table of swept values naming exactly one setting."""
+    if isinstance(spec, int) and not isinstance(spec, bool):
+        if not 0 <= spec < len(settings):
+            raise ConfigError(f"sweep.reference: setting {spec} is not in 0..{len(settings) - 1}")
+        return spec
+    if isinstance(spec, Mapping):
+        hits = [
+            i
+            for i, st in enumerate(settings)
+            if all(k in st and math.isclose(float(st[k]), float(v), rel_tol=1e-9) for k, v in spec.items())
+        ]
+        if len(hits) != 1:
+            raise ConfigError(f"sweep.reference: {dict(spec)!r} matches {len(hits)} settings, need exactly one")
+        return hits[0]
+    raise ConfigError(f"sweep.reference: expected a setting index or a table of swept values, got {spec!r}")
 
 
 def _check_worlds(worlds: Sequence[int], n_worlds: int, what: str) -> list[int]:
@@ -360,8 +451,27 @@ def _check_worlds(worlds: Sequence[int], n_worlds: int, what: str) -> list[int]:
     return list(worlds)
 
 
-def load_sweep(path: str | Path | None = None) -> Plan:
-    """Read, validate and expand a sweep file (``None``: the built-in default)."""
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"dotted.key=VALUE"`` (VALUE in TOML syntax: ``4``, ``0.5``, ``"truth"``, ``[1, 2]``) -> ``(key, value)``."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not p for p in key.split(".")):
+        raise ConfigError(f"--set: expected dotted.key=VALUE, got {text!r}")
+    try:
+        return key, tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        # A bare word is a string (so --set mission.nav_source=truth works without quotes).
+        if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_\-]*", value.strip()):
+            return key, value.strip()
+        raise ConfigError(f"--set {key}: {value!r} is not a TOML value") from None
+
+
+def load_sweep(path: str | Path | None = None, overrides: Sequence[tuple[str, Any]] = ()) -> Plan:
+    """Read, validate and expand a sweep file (``None``: the built-in default).
+
+    ``overrides``: ``(dotted key, value)`` pairs set in the parsed file before validation (e.g.
+    ``("sweep.buildings", 4)``: the same sweep on fewer worlds); they enter the plan's fingerprint.
+    """
     path = BUILTIN if path is None else Path(path)
     try:
         text = path.read_text()
@@ -371,6 +481,10 @@ def load_sweep(path: str | Path | None = None) -> Plan:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: invalid TOML: {e}") from None
+    for key, value in overrides:
+        _set_path(raw, key, value)
+    if overrides:
+        text += "\n# --set " + " ".join(f"{k}={v!r}" for k, v in overrides)
     try:
         return parse_sweep(raw, str(path), text)
     except ConfigError as e:

@@ -554,15 +554,15 @@ def route_deviation_m(pos_w, valid, route_pos_w, route_mask) -> jax.Array:
 
 
 def deviation_summary(pos_w, valid, route_pos_w, route_mask):
-    """``(max, mean)`` m of :func:`route_deviation_m` over the valid samples."""
+    """``(max, mean, rms)`` m of :func:`route_deviation_m` over the valid samples."""
     d = route_deviation_m(pos_w, valid, route_pos_w, route_mask)
     n = jnp.maximum(jnp.sum(valid), 1)
-    return jnp.max(d), jnp.sum(d) / n
+    return jnp.max(d), jnp.sum(d) / n, jnp.sqrt(jnp.sum(d * d) / n)
 
 
 @jax.jit
 def deviation_summary_batch(pos_w, valid, route_pos_w, route_mask):
-    """:func:`deviation_summary` of every world ``(W, ...)``: ``(max (W,), mean (W,))`` m.
+    """:func:`deviation_summary` of every world ``(W, ...)``: ``(max (W,), mean (W,), rms (W,))`` m.
 
     A few worlds at a time (``lax.map``): the samples-by-segments distance matrix of all worlds at
     once is W x T x N floats (28 GiB for 512 worlds of the default mission).

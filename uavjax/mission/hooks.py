@@ -73,6 +73,7 @@ def init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> Es
         err_sq_sum=z,
         err_max_m=z,
         nees_sum=z,
+        nees_in_3sigma=z,
         att_err_max_rad=z,
         n=z,
     )
@@ -113,6 +114,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
             err_sq_sum=b.err_sq_sum + err**2,
             err_max_m=jnp.maximum(b.err_max_m, err),
             nees_sum=b.nees_sum + nees,
+            nees_in_3sigma=b.nees_in_3sigma + (nees <= estimator.NEES_POS_3SIGMA).astype(b.n.dtype),
             att_err_max_rad=jnp.maximum(b.att_err_max_rad, att),
             n=b.n + 1,
         )

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import jax
 import numpy as np
 
@@ -43,6 +45,10 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     ):
         cols[k] = before[k]
         cols[f"{k}_revisit"] = after[k]
+    # Per crack slot (W, C): results columns crack_err_m[0..C-1] etc.; results.crack_table pools them.
+    cols["crack_matched"] = before["crack_matched"]
+    cols["crack_err_m"] = before["crack_err_m"]
+    cols["crack_err_revisit_m"] = after["crack_err_m"]
     method, other = cfg.localise.method, localise.other_method(cfg.localise.method)
     gate_o = _np(params.localise.other_gate_m)
     by_other = localise.match_metrics(_np(out.dist_fc_other), _np(out.fault_mask_other), cmask, gate_o)
@@ -64,9 +70,23 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
         cols["avoid_engagements"] = _np(av.avoid.engagements)
     tr = out.traj1
     r = out.routes
-    dev_max, dev_mean = avoid.deviation_summary_batch(tr.pos_w, tr.valid, r.pos_w, r.mask)
+    dev_max, dev_mean, dev_rms = avoid.deviation_summary_batch(tr.pos_w, tr.valid, r.pos_w, r.mask)
     cols["route_dev_max_m"] = _np(dev_max)
     cols["route_dev_mean_m"] = _np(dev_mean)
+    cols["route_dev_rmse_m"] = _np(dev_rms)
+    # Control quality over the whole mission (both flights), on the true body.
+    flying_s = _np(m.phase_time_s).sum(-1)
+    cols["tilt_max_deg"] = np.rad2deg(_np(m.tilt_max_rad))
+    cols["thrust_mean_n"] = _np(m.thrust_n_s) / np.maximum(flying_s, 1e-9)
+    cols["thrust_peak_n"] = _np(m.thrust_peak_n)
+    cols["rotor_thrust_peak_n"] = _np(m.rotor_peak_n)
+    n_hover = _np(m.hover_n)
+    cols["hover_waypoints"] = n_hover
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cols["overshoot_mean_m"] = np.where(n_hover > 0, _np(m.overshoot_sum_m) / n_hover, np.nan)
+        cols["settle_mean_s"] = np.where(n_hover > 0, _np(m.settle_sum_s) / n_hover, np.nan)
+    cols["overshoot_max_m"] = np.where(n_hover > 0, _np(m.overshoot_max_m), np.nan)
+    cols["settle_max_s"] = np.where(n_hover > 0, _np(m.settle_max_s), np.nan)
     t1 = _np(s1.metrics.done_time_s)
     # The fault-visit flight's clock goes on from the inspection flight's end (which ran idle up to one
     # slow tick after its done time): its flown time is its done time minus that start.
@@ -80,6 +100,7 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     cols["est_pos_rmse_m"] = np.sqrt(_np(b.err_sq_sum) / n)
     cols["est_pos_max_m"] = _np(b.err_max_m)
     cols["nees_mean"] = _np(b.nees_sum) / n
+    cols["est_in_3sigma_frac"] = _np(b.nees_in_3sigma) / n
     cols["att_err_max_deg"] = np.rad2deg(_np(b.att_err_max_rad))
     cols["est_resets"] = _np(b.est.ins.n_resets)
     s1_err = np.linalg.norm(_np(s1.est.est.pos_w) - _np(s1.data.qpos[:, :3]), axis=-1)
@@ -90,6 +111,14 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     for k, name in enumerate(phases.PHASE_NAMES):
         cols[f"time_{name}_s"] = _np(m.phase_time_s[:, k])
     cols["n_captures"] = _np(out.caps1.n)
+    # The believed pose each inspection capture was reported with vs the true one (localisation's input).
+    c = out.caps1
+    used = np.arange(c.mask.shape[-1])[None] < _np(c.n)[:, None]
+    cap_err = np.where(used, np.linalg.norm(_np(c.est_pos_w) - _np(c.true_pos_w), axis=-1), np.nan)
+    with warnings.catch_warnings():  # a world without captures: NaN, not a warning
+        warnings.simplefilter("ignore", RuntimeWarning)
+        cols["capture_pos_err_mean_m"] = np.nanmean(cap_err, axis=-1)
+        cols["capture_pos_err_max_m"] = np.nanmax(cap_err, axis=-1)
     # Overflow counters (sizing.OVERFLOW_COLUMNS): non-zero means data was dropped.
     cols["capture_overflow"] = _np(out.caps1.overflow)
     cols["route_overflow"] = _np(out.routes.overflow)

@@ -59,6 +59,7 @@ class EstBundle:
     err_sq_sum: jax.Array  # () sum of squared position errors, m^2
     err_max_m: jax.Array  # ()
     nees_sum: jax.Array  # () position NEES summed over ticks
+    nees_in_3sigma: jax.Array  # () ticks whose position error lay inside the filter's 3-sigma ellipsoid
     att_err_max_rad: jax.Array  # ()
     n: jax.Array  # () ticks
 

@@ -163,13 +163,17 @@ def match_metrics(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.nd
     """Per-world match metrics from batched distances ``(W, F, C)`` (host side, SciPy).
 
     Returns columns (W,): recall, precision, false_alarms, n_faults, n_matched,
-    loc_err_median_m, loc_err_p95_m, loc_err_max_m (NaN where undefined).
+    loc_err_median_m, loc_err_p95_m, loc_err_max_m (NaN where undefined); and per crack slot
+    (W, C): crack_err_m (the matched fault's distance; NaN when missed or no crack) and
+    crack_matched (1 matched, 0 missed, -1 no crack in the slot).
     """
-    w = dist_fc.shape[0]
+    w, n_c = dist_fc.shape[0], dist_fc.shape[2]
     out = {k: np.full(w, np.nan) for k in ("recall", "precision", "loc_err_median_m", "loc_err_p95_m", "loc_err_max_m")}
     out["false_alarms"] = np.zeros(w, np.int64)
     out["n_faults"] = np.zeros(w, np.int64)
     out["n_matched"] = np.zeros(w, np.int64)
+    out["crack_err_m"] = np.full((w, n_c), np.nan)
+    out["crack_matched"] = np.where(np.asarray(crack_mask, bool), 0, -1).astype(np.int64)
     gate = np.broadcast_to(np.asarray(gate_m, float), (w,))
     for i in range(w):
         fi = np.nonzero(fault_mask[i])[0]
@@ -183,6 +187,8 @@ def match_metrics(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.nd
             r, k = linear_sum_assignment(c)
             good = c[r, k] < big
             matched = cost[r[good], k[good]]
+            out["crack_err_m"][i, ci[k[good]]] = matched
+            out["crack_matched"][i, ci[k[good]]] = 1
         out["n_faults"][i] = nf
         out["n_matched"][i] = len(matched)
         out["false_alarms"][i] = nf - len(matched)

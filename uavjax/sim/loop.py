@@ -42,7 +42,6 @@ def init_state(mx: mjx.Model, home_w: jax.Array, physics: str = "mjx") -> SimSta
     else:
         d = mjx.make_data(mx)
         d = d.replace(qpos=d.qpos.at[0:3].set(start_w))
-    inf = jnp.array(jnp.inf)
     return SimState(
         data=d,
         ctrl=control.ControlState.zeros(),
@@ -51,15 +50,7 @@ def init_state(mx: mjx.Model, home_w: jax.Array, physics: str = "mjx") -> SimSta
         t_s=jnp.array(0.0),
         done=jnp.array(False),
         diverged=jnp.array(False),
-        metrics=Metrics(
-            path_length_m=jnp.array(0.0),
-            energy_j=jnp.array(0.0),
-            collisions=jnp.array(0, jnp.int32),
-            in_contact=jnp.array(False),
-            min_clearance_m=inf,
-            phase_time_s=jnp.zeros(6),
-            done_time_s=inf,
-        ),
+        metrics=Metrics.zeros(),
         tick=jnp.array(0, jnp.int32),
         acc_mean=jnp.zeros(6),
     )
@@ -229,7 +220,7 @@ def make_rollout(
         att_cmd, cst = control.velocity_loop(cc, cst, nav.vel_w, vel_sp, yaw_sp, dt_c)
 
         def phys(carry, _):
-            d, energy, contact_steps, acc_sum = carry
+            d, energy, contact_steps, acc_sum, thrust_n_s, thrust_peak, rotor_peak = carry
             dn = truth_nav(d)
             rot = _attitude_for_inner(truth.quat_wxyz, nav.quat_wxyz, dn.quat_wxyz)
             f = control.attitude_rate_control(cc, att_cmd, rot, dn.angvel_b)
@@ -239,10 +230,16 @@ def make_rollout(
             d, touch = step_body(mx, d, f, cc.drag_n_s_m)
             energy = energy + airframe.rotor_power_w(d.act) * dt
             contact_steps = contact_steps | touch
-            return (d, energy, contact_steps, acc_sum + d.qacc[0:6]), None
+            total = jnp.sum(d.act)
+            thrust_n_s, thrust_peak = thrust_n_s + total * dt, jnp.maximum(thrust_peak, total)
+            rotor_peak = jnp.maximum(rotor_peak, jnp.max(d.act))
+            return (d, energy, contact_steps, acc_sum + d.qacc[0:6], thrust_n_s, thrust_peak, rotor_peak), None
 
-        carry0 = (d0, s.metrics.energy_j, jnp.array(False), jnp.zeros(6))
-        (d1, energy, touching, acc_sum), _ = jax.lax.scan(phys, carry0, None, sim.n_sub)
+        m = s.metrics
+        carry0 = (d0, m.energy_j, jnp.array(False), jnp.zeros(6), m.thrust_n_s, m.thrust_peak_n, m.rotor_peak_n)
+        (d1, energy, touching, acc_sum, thrust_n_s, thrust_peak, rotor_peak), _ = jax.lax.scan(
+            phys, carry0, None, sim.n_sub
+        )
 
         p1 = d1.qpos[0:3]
         bad = ~_finite_tree((d1.qpos, d1.qvel, d1.act))
@@ -254,9 +251,25 @@ def make_rollout(
         diverged = s.diverged | bad
         keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(diverged, b, a), new, old)  # noqa: E731
         d1 = keep(d1, d0)
-        m = s.metrics
         phase = wps.phase[i]
         clear = clearance_m(mx, d1.qpos[0:3], n_boxes, n_obs_cyls)
+        flying = ~(done | diverged)
+        tilt = jnp.arccos(jnp.clip(rotation.quat_to_rotmat(d1.qpos[3:7])[2, 2], -1.0, 1.0))
+        # Hover waypoint response of the controller, on the position it flies on (the estimate, or
+        # the truth): overshoot along the approach from the previous waypoint, settling from the
+        # first entry into the hover radius to the last exit. (Flown on the estimate, the true body's
+        # error adds the estimation error: route_dev_* and est_pos_* measure those.)
+        approach = wps.pos_w[i] - wps.pos_w[jnp.maximum(i - 1, 0)]
+        u = approach / jnp.maximum(jnp.linalg.norm(approach), 1e-6)
+        err_nav = nav.pos_w - wps.pos_w[i]
+        inside = jnp.linalg.norm(err_nav) < fc.hover_m
+        at_hover = hover & flying
+        wp_over = jnp.where(at_hover, jnp.maximum(m.wp_overshoot_m, jnp.dot(err_nav, u)), m.wp_overshoot_m)
+        wp_in = jnp.where(at_hover & inside, jnp.minimum(m.wp_in_s, s.t_s), m.wp_in_s)
+        wp_out = jnp.where(at_hover & ~inside & jnp.isfinite(wp_in), s.t_s, m.wp_out_s)
+        settle = jnp.where(jnp.isfinite(wp_in), jnp.maximum(wp_out - wp_in, 0.0), 0.0)
+        left = hover & complete & ~diverged
+        advanced = wp_idx != s.wp_idx
         metrics = Metrics(
             path_length_m=m.path_length_m + jnp.where(diverged, 0.0, jnp.linalg.norm(d1.qpos[0:3] - truth.pos_w)),
             energy_j=jnp.where(diverged, m.energy_j, energy),
@@ -265,6 +278,18 @@ def make_rollout(
             min_clearance_m=jnp.minimum(m.min_clearance_m, jnp.where(diverged, jnp.inf, clear)),
             phase_time_s=m.phase_time_s.at[phase].add(jnp.where(done | diverged, 0.0, dt_c)),
             done_time_s=jnp.where(done_now, s.t_s + dt_c, m.done_time_s),
+            tilt_max_rad=jnp.where(flying, jnp.maximum(m.tilt_max_rad, tilt), m.tilt_max_rad),
+            thrust_n_s=jnp.where(flying, thrust_n_s, m.thrust_n_s),
+            thrust_peak_n=jnp.where(flying, thrust_peak, m.thrust_peak_n),
+            rotor_peak_n=jnp.where(flying, rotor_peak, m.rotor_peak_n),
+            hover_n=m.hover_n + left.astype(jnp.int32),
+            overshoot_max_m=jnp.where(left, jnp.maximum(m.overshoot_max_m, wp_over), m.overshoot_max_m),
+            overshoot_sum_m=m.overshoot_sum_m + jnp.where(left, wp_over, 0.0),
+            settle_max_s=jnp.where(left, jnp.maximum(m.settle_max_s, settle), m.settle_max_s),
+            settle_sum_s=m.settle_sum_s + jnp.where(left, settle, 0.0),
+            wp_overshoot_m=jnp.where(advanced, 0.0, wp_over),
+            wp_in_s=jnp.where(advanced, jnp.inf, wp_in),
+            wp_out_s=jnp.where(advanced, -jnp.inf, wp_out),
         )
         return s.replace(
             data=d1,

@@ -142,6 +142,48 @@ class Metrics:
     min_clearance_m: jax.Array  # () hull surface to nearest building/obstacle geom
     phase_time_s: jax.Array  # (6,) time spent in each phase label
     done_time_s: jax.Array  # () time the last waypoint was reached (inf if never)
+    # Control quality while flying (not done, not diverged): tilt and thrust of the true body.
+    tilt_max_rad: jax.Array  # () peak tilt of the body z axis from the world z axis
+    thrust_n_s: jax.Array  # () integral of the total rotor thrust (mean thrust: over the flying time)
+    thrust_peak_n: jax.Array  # () peak total rotor thrust
+    rotor_peak_n: jax.Array  # () peak thrust of a single rotor
+    # Hover waypoints (fault viewpoints, court stops), on the position the controller flies on:
+    # overshoot past the waypoint along the approach and settling inside the hover radius, of the
+    # waypoint now targeted and summed over the completed ones.
+    hover_n: jax.Array  # () int32, hover waypoints completed
+    overshoot_max_m: jax.Array  # () peak overshoot over completed hover waypoints
+    overshoot_sum_m: jax.Array  # () sum of each completed waypoint's peak overshoot
+    settle_max_s: jax.Array  # () longest settling over completed hover waypoints
+    settle_sum_s: jax.Array  # () sum of settling times
+    wp_overshoot_m: jax.Array  # () peak overshoot at the current waypoint so far
+    wp_in_s: jax.Array  # () first time inside the hover radius of the current waypoint (inf: not yet)
+    wp_out_s: jax.Array  # () last time outside that radius after wp_in_s (-inf: never)
+
+    @classmethod
+    def zeros(cls) -> Metrics:
+        """Accumulators of a world that has not flown."""
+        inf, z = jnp.array(jnp.inf), jnp.array(0.0)
+        return cls(
+            path_length_m=z,
+            energy_j=z,
+            collisions=jnp.array(0, jnp.int32),
+            in_contact=jnp.array(False),
+            min_clearance_m=inf,
+            phase_time_s=jnp.zeros(6),
+            done_time_s=inf,
+            tilt_max_rad=z,
+            thrust_n_s=z,
+            thrust_peak_n=z,
+            rotor_peak_n=z,
+            hover_n=jnp.array(0, jnp.int32),
+            overshoot_max_m=z,
+            overshoot_sum_m=z,
+            settle_max_s=z,
+            settle_sum_s=z,
+            wp_overshoot_m=z,
+            wp_in_s=inf,
+            wp_out_s=-inf,
+        )
 
 
 @struct.dataclass

@@ -371,8 +371,11 @@ def test_route_deviation_matches_shapely_and_dense_sampling():
     line = shapely.LineString(route[:n_valid, :2])
     ref2 = np.array([line.distance(shapely.Point(p[:2])) for p in pts])
     np.testing.assert_allclose(dev2, ref2, atol=1e-4)
-    mx, mean = avoid.deviation_summary(jnp.asarray(pts), jnp.asarray(valid), jnp.asarray(route), jnp.asarray(mask))
-    np.testing.assert_allclose([float(mx), float(mean)], [ref3[valid].max(), ref3[valid].mean()], atol=2e-3)
+    mx, mean, rms = avoid.deviation_summary(jnp.asarray(pts), jnp.asarray(valid), jnp.asarray(route), jnp.asarray(mask))
+    ref_rms = np.sqrt(np.mean(ref3[valid] ** 2))
+    np.testing.assert_allclose(
+        [float(mx), float(mean), float(rms)], [ref3[valid].max(), ref3[valid].mean(), ref_rms], atol=2e-3
+    )
 
 
 # ----------------------------------------------------------------------------- the building vs the threshold
@@ -644,7 +647,7 @@ def _fly(scenes, routes, movers, acfg, lc=LIDAR_CL):
     rad = np.asarray(scenes.obs_cyl_radius_m[:, 0])
     dd = np.where(val, np.linalg.norm(pos[..., :2] - c[:, None, :2], axis=-1) - rad[:, None], np.inf)
     on_lap = tr.valid & (tr.phase == phases.INSPECT)  # (a done world falls through the contact-free floor)
-    dev_max, _ = avoid.deviation_summary_batch(tr.pos_w, on_lap, routes.pos_w, routes.mask)
+    dev_max, _, _ = avoid.deviation_summary_batch(tr.pos_w, on_lap, routes.pos_w, routes.mask)
     return dict(
         static_hit=mc < 0,
         mover_hit=np.asarray(st.avoid.mover_contacts) > 0,

@@ -1,0 +1,139 @@
+"""The shipped default in closed loop: the built-in default's configuration (flying on the aided
+estimate, the CNN classifying every capture, fault visits) through ``uavjax sweep``, on two of its
+buildings (4 worlds: 2 buildings x its 2 gains), with bounds derived from the filter, the camera and
+the airframe, then ``uavjax report`` over the outputs."""
+
+import math
+import re
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from uavjax.core.constants import GRAVITY_MPS2
+from uavjax.estimation.estimator import NEES_POS_3SIGMA
+from uavjax.experiments import recording, results, runner, schema, sweepfile
+from uavjax.vehicle import airframe
+
+
+@pytest.fixture(scope="module")
+def default_run(tmp_path_factory):
+    from uavjax.cli import main
+    from uavjax.perception.cnn import network
+
+    try:
+        network.load_model(None)
+    except FileNotFoundError as e:
+        pytest.skip(f"the default sweep uses the CNN: {e}")
+    tmp = tmp_path_factory.mktemp("default")
+    text = sweepfile.BUILTIN.read_text()
+    text, n = re.subn(r"(?m)^buildings = 1$", "buildings = 2", text)
+    assert n == 1, "the built-in default's [sweep] buildings line moved"
+    path = tmp / "default_2_buildings.toml"
+    path.write_text(text)
+    out = tmp / "out"
+    assert main.main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 0
+    plan = sweepfile.load_sweep(path)
+    assert plan.cfg.mission.nav_source == "estimate" and plan.cfg.mission.classifier == "cnn"
+    return plan, out, results.read_table(out)
+
+
+def test_every_world_flies_the_whole_mission_safely(default_run):
+    plan, _, t = default_run
+    assert len(t) == plan.n_worlds == 4
+    assert t["finished"].all() and not t["diverged"].any()
+    assert (t["collisions"] == 0).all()
+    # The avoidance law's safety stop keeps every return beyond stop_m (the hull is inside it).
+    assert (t["min_clearance_m"] > plan.cfg.avoid.stop_m).all(), t["min_clearance_m"]
+    # Landed within the pad's radius (the estimate lands it; the pad marker aids the landing).
+    assert (t["home_error_m"] < plan.cfg.follow.land_radius_m).all(), t["home_error_m"]
+    for c in ("capture_overflow", "route_overflow", "laps_capped", "visit_route_overflow"):
+        assert (t[c] == 0).all(), c
+
+
+def test_estimate_error_lies_within_the_filters_3_sigma_most_of_the_time(default_run):
+    """A consistent filter keeps the position error inside its 3-sigma ellipsoid (position NEES under
+    the 3-dof chi-square quantile of 0.9973) 99.7 % of the time. The aided filter is not that
+    consistent: it models neither the GPS multipath bias's correlation in time nor wrong scan
+    associations near corners, and is overconfident there (0.79-0.96 of the time inside on these
+    worlds). "Most of the time" is asserted as three quarters."""
+    from scipy.stats import chi2, norm
+
+    assert NEES_POS_3SIGMA == pytest.approx(chi2.ppf(norm.cdf(3) - norm.cdf(-3), 3), abs=1e-3)
+    _, _, t = default_run
+    assert (t["est_in_3sigma_frac"] >= 0.75).all(), t["est_in_3sigma_frac"]
+    assert (t["est_in_3sigma_frac"] <= 1.0).all()
+
+
+def test_localisation_error_follows_from_the_pose_error_and_the_tile_footprint(default_run):
+    """A detection is a tile centre back-projected onto the wall from the believed pose. With the
+    true pose it lies within half a tile diagonal (``tile_px`` x the ground sample distance at the
+    stand-off, x sqrt(2)/2) of a crack pixel in that tile; a believed position off by ``e`` moves it
+    by at most ``e (1 + tan(hfov/2))`` (the part along the wall plus the depth error seen at the
+    image edge). A fault averages its detections, so the median error over the matched cracks is
+    under that bound at the median world's mean capture error, and the bound is tighter than the
+    match gate (so the assertion says more than the matching does)."""
+    plan, out, t = default_run
+    cfg = plan.cfg
+    from uavjax.mission.hooks import tile_size
+    from uavjax.perception.cnn import network
+
+    half = math.radians(cfg.camera.hfov_deg) / 2
+    tile_px = tile_size(cfg, network.load_model(None))
+    gsd_m = 2 * cfg.route.buffer_m * math.tan(half) / cfg.camera.width_px
+    tile_half_diag_m = tile_px * gsd_m * math.sqrt(2) / 2
+    typical = (1 + math.tan(half)) * np.median(t["capture_pos_err_mean_m"]) + tile_half_diag_m
+    assert typical < cfg.localise.gate_m, typical
+    cracks = pd.read_csv(out / "cracks.csv")
+    hit = cracks[cracks["matched"]]
+    assert len(hit) >= 0.75 * len(cracks), "most cracks of the default worlds are found"
+    assert hit["err_m"].median() <= typical, (hit["err_m"].median(), typical)
+
+
+def test_control_metrics_follow_from_the_airframe(default_run):
+    """Over a mission that starts and ends at rest, the mean vertical thrust equals the weight, so
+    the mean thrust is the weight over the mean cos(tilt): between m g and m g / cos(peak tilt)."""
+    plan, _, t = default_run
+    weight_n = airframe.MASS_KG * GRAVITY_MPS2
+    cos_peak = np.cos(np.deg2rad(t["tilt_max_deg"]))
+    assert (t["thrust_mean_n"] > 0.97 * weight_n).all(), t["thrust_mean_n"]
+    assert (t["thrust_mean_n"] < weight_n / cos_peak).all(), (t["thrust_mean_n"], t["tilt_max_deg"])
+    assert (t["thrust_peak_n"] >= t["thrust_mean_n"]).all()
+    assert (t["rotor_thrust_peak_n"] <= t["thrust_peak_n"]).all()
+    assert (t["route_dev_rmse_m"] >= t["route_dev_mean_m"] - 1e-6).all()
+    assert (t["route_dev_rmse_m"] <= t["route_dev_max_m"] + 1e-6).all()
+    visited = t["hover_waypoints"] > 0  # fault viewpoints: the fault-visit flight flew
+    assert visited.any()
+    assert t.loc[visited, ["overshoot_mean_m", "settle_mean_s"]].notna().all().all()
+    assert (t.loc[visited, "overshoot_max_m"] >= t.loc[visited, "overshoot_mean_m"]).all()
+
+
+def test_outputs_summary_pairs_and_report(default_run):
+    """Every output of the sweep is there; the summary pairs the two gains world by world; ``uavjax
+    report`` re-makes the same summary from the saved tables."""
+    from uavjax.cli import main
+
+    plan, out, table = default_run
+    assert set(schema.METRICS) <= set(table.columns)
+    assert table["coverage"].between(0, 1).all()
+    m = runner.read_manifest(out)
+    assert m["status"] == "done" and m["warnings"] == []
+    s = pd.read_csv(out / "summary.csv")
+    assert set(s["control.pid.kp"]) == {0.5, 1.0}
+    row = s[(s["setting"] == 1) & (s["metric"] == "mission_time_s")].iloc[0]
+    assert row["ref_setting"] == 0 and row["diff_n"] == 2 and row["n_buildings"] == 2
+    d = table[table.setting == 1]["mission_time_s"].to_numpy() - table[table.setting == 0]["mission_time_s"].to_numpy()
+    assert row["diff_mean"] == pytest.approx(d.mean(), rel=1e-6)
+    pooled = s[(s["setting"] == 0) & (s["metric"] == "crack_err_m")].iloc[0]
+    assert pooled["n"] == (pd.read_csv(out / "cracks.csv")["setting"] == 0).sum()
+    pngs = sorted((out / "plots").glob("*.png"))
+    assert {"paired.png", "rates.png"} <= {p.name for p in pngs}
+    assert all(p.read_bytes()[:4] == b"\x89PNG" for p in pngs)
+    counts = recording.read_recording(out / "recording.rrd")
+    assert recording.has_blueprint(out / "recording.rrd")
+    for label, w in m["recorded"].items():
+        if label != "record":
+            assert any(f"{label}" in k and k.endswith(f"_w{w}/drone/true") for k in counts), (label, w)
+    (out / "summary.csv").unlink()
+    assert main.main(["report", str(out)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), s)
