@@ -141,3 +141,72 @@ def test_an_axis_that_cannot_act_is_refused_naming_it():
     assert "nav_source" in plan.warnings[0]
     with pytest.raises(ConfigError, match="allow_inert"):
         parse_sweep(_imu_only({"estimation.r_baro_m": [0.1, 1.0]}, allow_inert="yes"))
+
+
+def _sweep_dir(path, y, length=None):
+    """A one-setting sweep directory with the table columns compare_sweeps reads."""
+    n = len(y)
+    df = pd.DataFrame(
+        {
+            "world": np.arange(n),
+            "seed": 0,
+            "setting": 0,
+            "building": np.arange(n),
+            "crack_placement": 0,
+            "noise_seed": 0,
+            "building_length_m": np.arange(n, dtype=float) if length is None else length,
+            "building_width_m": 10.0,
+            "building_height_m": 5.0,
+            "recall": 1.0,
+            "mission_time_s": y,
+            "crack_matched[0]": 1,
+            "crack_err_m[0]": y / 100.0,
+        }
+    )
+    path.mkdir()
+    results.write_table(df, path)
+    return path
+
+
+def test_compare_pairs_sweeps_world_by_world_and_refuses_other_worlds(tmp_path):
+    rng = np.random.default_rng(0)
+    base = rng.normal(100.0, 30.0, 24)  # building-to-building spread
+    a = _sweep_dir(tmp_path / "a", base)
+    b = _sweep_dir(tmp_path / "b", base + 5.0 + rng.normal(0, 0.5, 24))
+    t = results.compare_sweeps([a, b], metrics=["mission_time_s", "crack_err_m", "recall"], n_boot=1000)
+    r = t[(t.sweep == "b") & (t.metric == "mission_time_s")].iloc[0]
+    assert r["diff_n"] == 24 and 4.5 < r["diff_lo"] < 5.0 < r["diff_hi"] < 5.5
+    assert r["diff_unpaired_lo"] < 0 < r["diff_unpaired_hi"]  # the spread hides it unpaired
+    c = t[(t.sweep == "b") & (t.metric == "crack_err_m")].iloc[0]
+    assert c["diff_mean"] == pytest.approx(0.05, abs=0.01) and c["recall_pooled"] == 1.0
+    assert np.isnan(t[(t.sweep == "a") & (t.metric == "mission_time_s")].iloc[0]["diff_mean"])
+    md = results.compare_markdown(t)
+    assert md.count("\n") == 4 and "| mission_time_s |" in md and "diff +" in md
+    other = _sweep_dir(tmp_path / "c", base, length=np.full(24, 99.0))
+    with pytest.raises(ValueError, match="not the same worlds"):
+        results.compare_sweeps([a, other])
+
+
+def test_set_overrides_parse_toml_values():
+    from uavjax.experiments.sweepfile import parse_override
+
+    assert parse_override("sweep.buildings=4") == ("sweep.buildings", 4)
+    assert parse_override("control.pid.kp = 0.5") == ("control.pid.kp", 0.5)
+    assert parse_override('mission.nav_source="truth"') == ("mission.nav_source", "truth")
+    assert parse_override("mission.nav_source=truth") == ("mission.nav_source", "truth")
+    assert parse_override("scene.length_m=[8.0, 12.0]") == ("scene.length_m", [8.0, 12.0])
+    with pytest.raises(ConfigError, match="--set"):
+        parse_override("sweep.buildings")
+    with pytest.raises(ConfigError, match="not a TOML value"):
+        parse_override("a.b=1 2")
+
+
+def test_overrides_change_the_plan_and_its_fingerprint():
+    from uavjax.experiments.sweepfile import load_sweep
+
+    base = load_sweep(None)
+    small = load_sweep(None, [("sweep.buildings", 3), ("mission.classifier", "truth_mask")])
+    assert small.n_worlds == 3 * base.n_worlds and small.cfg.mission.classifier == "truth_mask"
+    assert small.fingerprint() != base.fingerprint()
+    with pytest.raises(ConfigError, match="sweep.buildings"):
+        load_sweep(None, [("sweep.buildings", 0)])
