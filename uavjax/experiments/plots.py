@@ -225,7 +225,8 @@ def _plot_paired(plt, summary: pd.DataFrame, axes, out: Path, max_settings: int 
     fig, axs = plt.subplots(nrow, ncol, figsize=(3.4 * ncol, 0.35 * len(sets) * nrow + 1.6 * nrow), squeeze=False)
     label = {}
     for _, r in summary[summary["metric"] == mets[0]].iterrows():
-        label[r["setting"]] = _label(r, paths) if paths else f"setting {r['setting']}"
+        # Three or more swept values do not fit beside a panel: the setting index (summary.csv has them).
+        label[r["setting"]] = _label(r, paths) if 0 < len(paths) <= 2 else f"setting {r['setting']}"
     for ax, m in zip(axs.flat, mets, strict=False):
         g = rows[rows["metric"] == m].set_index("setting")
         y = np.arange(len(sets))

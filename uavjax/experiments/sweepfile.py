@@ -388,7 +388,7 @@ def inert_reason(path: str, cfg: Config) -> tuple[str, str] | None:
 
     ``"refuse"``: a Kalman-filter noise or gate setting whose updates are all switched off: the
     state estimate (and so the flight, the captures and the localisation) does not depend on it;
-    only the covariance does (``nees_mean``). ``"warn"``: under ``mission.nav_source = "truth"``
+    only the covariance does (``nees_mean``, ``est_in_3sigma_frac``). ``"warn"``: under ``mission.nav_source = "truth"``
     the estimator and its sensors change only the estimate's own columns (``est_*``, ``nees_mean``).
     """
     parts = path.split(".")
@@ -402,7 +402,7 @@ def inert_reason(path: str, cfg: Config) -> tuple[str, str] | None:
     on = " / ".join(f"estimation.use_{s}" for s in needs)
     return "refuse", (
         f"only the Kalman filter's covariance depends on it with {on} = 0 (no update uses it): the estimate, the "
-        "flight and every metric but nees_mean are the same in each setting"
+        "flight and every metric but the covariance's (nees_mean, est_in_3sigma_frac) are the same in each setting"
     )
 
 
