@@ -1,4 +1,5 @@
-"""Sweep results: the per-world table, grouped statistics with bootstrap CIs, the worlds to record."""
+"""Sweep results: the per-world and per-crack tables, grouped statistics with bootstrap and paired CIs,
+effective sample sizes, sweeps on the same worlds compared, the worlds to record."""
 
 from __future__ import annotations
 

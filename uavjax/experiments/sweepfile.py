@@ -12,6 +12,8 @@ by its own name, e.g. ``[control.pid] kp = 1.0``) and a ``[sweep]`` table::
     samples = 16             # settings drawn in random mode
     rank_by = "loc_err_median_m"   # picks the best / median / worst worlds to record
     record = [0, 5]          # more worlds to record (indices)
+    reference = 0            # setting the paired differences are taken to (or {"control.pid.kp" = 1.0})
+    allow_inert = []         # axes allowed although they can change only the covariance (see below)
 
     [sweep.axes]             # dotted paths of per-world fields
     "control.pid.kp" = [0.5, 1.0, 2.0]            # grid (or random choice) values
@@ -32,7 +34,9 @@ batch shape and partitioning; measured on CPU: <= 1e-5 relative over a 6 s
 flight, chaotic flights may amplify it).
 
 Everything is validated before anything runs; errors are
-:class:`uavjax.core.config.ConfigError` naming the dotted path.
+:class:`uavjax.core.config.ConfigError` naming the dotted path. That includes an axis that
+cannot change the mission in any setting (:func:`inert_reason`: a Kalman-filter noise or gate
+whose updates are all switched off), unless ``allow_inert`` names it.
 """
 
 from __future__ import annotations
