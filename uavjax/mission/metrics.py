@@ -74,7 +74,8 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     cols["route_dev_max_m"] = _np(dev_max)
     cols["route_dev_mean_m"] = _np(dev_mean)
     cols["route_dev_rmse_m"] = _np(dev_rms)
-    # Control quality over the whole mission (both flights), on the true body.
+    # Control quality over the whole mission (both flights): tilt and thrust of the true body, the
+    # hover-waypoint response on the position the controller flew on (sim.types.Metrics).
     flying_s = _np(m.phase_time_s).sum(-1)
     cols["tilt_max_deg"] = np.rad2deg(_np(m.tilt_max_rad))
     cols["thrust_mean_n"] = _np(m.thrust_n_s) / np.maximum(flying_s, 1e-9)
