@@ -13,13 +13,14 @@ import pytest
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.estimation.estimator import NEES_POS_3SIGMA
 from uavjax.experiments import recording, results, runner, schema, sweepfile
+from uavjax.mission.hooks import tile_size
+from uavjax.perception.cnn import network
 from uavjax.vehicle import airframe
 
 
 @pytest.fixture(scope="module")
 def default_run(tmp_path_factory):
     from uavjax.cli import main
-    from uavjax.perception.cnn import network
 
     try:
         network.load_model(None)
@@ -75,9 +76,6 @@ def test_localisation_error_follows_from_the_pose_error_and_the_tile_footprint(d
     match gate (so the assertion says more than the matching does)."""
     plan, out, t = default_run
     cfg = plan.cfg
-    from uavjax.mission.hooks import tile_size
-    from uavjax.perception.cnn import network
-
     half = math.radians(cfg.camera.hfov_deg) / 2
     tile_px = tile_size(cfg, network.load_model(None))
     gsd_m = 2 * cfg.route.buffer_m * math.tan(half) / cfg.camera.width_px

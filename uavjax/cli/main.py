@@ -10,16 +10,15 @@ from pathlib import Path
 
 import jax
 
-from uavjax.cli import bench, cnn, mission, sweep
+from uavjax.cli import bench, cnn, figure6, mission, sweep
 from uavjax.core.config import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uavjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    for mod in (sweep, mission, bench, cnn):
+    for mod in (sweep, mission, figure6, bench, cnn):
         mod.register_cli(sub)
-    mission.register_figure6_cli(sub)
     return p
 
 

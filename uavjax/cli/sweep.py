@@ -56,7 +56,7 @@ def cmd_compare(args) -> int:
     """``uavjax compare DIR_A DIR_B ...``: one table of sweeps flown on the same worlds, paired to the first."""
     table = results.compare_sweeps(args.dirs, metrics=args.metrics.split(",") if args.metrics else None)
     if args.out:
-        results._atomic(Path(args.out), lambda t: table.to_csv(t, index=False))
+        results.write_compare(table, args.out)
     print(results.compare_markdown(table))
     return 0
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from uavjax.experiments.plots import make_plots
-from uavjax.experiments.results import crack_table, read_table, summarize, write_cracks, write_summary
+from uavjax.experiments.results import read_table, write_statistics
 from uavjax.experiments.runner import read_manifest
 
 # --------------------------------------------------------------------------------------------------
@@ -20,12 +20,8 @@ def report(out_dir: str | Path) -> list[Path]:
     df = read_table(out)
     axes = manifest.get("axes", [])
     seed = int(manifest.get("seed", 0))
-    paths = [a["path"] for a in axes]
-    cracks = crack_table(df, paths)
-    write_cracks(cracks, out)
     reference = int(manifest.get("sweep", {}).get("reference", 0))
-    summary = summarize(df, paths, seed=seed, reference=reference, cracks=cracks)
-    written = [out / "cracks.parquet", out / "cracks.csv", write_summary(summary, out)]
+    summary, written = write_statistics(df, out, [a["path"] for a in axes], seed, reference)
     mode = manifest.get("sweep", {}).get("mode", "grid")
     written += make_plots(df, summary, axes, out / "plots", mode=mode, seed=seed)
     return written

@@ -305,7 +305,7 @@ def summarize(
     paired = has_pairs and len(settings) > 1
     by_key = df.set_index(list(PAIR_KEYS)) if paired else None
     ref_rows = by_key[by_key["setting"] == ref] if paired else None
-    crack_key = [*PAIR_KEYS, "crack"]
+    by_crack = cracks.set_index([*PAIR_KEYS, "crack"]) if paired and cracks is not None else None
     rows = []
     for gkey, g in groups:
         gkey = gkey if isinstance(gkey, tuple) else (gkey,)
@@ -323,6 +323,7 @@ def summarize(
             recall = float(gc["matched"].mean()) if len(gc) else math.nan
         elif "recall" in g:  # a table without per-crack columns: the mean of the worlds' recalls
             recall = float(np.nanmean(g["recall"].to_numpy(np.float64))) if g["recall"].notna().any() else math.nan
+        mine = by_key[by_key["setting"] == gid] if paired else None
         for j, m in enumerate(metrics):
             rng = np.random.default_rng(np.random.SeedSequence([seed, gid, j]))
             x = g[m].to_numpy(np.float64)
@@ -333,9 +334,8 @@ def summarize(
             row["ess"] = effective_sample_size(x, g["building"].to_numpy()) if "building" in g else math.nan
             row["recall_pooled"] = recall if m in ERROR_METRICS else math.nan
             if paired:
-                a = by_key.loc[by_key["setting"] == gid, m]
                 row["ref_setting"] = ref
-                row.update(_paired(a, ref_rows[m], rng, n_boot, ci) if gid != ref else _NO_DIFF)
+                row.update(_paired(mine[m], ref_rows[m], rng, n_boot, ci) if gid != ref else _NO_DIFF)
             rows.append(row)
         if gc is not None:
             rng = np.random.default_rng(np.random.SeedSequence([seed, gid, len(metrics)]))
@@ -349,9 +349,9 @@ def summarize(
             row["ess"] = effective_sample_size(gc["err_m"].to_numpy(np.float64), gc["building"].to_numpy())
             row["recall_pooled"] = recall
             if paired:
-                ck = cracks.set_index(crack_key)
                 row["ref_setting"] = ref
-                a, b = ck.loc[ck["setting"] == gid, "err_m"], ck.loc[ck["setting"] == ref, "err_m"]
+                a = by_crack.loc[by_crack["setting"] == gid, "err_m"]
+                b = by_crack.loc[by_crack["setting"] == ref, "err_m"]
                 row.update(_paired(a, b, rng, n_boot, ci) if gid != ref else _NO_DIFF)
             rows.append(row)
     return pd.DataFrame(rows)
@@ -361,6 +361,17 @@ def write_summary(summary: pd.DataFrame, out_dir: str | Path) -> Path:
     p = Path(out_dir) / "summary.csv"
     _atomic(p, lambda t: summary.to_csv(t, index=False))
     return p
+
+
+def write_statistics(
+    table: pd.DataFrame, out_dir: str | Path, axes: Sequence[str], seed: int, reference: int = 0
+) -> tuple[pd.DataFrame, list[Path]]:
+    """``cracks.parquet`` / ``.csv`` and ``summary.csv`` of a results table; ``(summary, written paths)``."""
+    out = Path(out_dir)
+    cracks = crack_table(table, axes)
+    write_cracks(cracks, out)
+    summary = summarize(table, axes, seed=seed, reference=reference, cracks=cracks)
+    return summary, [out / "cracks.parquet", out / "cracks.csv", write_summary(summary, out)]
 
 
 def pick_worlds(df: pd.DataFrame, metric: str = ERROR_METRIC) -> dict[str, int]:
@@ -445,6 +456,11 @@ def compare_sweeps(
             row.update(_paired(x, r, rng, n_boot, ci) if i > 0 and r is not None else _NO_DIFF)
             rows.append(row)
     return pd.DataFrame(rows)
+
+
+def write_compare(table: pd.DataFrame, path: str | Path) -> None:
+    """A :func:`compare_sweeps` table as CSV (written atomically)."""
+    _atomic(Path(path), lambda t: table.to_csv(t, index=False))
 
 
 def compare_markdown(table: pd.DataFrame) -> str:

@@ -510,11 +510,7 @@ def run_sweep(
     manifest["overflow"] = counts
     for line in sizing.overflow_warnings(counts, len(table)):
         log.warning("uavjax sweep: %s", line)
-    axis_paths = [a.path for a in plan.axes]
-    cracks = results.crack_table(table, axis_paths)
-    results.write_cracks(cracks, out)
-    summary = results.summarize(table, axis_paths, seed=plan.seed, reference=plan.reference, cracks=cracks)
-    results.write_summary(summary, out)
+    summary, _ = results.write_statistics(table, out, [a.path for a in plan.axes], plan.seed, plan.reference)
     if make_plots:
         axes = [a.to_json() for a in plan.axes]
         plots.make_plots(table, summary, axes, out / "plots", mode=plan.mode, seed=plan.seed)
