@@ -33,7 +33,7 @@ def default_run(tmp_path_factory):
     path = tmp / "default_2_buildings.toml"
     path.write_text(text)
     out = tmp / "out"
-    assert main.main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 0
+    assert main.main(["sweep", str(path), "--out", str(out), "--no-progress", "--save-images"]) == 0
     plan = sweepfile.load_sweep(path)
     assert plan.cfg.mission.nav_source == "estimate" and plan.cfg.mission.classifier == "cnn"
     return plan, out, results.read_table(out)
@@ -135,3 +135,50 @@ def test_outputs_summary_pairs_and_report(default_run):
     (out / "summary.csv").unlink()
     assert main.main(["report", str(out)]) == 0
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), s)
+
+
+def test_recording_and_image_log_show_what_the_drone_saw_and_believed(default_run):
+    """The recorded worlds' recording holds every capture's frame, the scans at the lidar rate and
+    the estimate's covariance; their image logs hold a PNG per capture, one CSV row each, and the
+    CSV's true pose and noise key re-render the PNG pixel for pixel."""
+    import cv2
+    import jax
+
+    from uavjax.experiments import imagelog
+    from uavjax.mission import pipeline
+
+    plan, out, table = default_run
+    cfg = plan.cfg
+    assert cfg.lidar.rate_hz == cfg.sim.record_hz  # the scan runs at every record tick
+    counts = recording.read_recording(out / "recording.rrd")
+    names = sorted({k.split("/")[1] for k in counts if k.count("/") > 1})
+    assert names
+    row_of = table.set_index("world")
+    for name in names:
+        w = int(name.rsplit("_w", 1)[1])
+        n_caps = int(row_of.loc[w, "n_captures"] + row_of.loc[w, "n_visit_captures"])
+        assert n_caps > 0
+        root = f"/{name}"
+        for ent in ("camera/true/image", "camera/true/tiles", "camera/true", "camera/est"):
+            assert counts[f"{root}/{ent}"] == n_caps, (name, ent)
+        ticks = counts[f"{root}/drone/true"]
+        assert counts[f"{root}/scan"] == ticks and counts[f"{root}/estimate/cov"] == ticks
+        assert counts[f"{root}/series/estimate/nees_pos"] == ticks
+        assert counts[f"{root}/events"] > 0 and (out / "facade_maps" / f"{name}.png").read_bytes()[:4] == b"\x89PNG"
+
+        log_dir = out / "images" / name
+        rows = pd.read_csv(log_dir / imagelog.CSV_NAME, dtype={"noise_key": str})
+        assert len(rows) == len(list(log_dir.glob("*.png"))) == n_caps
+        assert (rows["prob_repro_err"] < 1e-4).all(), rows["prob_repro_err"].max()
+
+    # Re-render two captures of the last world from the CSV alone.
+    params, scenes, keys = runner.world_inputs(plan, np.array([w]))
+    flown = jax.device_get(pipeline.Mission(cfg).flown_scenes(params, scenes, keys))
+    renderer = imagelog.Renderer(cfg)
+    p_w, s_w = imagelog.world_of(jax.device_get(params), 0), imagelog.world_of(flown, 0)
+    for _, r in rows.iloc[[0, -1]].iterrows():
+        pose = [np.float32(r[f"true_{a}"]) for a in ("x", "y", "z", "qw", "qx", "qy", "qz")]
+        vel = [np.float32(r[f"true_v{a}"]) for a in "xyz"]
+        img = renderer.render_pose(p_w, s_w, pose[:3], pose[3:], vel, imagelog.parse_key(r["noise_key"]))
+        png = cv2.imread(str(log_dir / r["image"]), cv2.IMREAD_UNCHANGED)
+        np.testing.assert_array_equal(imagelog.to_png_u8(img), png)

@@ -1,9 +1,13 @@
-"""``uavjax mission``: one world end to end, with its captures table and rerun recording."""
+"""``uavjax mission``: one world end to end, with its captures table, facade map and rerun recording.
+
+Writes to ``--out``: ``summary.json`` (the world's metrics), ``captures.csv`` (the paper's image
+log, :mod:`uavjax.experiments.imagelog`) and ``facade_map.png``; ``--save-images DIR`` adds a
+PNG per capture beside its CSV, ``--rerun FILE`` a recording.
+"""
 
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -12,55 +16,13 @@ import jax
 import numpy as np
 
 from uavjax.core.config import broadcast
-from uavjax.experiments import recording, sweepfile
+from uavjax.experiments import facademap, imagelog, recording, sweepfile
 from uavjax.mission import settings, sizing
 from uavjax.mission.pipeline import Mission
-from uavjax.mission.types import MissionOutput
 from uavjax.world.scene import sample_scenes
 
 
-def captures_csv(path: Path, out: MissionOutput, world: int = 0) -> None:
-    """The paper's capture log: image index, time, estimated pose, true pose, probability."""
-    c = jax.tree_util.tree_map(lambda x: np.asarray(x)[world], out.caps1)
-    with open(path, "w", newline="") as fh:
-        wr = csv.writer(fh)
-        wr.writerow(
-            [
-                "image",
-                "t_s",
-                "est_x",
-                "est_y",
-                "est_z",
-                "est_qw",
-                "est_qx",
-                "est_qy",
-                "est_qz",
-                "true_x",
-                "true_y",
-                "true_z",
-                "true_qw",
-                "true_qx",
-                "true_qy",
-                "true_qz",
-                "crack_prob",
-            ]
-        )
-        for i in range(int(c.n)):
-            wr.writerow(
-                [
-                    i,
-                    f"{c.t_s[i]:.2f}",
-                    *np.round(c.est_pos_w[i], 4),
-                    *np.round(c.est_quat[i], 5),
-                    *np.round(c.true_pos_w[i], 4),
-                    *np.round(c.true_quat[i], 5),
-                    f"{c.probs[i].max():.4f}",
-                ]
-            )
-
-
 def _mission_cmd(args) -> int:
-
     data = settings.load(args.config) if args.config else settings.load(sweepfile.BUILTIN)
     data = {k: v for k, v in data.items() if k != "sweep"}
     cfg = settings.from_mapping(data)
@@ -68,7 +30,8 @@ def _mission_cmd(args) -> int:
     scenes = sample_scenes(jax.random.key(args.seed), cfg.scene, 1)
     cfg, _ = sizing.fit(cfg, sizing.world_needs(cfg, broadcast(cfg, 1), scenes))
     params = broadcast(cfg, 1)
-    metrics, out = Mission(cfg).run_with_traces(params, scenes, jax.random.key(args.seed + 1))
+    mission = Mission(cfg, detail=bool(args.rerun))
+    metrics, out = mission.run_with_traces(params, scenes, jax.random.key(args.seed + 1))
     for line in sizing.overflow_warnings(sizing.overflow_counts(metrics), 1):
         print(f"warning: {line}", file=sys.stderr)
     outdir = Path(args.out)
@@ -80,9 +43,17 @@ def _mission_cmd(args) -> int:
     }
     summary["seed"] = args.seed
     (outdir / "summary.json").write_text(json.dumps(summary, indent=2))
-    captures_csv(outdir / "captures.csv", out)
+    # The paper's log: every capture re-rendered at its true pose (the frame the CNN saw).
+    renderer = imagelog.Renderer(cfg, mission.model)
+    params_w = imagelog.world_of(params, 0)
+    rows = imagelog.capture_rows(cfg, params_w, out, 0, renderer)
+    imagelog.write_image_log(outdir, rows, images=False)
+    if args.save_images:
+        imagelog.write_image_log(args.save_images, rows, images=True)
+    facademap.facade_map_for_world(outdir / "facade_map.png", cfg, params, out, 0)
     if args.rerun:
-        recording.record_mission(args.rerun, out, 0, metrics)
+        ctx = recording.world_context(cfg, params_w, renderer.tile_px)
+        recording.record_mission(args.rerun, out, 0, metrics, frames=rows, ctx=ctx)
     print(json.dumps(summary))
     return 0
 
@@ -94,5 +65,10 @@ def register_cli(sub) -> None:
     p.add_argument("--config", help="TOML mission config (default: the built-in default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True)
-    p.add_argument("--rerun", help="write a rerun recording to this .rrd file")
+    p.add_argument("--rerun", help="write a rerun recording to this .rrd file (with frames, scans, covariance)")
+    p.add_argument(
+        "--save-images",
+        metavar="DIR",
+        help="write every capture's frame (PNG) and captures.csv (poses, CNN verdict) to DIR",
+    )
     p.set_defaults(func=_mission_cmd)

@@ -34,10 +34,11 @@ def cmd_sweep(args) -> int:
         progress=not args.no_progress,
         fly_only=args.fly_only,
         recording=not args.no_recording,
+        save_images=args.save_images,
         overrides=[parse_override(t) for t in args.set or []],
     )
     if table is not None:
-        rec = "" if args.no_recording else ", recording.rrd"
+        rec = "" if args.no_recording else ", recording.rrd" + (", images/" if args.save_images else "")
         print(f"{len(table)} worlds -> {out}/results.parquet, cracks.parquet, summary.csv, plots/{rec}")
     elif args.fly_only:
         print(f"chunks -> {out}/chunks; `uavjax sweep FILE --out {out} --resume` writes the tables")
@@ -78,6 +79,11 @@ def register_cli(subparsers) -> None:
         "e.g. --set sweep.buildings=4 --set mission.classifier=truth_mask",
     )
     p.add_argument("--no-recording", action="store_true", help="write no recording.rrd (no re-flight)")
+    p.add_argument(
+        "--save-images",
+        action="store_true",
+        help="also write the recorded worlds' capture frames and captures.csv to images/<name>/",
+    )
     p.add_argument(
         "--fly-only",
         action="store_true",

@@ -10,7 +10,9 @@ Running (:func:`run_sweep`) writes into ``DIR``::
                            without a value, seeds and effective sample size, and the paired
                            difference to the reference setting (``sweep.reference``)
     plots/*.png            see :mod:`uavjax.experiments.plots`
-    recording.rrd          rerun recording of the best, median and worst worlds
+    recording.rrd          rerun recording of the best, median and worst worlds (and --record's)
+    facade_maps/<name>.png their facade maps (GSD per wall cell, cracks, faults)
+    images/<name>/         with --save-images: their capture frames (PNG) and captures.csv
 
 Each chunk is padded to the chunk size (a multiple of the local device
 count, so one compiled program serves every chunk), its world axis sharded
@@ -353,7 +355,7 @@ def _clear_outputs(out: Path) -> None:
         "manifest.json",
     ):
         (out / name).unlink(missing_ok=True)
-    for sub in ("chunks", "plots"):
+    for sub in ("chunks", "plots", "images", "facade_maps"):
         if (out / sub).is_dir():
             shutil.rmtree(out / sub)
 
@@ -372,6 +374,7 @@ def run_sweep(
     recording: bool = True,
     fly_only: bool = False,
     overrides: Sequence[tuple[str, Any]] = (),
+    save_images: bool = False,
 ):
     """Run a sweep file (``None``: the built-in default) into ``out_dir``.
 
@@ -390,7 +393,10 @@ def run_sweep(
       traces_fn: the same returning ``(columns, MissionOutput)`` (default: that Mission's
         ``run_with_traces``).
       make_plots: write the plots.
-      recording: write ``recording.rrd`` (re-flies the picked worlds with traces).
+      recording: write ``recording.rrd`` (the picked worlds with a detailed record and their
+        capture frames; re-flown unless the sweep is small enough to keep every world's traces).
+      save_images: also write the recorded worlds' image logs (``images/<name>/``: a PNG per
+        capture and ``captures.csv``, :mod:`uavjax.experiments.imagelog`).
       fly_only: fly and write the chunks, then stop (no tables, plots or recording, so no
         pandas/pyarrow/rerun needed: for a GPU machine without them; a later ``resume`` run
         elsewhere finds every chunk finished and writes the outputs).
@@ -444,8 +450,12 @@ def run_sweep(
     if pid == 0:
         _write_json(out / "manifest.json", manifest)
 
-    if fn is None and traces_fn is None:
-        mission = pipeline.Mission(plan.cfg)
+    # Small sweeps keep every world's traces, so the recording needs no second flight; their
+    # flights keep the detailed record the recording shows (nothing flown depends on it).
+    keep_traces = recording and plan.n_worlds <= RECORD_REUSE_MAX and (fn is None) == (traces_fn is None)
+    own_mission = fn is None and traces_fn is None
+    if own_mission:
+        mission = pipeline.Mission(plan.cfg, detail=keep_traces)
         fn, traces_fn = mission.run, mission.run_with_traces
     sp = _setting_params(plan)
     mine = [k for k in range(n_chunks) if k % n_proc == pid]
@@ -457,8 +467,6 @@ def run_sweep(
         else:
             todo.append((k, worlds))
     total = sum(len(w) for _, w in todo) + done_worlds
-    # Small sweeps keep every world's traces, so the recording needs no second flight.
-    keep_traces = recording and plan.n_worlds <= RECORD_REUSE_MAX and (fn is None) == (traces_fn is None)
     cached: list[tuple[np.ndarray, Any]] = []
     bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
     timings = manifest["timings"]
@@ -519,7 +527,9 @@ def run_sweep(
     picks = results.pick_worlds(table, plan.rank_by)
     t_rec = time.perf_counter()
     if recording:
-        _record(plan, table, picks, rec_worlds, out / "recording.rrd", traces_fn, chunk, cached)
+        if own_mission and not keep_traces:  # the re-flight keeps the detailed record (its own compile)
+            traces_fn = pipeline.Mission(plan.cfg, detail=True).run_with_traces
+        _record(plan, table, picks, rec_worlds, out, traces_fn, chunk, cached, sp, save_images, progress)
     t_end = time.perf_counter()
 
     steady = [c for c in timings["chunks"] if not c.get("compiles")]
@@ -553,14 +563,29 @@ def _concat(trees: list):
     return jax.tree_util.tree_map(cat, *trees)
 
 
-RECORD_REUSE_MAX = 64  # pad the recording batch to the chunk size up to this size (reuses its compile)
+RECORD_REUSE_MAX = 64  # sweeps up to this size keep every world's traces for the recording
 
 
 def _record(
-    plan: Plan, table, picks: dict[str, int], extra: list[int], path: Path, traces_fn, chunk: int, cached=()
+    plan: Plan,
+    table,
+    picks: dict[str, int],
+    extra: list[int],
+    out: Path,
+    traces_fn,
+    chunk: int,
+    cached=(),
+    setting_params=None,
+    save_images: bool = False,
+    progress: bool = False,
 ) -> None:
-    """Write the rerun recording of the picked worlds (their kept traces, else re-flown with traces)."""
-    from uavjax.experiments import recording  # needs rerun-sdk, which a --fly-only machine may lack
+    """Write ``out/recording.rrd`` of the picked worlds (their kept traces, else re-flown with traces),
+    with their capture frames, and their facade maps (``out/facade_maps/<name>.png``); with
+    ``save_images`` also their image logs (``out/images/<name>/``)."""
+    from tqdm.auto import tqdm
+
+    # Needs rerun-sdk and OpenCV, which a --fly-only machine may lack.
+    from uavjax.experiments import facademap, imagelog, recording
 
     labels: dict[int, list[str]] = {}
     for name, w in picks.items():
@@ -577,14 +602,28 @@ def _record(
         idx = np.asarray([pos[int(w)] for w in worlds])
         traces = jax.tree_util.tree_map(lambda x: x[idx] if np.ndim(x) else x, traces)
         metrics = None
-    elif chunk <= RECORD_REUSE_MAX:  # pieces of the chunk size: the sweep's compiled program serves
-        pieces = [
-            fly_worlds(plan, worlds[i : i + chunk], chunk, traces=True, fn=traces_fn)
-            for i in range(0, len(worlds), chunk)
-        ]
-        metrics, traces = (_concat([p[j] for p in pieces]) for j in (0, 1))
     else:
-        metrics, traces, _ = fly_worlds(plan, worlds, traces=True, fn=traces_fn)
+        metrics, traces, _ = fly_worlds(plan, worlds, traces=True, fn=traces_fn, setting_params=setting_params)
     rows = table.set_index("world").loc[worlds].reset_index()
     names = [f"{'_'.join(labels[int(w)])}_w{int(w)}" for w in worlds]
-    recording.record_sweep(path, traces, names, rows, rank_by=plan.rank_by, metrics=metrics)
+    params = jax.device_get(world_inputs(plan, worlds, setting_params)[0])
+    renderer = imagelog.Renderer(plan.cfg)
+    frames, contexts = [], []
+    for i, name in enumerate(tqdm(names, desc="capture frames", unit=" worlds", disable=not progress)):
+        p_w = imagelog.world_of(params, i)
+        frames.append(imagelog.capture_rows(plan.cfg, p_w, traces, i, renderer))
+        contexts.append(recording.world_context(plan.cfg, p_w, renderer.tile_px))
+        if save_images:
+            imagelog.write_image_log(out / "images" / name, frames[-1])
+        facademap.facade_map_for_world(out / "facade_maps" / f"{name}.png", plan.cfg, params, traces, i, title=name)
+    recording.record_sweep(
+        out / "recording.rrd",
+        traces,
+        names,
+        rows,
+        rank_by=plan.rank_by,
+        metrics=metrics,
+        frames=frames,
+        contexts=contexts,
+        progress=progress,
+    )

@@ -589,6 +589,7 @@ class ScanAvoidState:
     near_m: jax.Array  # () m, nearest return of the latest scan (inf before the first)
     scan_t_s: jax.Array  # () s, time of the latest scan
     closing_mps: jax.Array  # () m/s, smoothed rate of approach of the nearest return (> 0 closing in)
+    override_w: jax.Array  # (3,) m/s, the last control tick's change to the follower's velocity setpoint
 
     @classmethod
     def init(cls, key, n_beams: int, max_range_m, movers: Movers | None = None) -> ScanAvoidState:
@@ -598,6 +599,7 @@ class ScanAvoidState:
             near_m=jnp.array(jnp.inf),
             scan_t_s=jnp.array(0.0),
             closing_mps=jnp.array(0.0),
+            override_w=jnp.zeros(3),
             fresh=jnp.array(True),
             avoid=AvoidState.init(),
             t_s=jnp.array(0.0),
@@ -679,6 +681,6 @@ def make_hooks(lidar_cfg: LidarConfig, body_exclude: int, hull_radius_m: float =
                 mover_in_contact=touching,
                 mover_clearance_m=jnp.minimum(st.mover_clearance_m, clear),
             )
-        return vel, st.replace(avoid=a_st, t_s=t, fresh=jnp.array(False)), skip
+        return vel, st.replace(avoid=a_st, t_s=t, fresh=jnp.array(False), override_w=vel - vel_sp_w), skip
 
     return mid, avoid

@@ -5,7 +5,8 @@ least one capture: inside the pinhole frustum, facing the camera, not
 occluded by the building's boxes, and with a ground sampling distance
 ``GSD = range * pixel_angle / cos(incidence)`` at most ``max_gsd_m``, where
 ``pixel_angle = 2 tan(hfov / 2) / width_px`` (= 1 / focal length in px, so
-a head-on GSD equals ``uavjax.sensing.camera.gsd_m``).
+a head-on GSD equals ``uavjax.sensing.camera.gsd_m``). :func:`best_gsd` gives the
+sharpest GSD each cell got instead (the same visibility tests, no limit; for facade maps).
 
 Capture interval default: 2 s (the paper flies 10 s), i.e. a capture every
 4 m of lap at 2 m/s. With a GSD limit of 1.5x the head-on GSD at the stand-off
@@ -70,8 +71,12 @@ def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1
     )
 
 
-def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
-    """Grid points (G,) seen by one capture at ``cam (3,)`` with body yaw ``yaw``."""
+def _view(cam, yaw, grid, boxes, hfov, vfov, pitch):
+    """Geometry of grid points (G,) seen from one capture at ``cam (3,)`` with body yaw ``yaw``.
+
+    Returns ``rng (G,)`` m, ``cos_inc (G,)`` (cosine of the incidence angle) and ``visible (G,)``
+    bool: a valid cell inside the pinhole frustum, facing the camera, not occluded by the boxes.
+    """
     cy, sy, cp, sp = jnp.cos(yaw), jnp.sin(yaw), jnp.cos(pitch), jnp.sin(pitch)
     fwd = jnp.stack([cy * cp, sy * cp, -sp])
     left = jnp.stack([-sy, cy, 0.0 * cy])
@@ -81,7 +86,6 @@ def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
     frustum = (x > 1e-3) & (jnp.abs(y) <= x * jnp.tan(0.5 * hfov)) & (jnp.abs(z) <= x * jnp.tan(0.5 * vfov))
     rng = jnp.linalg.norm(r, axis=-1)
     cos_inc = -dot2(r, grid["normal_w"]) / jnp.maximum(rng, 1e-9)
-    sharp = (cos_inc > 1e-6) & (rng * pix <= max_gsd * cos_inc)
     center, half, bmask = boxes
     rs = jnp.where(jnp.abs(r) < 1e-12, 1e-12, r)[:, None, :]
     t1 = (center - half - cam)[None] / rs
@@ -90,7 +94,75 @@ def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
     tout = jnp.min(jnp.maximum(t1, t2), axis=-1)
     t_end = (1.0 - 0.01 / jnp.maximum(rng, 1e-3))[:, None]
     occluded = jnp.any(bmask & (tout > jnp.maximum(tin, 0.0)) & (tin < t_end), axis=-1)
-    return grid["mask"] & frustum & sharp & ~occluded
+    return rng, cos_inc, grid["mask"] & frustum & (cos_inc > 1e-6) & ~occluded
+
+
+def _seen_by(cam, yaw, grid, boxes, hfov, vfov, pitch, pix, max_gsd):
+    """Grid points (G,) seen by one capture at ``cam (3,)`` with body yaw ``yaw``."""
+    rng, cos_inc, visible = _view(cam, yaw, grid, boxes, hfov, vfov, pitch)
+    return visible & (rng * pix <= max_gsd * cos_inc)
+
+
+def _capture_chunks(cap_pos_w, cap_yaw_rad, cap_mask, chunk: int):
+    """Captures padded (masked off) to a multiple of ``chunk``: ``(n, chunk, 3)``, ``(n, chunk)``, ``(n, chunk)``."""
+    cap_pos_w = jnp.asarray(cap_pos_w, jnp.float32)
+    ncap = cap_pos_w.shape[0]
+    pad = (-ncap) % chunk
+    cpos = jnp.concatenate([cap_pos_w, jnp.zeros((pad, 3))]).reshape(-1, chunk, 3)
+    cyaw = jnp.concatenate([jnp.asarray(cap_yaw_rad, jnp.float32), jnp.zeros(pad)]).reshape(-1, chunk)
+    cmask = jnp.concatenate([jnp.asarray(cap_mask, bool), jnp.zeros(pad, bool)]).reshape(-1, chunk)
+    return cpos, cyaw, cmask
+
+
+def best_gsd(
+    scene: Scene,
+    cap_pos_w,
+    cap_yaw_rad,
+    cap_mask,
+    hfov_rad,
+    vfov_rad,
+    mount_pitch_rad,
+    width_px,
+    grid_m,
+    *,
+    max_points: int = 8192,
+    max_columns: int = 1024,
+    chunk: int = 4,
+) -> dict:
+    """Sharpest ground sampling distance any capture achieved on each wall cell.
+
+    A capture sees a cell as in :func:`coverage` (in the frustum, facing, not occluded) but with no
+    GSD limit; ``gsd_m <= max_gsd_m`` is then :func:`coverage`'s ``seen`` (up to rounding on the
+    limit: it tests ``range * pix <= max_gsd * cos(incidence)``).
+
+    Args:
+      scene: one world's scene.
+      cap_pos_w (T, 3) m, cap_yaw_rad (T,) rad, cap_mask (T,) bool: capture poses (TRUE poses).
+      hfov_rad, vfov_rad: camera fields of view; mount_pitch_rad: camera pitch (positive down).
+      width_px: image width, px (pixel angle ``2 tan(hfov/2) / width_px``). grid_m: wall grid cell size, m.
+      max_points, max_columns: static grid sizes (the grid's ``overflow`` says if they were too small).
+      chunk: captures per scan step.
+
+    Returns:
+      dict: ``grid`` (see :func:`wall_grid`) and ``gsd_m (G,)`` m/px, the smallest
+      ``range * pix / cos(incidence)`` over the captures that see the cell (+inf where none does,
+      and for padding cells).
+    """
+    grid = wall_grid(scene, grid_m, max_points, max_columns)
+    pix = 2.0 * jnp.tan(0.5 * hfov_rad) / width_px
+    boxes = (scene.box_center_w, scene.box_half_m, scene.box_mask)
+
+    def one(cam, yaw):
+        rng, cos_inc, visible = _view(cam, yaw, grid, boxes, hfov_rad, vfov_rad, mount_pitch_rad)
+        return jnp.where(visible, rng * pix / jnp.where(visible, cos_inc, 1.0), jnp.inf)
+
+    def body(best, xs):
+        pos, yaw, ok = xs
+        gsd = jnp.where(ok[:, None], jax.vmap(one)(pos, yaw), jnp.inf)
+        return jnp.minimum(best, jnp.min(gsd, axis=0)), None
+
+    gsd, _ = jax.lax.scan(body, jnp.full(max_points, jnp.inf), _capture_chunks(cap_pos_w, cap_yaw_rad, cap_mask, chunk))
+    return dict(grid=grid, gsd_m=gsd)
 
 
 def _reachable_columns(scene, grid, route_cfg, hfov, vfov, pitch, pix, max_gsd, n_samples: int, chunk: int):
@@ -191,12 +263,6 @@ def coverage(
     grid = wall_grid(scene, grid_m, max_points, max_columns)
     pix = 2.0 * jnp.tan(0.5 * hfov_rad) / width_px
     boxes = (scene.box_center_w, scene.box_half_m, scene.box_mask)
-    cap_pos_w = jnp.asarray(cap_pos_w, jnp.float32)
-    ncap = cap_pos_w.shape[0]
-    pad = (-ncap) % chunk
-    cpos = jnp.concatenate([cap_pos_w, jnp.zeros((pad, 3))]).reshape(-1, chunk, 3)
-    cyaw = jnp.concatenate([jnp.asarray(cap_yaw_rad, jnp.float32), jnp.zeros(pad)]).reshape(-1, chunk)
-    cmask = jnp.concatenate([jnp.asarray(cap_mask, bool), jnp.zeros(pad, bool)]).reshape(-1, chunk)
 
     def body(seen, xs):
         pos, yaw, ok = xs
@@ -205,7 +271,7 @@ def coverage(
         )
         return seen | jnp.any(vis & ok[:, None], axis=0), None
 
-    seen, _ = jax.lax.scan(body, jnp.zeros(max_points, bool), (cpos, cyaw, cmask))
+    seen, _ = jax.lax.scan(body, jnp.zeros(max_points, bool), _capture_chunks(cap_pos_w, cap_yaw_rad, cap_mask, chunk))
     area = grid["area_m2"]
     wall_area = jnp.sum(area)
     seen_area = jnp.sum(jnp.where(seen, area, 0.0))

@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from uavjax.estimation import estimator
+from uavjax.estimation.inertial import IDX_POS
 from uavjax.guidance import avoid, planning
 from uavjax.mission.types import Captures, EstBundle, MissionConfig
 from uavjax.perception.cnn import network
@@ -79,6 +80,30 @@ def init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> Es
     )
 
 
+def make_detector(cfg, model: network.CrackCNN | None):
+    """The capture's camera and classifier: ``see(params, scene, pos_w, quat_wxyz, vel_w, key)``.
+
+    One world (``params`` its config tree; the TRUE pose ``pos_w (3,)``, ``quat_wxyz (4,)``,
+    ``vel_w (3,)``; ``key`` the sensor noise) -> ``(image (H, W), crack_cov (H, W), probs (T,))``:
+    the rendered frame, its true crack coverage and the tile crack probabilities (the CNN's, or
+    for ``mission.classifier = "truth_mask"`` 0/1 from the mask). The flight keeps ``probs``; a
+    recording re-renders the frame with the same arguments.
+    """
+    mc: MissionConfig = cfg.mission
+    tile_px = tile_size(cfg, model)
+    gdef, state = network.split_model(model) if mc.classifier == "cnn" else (None, None)
+
+    def see(params, scene, pos_w, quat, vel_w, key):
+        image, crack_cov, _, _ = camera.render(params.camera, scene, pos_w, quat, vel_w, key)
+        if mc.classifier == "cnn":
+            return image, crack_cov, network.classify_tiles((gdef, state), image, tile_px).reshape(-1)
+        tiles = network.cut_tiles(crack_cov, tile_px)
+        frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
+        return image, crack_cov, (frac > params.mission.mask_tile_frac).astype(jnp.float32)
+
+    return see
+
+
 def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
 
@@ -88,8 +113,6 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     """
     mc: MissionConfig = cfg.mission
     dt_c = 1.0 / cfg.sim.ctrl_hz
-    tile_px = tile_size(cfg, model)
-    gdef, state = network.split_model(model) if mc.classifier == "cnn" else (None, None)
 
     def nav(params, b: EstBundle, d, tick, acc_mean):
         key, k = jax.random.split(b.key)
@@ -120,13 +143,10 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         )
         return nv, b
 
+    see = make_detector(cfg, model)
+
     def detect(params, scene, pos_w, quat, vel_w, key):
-        image, crack_cov, _, _ = camera.render(params.camera, scene, pos_w, quat, vel_w, key)
-        if mc.classifier == "cnn":
-            return network.classify_tiles((gdef, state), image, tile_px).reshape(-1)
-        tiles = network.cut_tiles(crack_cov, tile_px)
-        frac = jnp.mean(tiles, axis=(-1, -2)).reshape(-1)
-        return (frac > params.mission.mask_tile_frac).astype(jnp.float32)
+        return see(params, scene, pos_w, quat, vel_w, key)[2]
 
     def due_now(params, s: SimState, wps: Waypoints):
         """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""
@@ -147,7 +167,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
         return due, fault, key
 
-    def store(s: SimState, due, fault, probs):
+    def store(s: SimState, due, fault, probs, key):
         """One world's capture buffer with this tick's capture (where ``due`` and a slot is free)."""
         c: Captures = s.aux
         d = s.data
@@ -166,6 +186,8 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
             t_s=put(c.t_s, s.t_s),
             true_pos_w=put(c.true_pos_w, pos),
             true_quat=put(c.true_quat, d.qpos[3:7]),
+            true_vel_w=put(c.true_vel_w, d.qvel[0:3]),
+            render_key=put(c.render_key, jax.random.key_data(key)),
             est_pos_w=put(c.est_pos_w, est_pos),
             est_quat=put(c.est_quat, est_q),
             probs=put(c.probs, probs),
@@ -182,13 +204,43 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         d = s.data
         args = (params, s.aux.scene, d.qpos[:, 0:3], d.qpos[:, 3:7], d.qvel[:, 0:3], key)
         probs = detect_due(detect, args, due, s.aux.probs.shape[-1], mc.render_bucket)
-        return jax.vmap(store)(s, due, fault, probs)
+        return jax.vmap(store)(s, due, fault, probs, key)
+
+    def probe(params, s: SimState) -> dict:
+        """What a detailed record keeps of the estimator and the scanner at a record tick (one world)."""
+        b: EstBundle = s.est
+        ins = b.est.ins
+        d = s.data
+        x_true = estimator.true_ins_vector(params.sensors, b.sens, d.qpos[0:3], d.qvel[0:3])
+        rec = dict(
+            est_quat_wxyz=b.est.quat_wxyz,
+            est_vel_w=b.est.vel_w,
+            nav_pos_w=b.nav_pos_w,
+            pos_cov_m2=ins.P[IDX_POS, IDX_POS],
+            nees_pos=estimator.ins_nees(ins, x_true, "pos"),
+            nis=ins.nis,
+            n_accepted=ins.n_accepted,
+            n_rejected=ins.n_rejected,
+            n_resets=ins.n_resets,
+            n_captures=s.aux.n,
+        )
+        if s.avoid is not None:
+            st: avoid.ScanAvoidState = s.avoid
+            rec.update(
+                scan_m=st.ranges_m,
+                avoid_active=st.avoid.active,
+                avoid_case=st.avoid.case,
+                avoid_side=st.avoid.side,
+                avoid_override_w=st.override_w,
+                avoid_engagements=st.avoid.engagements,
+            )
+        return rec
 
     if cfg.avoid.law == "off":
-        return Hooks(nav=nav, slow=slow)
+        return Hooks(nav=nav, slow=slow, probe=probe)
     m_single, _ = airframe.build_model(0, 0, cfg.sim.dt_s)
     mid, avoid_fn = avoid.make_hooks(cfg.lidar, airframe.quad_body_id(m_single))
-    return Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn)
+    return Hooks(nav=nav, slow=slow, mid=mid, avoid=avoid_fn, probe=probe)
 
 
 def bucket_size(n_worlds: int, bucket: int = 0) -> int:

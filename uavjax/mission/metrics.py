@@ -112,6 +112,10 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     for k, name in enumerate(phases.PHASE_NAMES):
         cols[f"time_{name}_s"] = _np(m.phase_time_s[:, k])
     cols["n_captures"] = _np(out.caps1.n)
+    # A revisit capture fills its fault's slot (the last one at that viewpoint stays).
+    cols["n_visit_captures"] = (
+        _np(out.caps2.mask).sum(axis=-1) if out.caps2 is not None else np.zeros_like(cols["n_captures"])
+    )
     # The believed pose each inspection capture was reported with vs the true one (localisation's input).
     c = out.caps1
     used = np.arange(c.mask.shape[-1])[None] < _np(c.n)[:, None]

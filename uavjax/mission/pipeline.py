@@ -174,8 +174,11 @@ class Mission:
     per-world values come with each batch's ``params``.
     """
 
-    def __init__(self, cfg):
+    def __init__(self, cfg, detail: bool = False):
+        """``detail``: the flights keep a detailed record (``Trajectory.detail``: attitude estimate,
+        covariance, NIS, scans, rotor thrusts; for recordings of a few worlds, its own compile)."""
         self.cfg = cfg
+        self.detail = detail
         self.model = load_classifier(cfg)
         self.tile_px = tile_size(cfg, self.model)
         self.hooks = make_hooks(cfg, self.model)
@@ -195,8 +198,12 @@ class Mission:
 
     def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
         if self._flight is None:
-            self._flight = loop.Flight(self.cfg, worlds, self.hooks)
+            self._flight = loop.Flight(self.cfg, worlds, self.hooks, detail=self.detail)
         return self._flight(params, worlds, to_waypoints(route), state)
+
+    def flown_scenes(self, params, scenes: Scene, keys: jax.Array) -> Scene:
+        """The scenes as the batch flies them (obstacles placed around the planned routes), ``(W, ...)``."""
+        return self._plan(params, scenes, keys)[1]
 
     def simulate(self, params, scenes: Scene, keys: jax.Array) -> MissionOutput:
         """The batched mission up to the matching: planning, both flights, localisation, coverage."""

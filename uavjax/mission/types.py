@@ -73,6 +73,8 @@ class Captures:
     t_s: jax.Array  # (M,)
     true_pos_w: jax.Array  # (M, 3)
     true_quat: jax.Array  # (M, 4)
+    true_vel_w: jax.Array  # (M, 3) m/s (the render's motion blur)
+    render_key: jax.Array  # (M, K) uint32, key data of the render's sensor noise (re-rendering reproduces the frame)
     est_pos_w: jax.Array  # (M, 3)
     est_quat: jax.Array  # (M, 4)
     probs: jax.Array  # (M, T) tile crack probabilities
@@ -93,6 +95,8 @@ def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, re
         t_s=jnp.zeros(m),
         true_pos_w=jnp.zeros((m, 3)),
         true_quat=jnp.zeros((m, 4)).at[:, 0].set(1.0),
+        true_vel_w=jnp.zeros((m, 3)),
+        render_key=jnp.zeros((m,) + jax.eval_shape(lambda: jax.random.key_data(jax.random.key(0))).shape, jnp.uint32),
         est_pos_w=jnp.zeros((m, 3)),
         est_quat=jnp.zeros((m, 4)).at[:, 0].set(1.0),
         probs=jnp.zeros((m, n_tiles)),

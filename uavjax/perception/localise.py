@@ -159,6 +159,24 @@ def fault_crack_distances(scene: Scene, faults_w):
     return jnp.where(scene.crack_mask[None, :], d, jnp.inf)
 
 
+def match_pairs(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.ndarray, gate_m: float):
+    """One world's fault-to-crack assignment (host side, SciPy): distances ``(F, C)``, masks ``(F,)``, ``(C,)``.
+
+    Returns ``(fault (K,), crack (K,), dist_m (K,))``: the matched pairs (each within ``gate_m``) of
+    the assignment that minimises the summed distance.
+    """
+    fi = np.nonzero(fault_mask)[0]
+    ci = np.nonzero(crack_mask)[0]
+    if not (len(fi) and len(ci)):
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+    cost = dist_fc[np.ix_(fi, ci)]
+    big = 1e6
+    c = np.where(np.isfinite(cost) & (cost <= gate_m), cost, big)
+    r, k = linear_sum_assignment(c)
+    good = c[r, k] < big
+    return fi[r[good]], ci[k[good]], cost[r[good], k[good]]
+
+
 def match_metrics(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.ndarray, gate_m: np.ndarray) -> dict:
     """Per-world match metrics from batched distances ``(W, F, C)`` (host side, SciPy).
 
@@ -179,16 +197,9 @@ def match_metrics(dist_fc: np.ndarray, fault_mask: np.ndarray, crack_mask: np.nd
         fi = np.nonzero(fault_mask[i])[0]
         ci = np.nonzero(crack_mask[i])[0]
         nf, nc = len(fi), len(ci)
-        matched = np.zeros(0)
-        if nf and nc:
-            cost = dist_fc[i][np.ix_(fi, ci)]
-            big = 1e6
-            c = np.where(np.isfinite(cost) & (cost <= gate[i]), cost, big)
-            r, k = linear_sum_assignment(c)
-            good = c[r, k] < big
-            matched = cost[r[good], k[good]]
-            out["crack_err_m"][i, ci[k[good]]] = matched
-            out["crack_matched"][i, ci[k[good]]] = 1
+        _, kc, matched = match_pairs(dist_fc[i], fault_mask[i], crack_mask[i], gate[i])
+        out["crack_err_m"][i, kc] = matched
+        out["crack_matched"][i, kc] = 1
         out["n_faults"][i] = nf
         out["n_matched"][i] = len(matched)
         out["false_alarms"][i] = nf - len(matched)

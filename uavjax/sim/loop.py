@@ -141,7 +141,14 @@ def route_yaw(wps: Waypoints, i, pos_w, back: int = 3):
 
 
 def make_rollout(
-    cfg, hull_geom: int, quad_body: int, n_obs_boxes: int, n_obs_cyls: int, hooks: Hooks | None = None, mx_axes=None
+    cfg,
+    hull_geom: int,
+    quad_body: int,
+    n_obs_boxes: int,
+    n_obs_cyls: int,
+    hooks: Hooks | None = None,
+    mx_axes=None,
+    detail: bool = False,
 ):
     """Batched rollout ``(mx, params, wps, state) -> (state, Trajectory)`` over worlds (leading ``(W,)`` axis).
 
@@ -150,6 +157,10 @@ def make_rollout(
     axes of the per-world model ``mx`` (``Worlds.in_axes``; None: one model for every world).
     The slow-tick loop runs over the whole batch (its trip count is the slowest world's) and every
     world's control and physics steps are vmapped inside it; the slow hook sees the batch.
+
+    ``detail`` adds ``Trajectory.detail`` at every record tick: body rates, rotor thrusts, clearance,
+    the waypoint index and what ``hooks.probe`` returns (for recordings of a few worlds: it costs
+    memory per record tick and world, and nothing the flight computes depends on it).
     """
     hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
@@ -316,6 +327,18 @@ def make_rollout(
         d = s.data
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
         est_pos = d.qpos[0:3] if hooks.nav is None else s.est.est_pos_w
+        extra = None
+        if detail:
+            extra = dict(
+                angvel_b=d.qvel[3:6],
+                rotor_thrust_n=d.act,
+                clearance_m=clearance_m(mx, d.qpos[0:3], n_boxes, n_obs_cyls),
+                wp_idx=s.wp_idx,
+                done=s.done,
+                diverged=s.diverged,
+            )
+            if hooks.probe is not None:
+                extra.update(hooks.probe(params, s))
         row = Trajectory(
             t_s=s.t_s,
             pos_w=d.qpos[0:3],
@@ -325,6 +348,7 @@ def make_rollout(
             est_pos_w=est_pos,
             phase=wps.phase[i],
             valid=jnp.array(True),
+            detail=extra,
         )
         return s, row
 
@@ -339,6 +363,10 @@ def make_rollout(
         n_slow = sim.n_slow
         t_all = n_slow * n_rec
         w = state.t_s.shape[0]
+        extra0 = None
+        if detail:  # the detailed record's layout: one slow tick's rows (W, n_rec, ...) over the horizon
+            rows = jax.eval_shape(batched_tick, mx, params, wps, state, state.done, jnp.array(0))[1]
+            extra0 = jax.tree_util.tree_map(lambda r: jnp.zeros((w, t_all) + r.shape[2:], r.dtype), rows.detail)
         traj0 = Trajectory(
             t_s=jnp.zeros((w, t_all)),
             pos_w=jnp.zeros((w, t_all, 3)),
@@ -348,6 +376,7 @@ def make_rollout(
             est_pos_w=jnp.zeros((w, t_all, 3)),
             phase=jnp.zeros((w, t_all), jnp.int32),
             valid=jnp.zeros((w, t_all), bool),
+            detail=extra0,
         )
 
         def cond(c):
@@ -416,8 +445,9 @@ class Flight:
     chunk of a sweep share the compiled program.
     """
 
-    def __init__(self, cfg, worlds: Worlds, hooks: Hooks | None = None):
-        rollout = make_rollout(cfg, *worlds.ids, hooks=Hooks() if hooks is None else hooks, mx_axes=worlds.in_axes)
+    def __init__(self, cfg, worlds: Worlds, hooks: Hooks | None = None, detail: bool = False):
+        hooks = Hooks() if hooks is None else hooks
+        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, mx_axes=worlds.in_axes, detail=detail)
         self._fn = jax.jit(rollout)
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):

@@ -205,7 +205,7 @@ class SimState:
 
 @struct.dataclass
 class Trajectory:
-    """Downsampled record (one row per slow tick)."""
+    """Downsampled record (one row per record tick, ``sim.record_hz``)."""
 
     t_s: jax.Array  # (T,)
     pos_w: jax.Array  # (T, 3)
@@ -215,6 +215,7 @@ class Trajectory:
     est_pos_w: jax.Array  # (T, 3) position the drone believed (truth when flying on truth)
     phase: jax.Array  # (T,) int32
     valid: jax.Array  # (T,) bool (False after the loop stopped)
+    detail: Any = None  # dict of (T, ...) arrays: a detailed record (make_rollout(detail=True)), else None
 
 
 @struct.dataclass
@@ -234,6 +235,10 @@ class Hooks:
                                                              skip () bool: the pass-through target is blocked,
                                                              go on to the next waypoint
     mid(params, mx, d, state, key) -> state                  at every record tick (e.g. lidar)
+    probe(params, s: SimState) -> dict                      at every record tick of a detailed record
+                                                             (make_rollout(detail=True)): what the hooks'
+                                                             state holds worth recording (estimate,
+                                                             covariance, scan), one world
     slow(params, mx, s: SimState, wps, mx_axes) -> SimState  at every slow tick (e.g. camera capture), on the
                                                              whole batch: every argument has the leading (W,)
                                                              axis (mx: where mx_axes, its vmap axes, say so), so
@@ -244,6 +249,7 @@ class Hooks:
     avoid: Any = struct.field(pytree_node=False, default=None)
     mid: Any = struct.field(pytree_node=False, default=None)
     slow: Any = struct.field(pytree_node=False, default=None)
+    probe: Any = struct.field(pytree_node=False, default=None)
 
 
 @struct.dataclass

@@ -117,3 +117,110 @@ def test_short_or_empty_flights_still_record(tmp_path, n_valid):
     counts = recording.read_recording(path)
     assert counts["/world_0/building"] == 1
     assert counts.get("/world_0/drone/true", 0) == n_valid
+
+
+def _detailed(n_worlds=3, n_ticks=25, n_beams=9):
+    """The synthetic traces with a detailed record: scans, covariance, NIS and rejection counters."""
+    tr = _traces(n_worlds, n_ticks)
+    rng = np.random.default_rng(1)
+    rej = np.zeros((n_worlds, n_ticks, 5), np.int32)
+    rej[:, 5:8, 4] = [1, 2, 3]  # three scan rejections on consecutive ticks: one run
+    rej[:, 8:, 4] = 3
+    rej[:, 15:, 1] = 1  # one range rejection
+    detail = dict(
+        scan_m=rng.uniform(1.0, 12.0, (n_worlds, n_ticks, n_beams)).astype(np.float32),
+        pos_cov_m2=np.tile(np.diag([4.0, 1.0, 0.25]), (n_worlds, n_ticks, 1, 1)),
+        nees_pos=rng.uniform(0, 5, (n_worlds, n_ticks)),
+        nis=rng.uniform(0, 5, (n_worlds, n_ticks, 5)),
+        n_rejected=rej,
+        n_resets=np.zeros((n_worlds, n_ticks), np.int32),
+        est_quat_wxyz=np.tile([1.0, 0, 0, 0], (n_worlds, n_ticks, 1)),
+        angvel_b=np.zeros((n_worlds, n_ticks, 3)),
+        rotor_thrust_n=np.full((n_worlds, n_ticks, 4), 1.2),
+        clearance_m=np.full((n_worlds, n_ticks), 3.0),
+        avoid_active=np.zeros((n_worlds, n_ticks), bool),
+        avoid_engagements=np.zeros((n_worlds, n_ticks), np.int32),
+    )
+    tr = tr.replace(traj1=SimpleNamespace(**vars(tr.traj1), detail=detail))
+    # Fault 0 lies 0.3 m from crack 1; fault 1 is far from both.
+    crack = tr.scenes.crack_center_w
+    faults = np.array(tr.faults)
+    faults[:, 0] = crack[:, 1] + [0.3, 0.0, 0.0]
+    faults[:, 1] = crack[:, 0] + 50.0
+    dist = np.linalg.norm(faults[:, :, None] - crack[:, None], axis=-1)
+    return tr.replace(faults=faults, dist_fc=dist)
+
+
+def _ctx(n_beams=9):
+    return dict(
+        focal_px=100.0,
+        width_px=64,
+        height_px=48,
+        cam_from_body=np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]]),
+        tile_px=16,
+        tile_centers_px=np.stack(np.meshgrid(np.arange(4) * 16 + 8.0, np.arange(3) * 16 + 8.0), -1).reshape(-1, 2),
+        threshold=0.9,
+        beam_angles_rad=np.linspace(-2.3, 2.3, n_beams),
+        lidar_max_range_m=10.0,
+        avoid_threshold_m=3.0,
+        gate_m=2.0,
+    )
+
+
+def _frames(n=4):
+    rng = np.random.default_rng(2)
+    out = []
+    for i in range(n):
+        row = {f"{p}_{a}": 0.1 * i for p in ("true", "est") for a in "xyz"}
+        row.update({f"{p}_q{a}": float(a == "w") for p in ("true", "est") for a in "wxyz"})
+        probs = rng.uniform(0, 1, 12)
+        row.update(
+            image=f"capture_{i:04d}.png",
+            t_s=0.5 * (i + 1),
+            fault=-1 if i < n - 1 else 0,
+            crack_prob=f"{probs.max():.6f}",
+            crack_verdict=int(probs.max() > 0.9),
+            tiles_over=int((probs > 0.9).sum()),
+            _image=rng.uniform(0, 1, (48, 64)).astype(np.float32),
+            _crack_cov=(rng.uniform(0, 1, (48, 64)) > 0.95).astype(np.float32),
+            _probs=probs,
+        )
+        out.append(row)
+    return out
+
+
+def test_detailed_record_and_frames_are_logged(tmp_path):
+    """Frames (image, tiles, mask, both frustums) once per capture, scan and covariance once per
+    record tick, the rejection run as one event, and the matched fault's line to its crack."""
+    tr, frames = _detailed(), _frames()
+    path = tmp_path / "detail.rrd"
+    sent = recording.record_mission(path, tr, world=0, frames=frames, ctx=_ctx())
+    counts = recording.read_recording(path)
+    assert {k: v for k, v in counts.items() if k != "/__properties"} == sent
+    for ent in ("camera/true/image", "camera/true/tiles", "camera/true", "camera/est"):
+        assert counts[f"/world_0/{ent}"] == len(frames), ent
+    for ent in ("scan", "estimate/cov", "series/estimate/nees_pos", "series/estimate/nis/scan", "series/clearance_m"):
+        assert counts[f"/world_0/{ent}"] == 25, ent
+    by_entity = {}
+    for ch in RrdReader(str(path)).stream().to_chunks():
+        by_entity.setdefault(ch.entity_path, []).append(ch.to_record_batch())
+    texts = [x[0] for rb in by_entity["/world_0/events"] for x in rb.column("TextLog:text").to_pylist()]
+    assert sum("scan: 3 fix(es) rejected" in x for x in texts) == 1, texts
+    assert sum("range: 1 fix(es) rejected" in x for x in texts) == 1, texts
+    assert sum("re-imaged fault 0" in x for x in texts) == 1
+    labels = by_entity["/world_0/faults/matches"][0].column("LineStrips3D:labels").to_pylist()[0]
+    assert labels == ["fault 0 -> crack 1: 0.30 m"]
+    # Scan returns: only beams short of the maximum range, placed at range along the beam.
+    pts = by_entity["/world_0/scan"][0].column("Points3D:positions").to_pylist()
+    assert len(pts[0]) == int((tr.traj1.detail["scan_m"][0, 0] < 9.99).sum())
+
+
+def test_covariance_ellipsoids_follow_the_eigen_decomposition():
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.from_euler("zyx", [0.4, -0.2, 0.1])
+    cov = rot.as_matrix() @ np.diag([0.25, 1.0, 4.0]) @ rot.as_matrix().T
+    half, q = recording._cov_ellipsoids(cov[None])
+    np.testing.assert_allclose(half[0], 3.0 * np.sqrt([0.25, 1.0, 4.0]), rtol=1e-9)
+    r = Rotation.from_quat(q[0]).as_matrix()
+    np.testing.assert_allclose(r @ np.diag((half[0] / 3.0) ** 2) @ r.T, cov, atol=1e-9)
