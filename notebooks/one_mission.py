@@ -97,9 +97,47 @@ for a in axs:
 fig.tight_layout()
 
 # %% [markdown]
+# ## Facade map: which parts of the walls the captures saw, how sharply
+# The walls unrolled side by side (metres along the walls vs height), each wall cell coloured by
+# the sharpest ground sample distance any inspection capture achieved on it (grey: never seen),
+# the true cracks drawn and the reported faults marked (`uavjax.experiments.facademap`; `uavjax
+# mission` and the sweep's recorded worlds write the same picture).
+
+# %%
+from IPython.display import Image  # noqa: E402
+
+from uavjax.experiments import facademap, imagelog  # noqa: E402
+
+params = jax.device_get(runner.world_inputs(plan, np.array([WORLD]))[0])
+png = facademap.facade_map_for_world("facade_map.png", plan.cfg, params, traces, 0, title=f"world {WORLD}")
+display(Image(filename=str(png)))
+
+# %% [markdown]
+# ## What the camera saw
+# The first capture's frame, rendered again from its stored true pose and noise key (the frame the
+# CNN classified: the re-classified tile probabilities equal the flight's), with its tiles over the
+# detection threshold outlined.
+
+# %%
+renderer = imagelog.Renderer(plan.cfg)
+caps = imagelog.capture_rows(plan.cfg, imagelog.world_of(params, 0), traces, 0, renderer)
+print(f"{len(caps)} captures; largest re-classification difference {max(float(c['prob_repro_err']) for c in caps):.2g}")
+ctx = recording.world_context(plan.cfg, imagelog.world_of(params, 0), renderer.tile_px)
+if caps:
+    c = caps[0]
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ax.imshow(c["_image"], cmap="gray", vmin=0, vmax=1)
+    for (cx, cy), p in zip(ctx["tile_centers_px"], c["_probs"], strict=True):
+        if p > ctx["threshold"]:
+            half = ctx["tile_px"] / 2
+            ax.add_patch(plt.Rectangle((cx - half, cy - half), 2 * half, 2 * half, fill=False, color="r"))
+    ax.set_title(f"{c['image']} at t = {float(c['t_s']):.1f} s, max tile p {float(c['crack_prob']):.2f}")
+    ax.axis("off")
+
+# %% [markdown]
 # ## rerun recording (optional)
 
 # %%
 if RRD:
-    sent = recording.record_mission(RRD, traces, 0, metrics)
+    sent = recording.record_mission(RRD, traces, 0, metrics, frames=caps, ctx=ctx)
     print(f"wrote {RRD}: {len(sent)} entities")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import jupytext
@@ -108,3 +109,7 @@ def test_one_mission_runs(tmp_path, monkeypatch):
     assert "world 1 of" in text and "recorded ticks" in text
     counts = recording.read_recording(rrd)
     assert counts["/world_0/building"] == 1 and counts["/world_0/drone/true"] > 1
+    assert counts["/world_0/camera/true/image"] >= 1
+    diff = re.search(r"largest re-classification difference ([0-9.e+-]+)", text)
+    assert diff and float(diff.group(1)) < 1e-4, text
+    assert (tmp_path / "facade_map.png").read_bytes()[:4] == b"\x89PNG"

@@ -87,7 +87,7 @@ def _cmd_eval(args) -> int:
     if args.images:
         if not args.masks:
             raise SystemExit("cnn eval: --images needs --masks")
-        res = evaluate_real(model, args.images, args.masks, args.tile, args.threshold, args.max_images)
+        res = evaluate_real(model, args.images, args.masks, args.tile, args.threshold, args.max_images, progress=True)
     else:
         if args.tile and args.tile != model.tile_px:
             raise SystemExit(f"cnn eval: rendered evaluation uses the model's tile size ({model.tile_px})")

@@ -271,13 +271,16 @@ def sample_frames(key, n: int, cam: CameraConfig | None = None, standoff=(2.0, 6
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 
 
-def real_photo_tiles(images_dir, masks_dir, tile_px: int, model_tile_px: int, max_images: int | None = None):
+def real_photo_tiles(
+    images_dir, masks_dir, tile_px: int, model_tile_px: int, max_images: int | None = None, progress: bool = False
+):
     """Cut real photographs into labelled tiles (rule: see :func:`real_min_crack_px`).
 
     Returns ``(tiles (N, m, m) float32 in [0, 1] at the model's tile size, labels (N,) int (1/0),
-    n_ambiguous, n_images)``.
+    n_ambiguous, n_images)``; ``progress``: a tqdm bar over the photographs.
     """
     import cv2
+    from tqdm.auto import tqdm
 
     images_dir, masks_dir = Path(images_dir), Path(masks_dir)
     files = sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_EXTS)
@@ -285,7 +288,7 @@ def real_photo_tiles(images_dir, masks_dir, tile_px: int, model_tile_px: int, ma
         files = files[:max_images]
     min_px = real_min_crack_px(tile_px)
     tiles, labels, n_amb, n_img = [], [], 0, 0
-    for f in files:
+    for f in tqdm(files, desc=f"tiles of {images_dir.name}", unit=" photos", disable=not progress, file=sys.stderr):
         mpath = masks_dir / (f.stem + ".png")
         if not mpath.exists():
             print(f"warning: no mask for {f.name}, skipped", file=sys.stderr)

@@ -126,10 +126,11 @@ def evaluate_real(
     tile_px: int | None = None,
     threshold: float = 0.5,
     max_images: int | None = None,
+    progress: bool = False,
 ) -> dict:
-    """Metrics of the model on real photographs with masks."""
+    """Metrics of the model on real photographs with masks (``progress``: a bar over the photographs)."""
     t = model.tile_px if tile_px is None else int(tile_px)
-    tiles, labels, n_amb, n_img = real_photo_tiles(images_dir, masks_dir, t, model.tile_px, max_images)
+    tiles, labels, n_amb, n_img = real_photo_tiles(images_dir, masks_dir, t, model.tile_px, max_images, progress)
     probs = _predict_np(nnx.split(model), tiles)
     m = binary_metrics(labels, probs, threshold)
     m.update(source=str(images_dir), n_images=n_img, n_ambiguous=n_amb, tile_px=t, min_crack_px=real_min_crack_px(t))
