@@ -14,8 +14,8 @@ from uavjax.perception import localise
 from uavjax.sensing import camera
 from uavjax.world.scene import SHAPES, sample_scenes
 
-# CI flies 64 worlds (2-core budget); UAVJAX_TEST_WORLDS=256 for the full check.
-N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "64"))
+# CI flies 32 worlds (2-core budget: 64 took 474 s of the suite); UAVJAX_TEST_WORLDS=256 for a full check.
+N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "32"))
 N_EMPTY = 8
 SMALL = {
     "sim": {"max_time_s": 240.0},
