@@ -176,7 +176,9 @@ class Mission:
 
     def __init__(self, cfg, detail: bool = False):
         """``detail``: the flights keep a detailed record (``Trajectory.detail``: attitude estimate,
-        covariance, NIS, scans, rotor thrusts; for recordings of a few worlds, its own compile)."""
+        covariance, NIS, scans, rotor thrusts), ~1.3 kB per record tick and world with the default
+        271-beam scan (13 kB per second of ``sim.max_time_s`` at 10 Hz, per flight): for the few
+        worlds a recording shows. Its program is compiled apart from the plain one."""
         self.cfg = cfg
         self.detail = detail
         self.model = load_classifier(cfg)
