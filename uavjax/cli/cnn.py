@@ -8,6 +8,7 @@ import sys
 
 import jax
 
+from uavjax.perception.cnn import realdata
 from uavjax.perception.cnn.dataset import (
     LABEL_CLEAN_COV,
     LABEL_MIN_COV,
@@ -74,6 +75,9 @@ def _train_from_args(args) -> dict:
         widths=args.widths,
         hidden=args.hidden,
         brick_frac=args.brick_frac,
+        real_dir=args.real,
+        real_frac=args.real_frac,
+        real_cache=args.real_cache,
     )
 
 
@@ -140,6 +144,15 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
         help="share of brick worlds in the training tiles, 0..1 (default: the mission's mix, 25%%); "
         "the held-out test keeps the mission's mix",
     )
+    t.add_argument(
+        "--real",
+        default=None,
+        metavar="DIR",
+        help="mix real photographs into training: a folder laid out like real_cracks_train "
+        f"(deepcrack/, brickwork/, plaster_pavement/; e.g. ${realdata.ENV}); never the evaluation sets",
+    )
+    t.add_argument("--real-frac", type=_fraction, default=0.5, help="share of each batch from --real (default 0.5)")
+    t.add_argument("--real-cache", default=None, help="npz file to keep / reuse the tiles cut from --real")
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
     e = sp.add_parser(

@@ -82,7 +82,7 @@ def by_material(batch: TileBatch, probs: np.ndarray, threshold: float = 0.5) -> 
     return out
 
 
-def _predict_np(params, tiles: np.ndarray, batch: int = 512) -> np.ndarray:
+def predict_probs(params, tiles: np.ndarray, batch: int = 512) -> np.ndarray:
     """Probabilities for many tiles in fixed-size jitted batches (no recompiles)."""
     fn = _predict_jit()
     out = []
@@ -112,7 +112,7 @@ def evaluate_rendered_tiles(
     sampler = jax.jit(lambda k: sample_tiles(k, chunk, tile_px, augment=False, motion_blur=motion_blur))
     parts = [sampler(k) for k in jax.random.split(key, max(1, n // chunk))]
     batch = jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *parts)
-    probs = _predict_np(params, batch.tiles)
+    probs = predict_probs(params, batch.tiles)
     sel = batch.label >= 0
     m = binary_metrics(batch.label[sel], probs[sel])
     m["n_ambiguous"] = int((~sel).sum())
@@ -131,7 +131,7 @@ def evaluate_real(
     """Metrics of the model on real photographs with masks (``progress``: a bar over the photographs)."""
     t = model.tile_px if tile_px is None else int(tile_px)
     tiles, labels, n_amb, n_img = real_photo_tiles(images_dir, masks_dir, t, model.tile_px, max_images, progress)
-    probs = _predict_np(nnx.split(model), tiles)
+    probs = predict_probs(nnx.split(model), tiles)
     m = binary_metrics(labels, probs, threshold)
     m.update(source=str(images_dir), n_images=n_img, n_ambiguous=n_amb, tile_px=t, min_crack_px=real_min_crack_px(t))
     return m
@@ -163,7 +163,7 @@ def evaluate_frames(model: CrackCNN, key, n_frames: int = 32, threshold: float =
         standoff_m=np.zeros(len(cat(cs))),
         material=cat(mat),
     )
-    probs = _predict_np(nnx.split(model), batch.tiles)
+    probs = predict_probs(nnx.split(model), batch.tiles)
     sel = batch.label >= 0
     res = binary_metrics(batch.label[sel], probs[sel], threshold)
     res.update(source="rendered frames", n_frames=int(len(tiles) * chunk), n_ambiguous=int((~sel).sum()), tile_px=t)

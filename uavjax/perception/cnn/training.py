@@ -14,7 +14,7 @@ import optax
 from flax import nnx
 
 from uavjax.perception.cnn.dataset import TEST_SEED_OFFSET, augment_tiles, label_from_coverage, sample_tiles
-from uavjax.perception.cnn.evaluation import evaluate_rendered_tiles
+from uavjax.perception.cnn.evaluation import binary_metrics, evaluate_rendered_tiles, predict_probs
 from uavjax.perception.cnn.network import (
     HIDDEN,
     TILE_PX,
@@ -26,8 +26,37 @@ from uavjax.perception.cnn.network import (
     save_model,
     widen_model,
 )
+from uavjax.perception.cnn.realdata import RealTiles, choose_threshold, load_real_tiles
 
 # ----------------------------------------------------------------------------- training
+
+
+def augment_photos(key, tiles: jax.Array) -> jax.Array:
+    """:func:`augment_tiles` plus brightness (+-0.1) and contrast (x0.7..1.3 about the tile mean) jitter."""
+    k1, k2, k3 = jax.random.split(key, 3)
+    x = augment_tiles(k1, tiles)
+    n = x.shape[0]
+    mean = jnp.mean(x, axis=(1, 2), keepdims=True)
+    c = jax.random.uniform(k2, (n, 1, 1), minval=0.7, maxval=1.3)
+    b = jax.random.uniform(k3, (n, 1, 1), minval=-0.1, maxval=0.1)
+    return jnp.clip(mean + c * (x - mean) + b, 0.0, 1.0)
+
+
+def _real_tiles(real_dir, tile_px: int, seed: int, cache, progress: bool):
+    """The photographs' (train, val) tiles, from ``cache`` when it holds them."""
+    if cache is not None and Path(cache).exists():
+        with np.load(cache) as z:
+            parts = [
+                RealTiles(z[f"{s}_tiles"], z[f"{s}_label"], z[f"{s}_source"], z[f"{s}_photo"]) for s in ("train", "val")
+            ]
+            if int(z["tile_px"]) != tile_px:
+                raise ValueError(f"real_cache {cache} holds {int(z['tile_px'])} px tiles, not {tile_px}")
+        return tuple(parts)
+    tr, va = load_real_tiles(real_dir, tile_px, seed=seed, progress=progress)
+    if cache is not None:
+        arrays = {f"{s}_{f}": getattr(t, f) for s, t in (("train", tr), ("val", va)) for f in RealTiles.FIELDS}
+        np.savez(cache, tile_px=tile_px, **arrays)
+    return tr, va
 
 
 def _loss(params, graphdef, tiles, label):
@@ -64,6 +93,9 @@ def train(
     hidden: int | None = None,
     brick_frac: float | None = None,
     progress: bool = True,
+    real_dir: str | Path | None = None,
+    real_frac: float = 0.5,
+    real_cache: str | Path | None = None,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
 
@@ -82,6 +114,13 @@ def train(
     model keeps its sizes unless they are given larger, when it is widened (:func:`widen_model`).
     ``brick_frac`` sets the share of brick worlds in the training tiles (:func:`material_mix_keys`;
     ``None``: the mission's mix); the held-out test keeps the mission's mix.
+
+    ``real_dir`` (a folder laid out like ``real_cracks_train``, :mod:`realdata`) mixes real
+    photographs into every batch: ``real_frac`` of its tiles are drawn from the photographs'
+    training split (with brightness / contrast jitter on top of the rendered tiles'
+    augmentation), the rest rendered. After training the photographs' validation split gives the
+    threshold of best balanced accuracy, written into the weights' metadata (``val_real``) with the
+    validation metrics at 0.5 and at that threshold. ``real_cache``: an npz keeping the cut tiles.
     """
     from tqdm import tqdm
 
@@ -124,19 +163,39 @@ def train(
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
+    real_train = real_val = None
+    n_real = 0
+    if real_dir is not None:
+        if not 0.0 < real_frac <= 1.0:
+            raise ValueError(f"real_frac must be in (0, 1], got {real_frac}")
+        real_train, real_val = _real_tiles(real_dir, tile_px, seed, real_cache, progress)
+        n_real = max(1, round(batch * real_frac))
+    real = None if real_train is None else (jnp.asarray(real_train.tiles), jnp.asarray(real_train.label))
+
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
 
+    n_rendered = batch - n_real
+
     def one_step(carry, k, data):
         params, opt_state = carry
-        if data is None:
-            tb = sample_tiles(k, batch, tile_px, augment=True, brick_frac=brick_frac)
+        k, k_real = jax.random.split(k) if real is not None else (k, None)
+        if n_rendered == 0:
+            x, lab = jnp.zeros((0, tile_px, tile_px)), jnp.zeros((0,), jnp.int32)
+        elif data is None:
+            tb = sample_tiles(k, n_rendered, tile_px, augment=True, brick_frac=brick_frac)
             x, lab = tb.tiles, tb.label
         else:
             k1, k2 = jax.random.split(k)
-            idx = jax.random.randint(k1, (batch,), 0, data[1].shape[0])
+            idx = jax.random.randint(k1, (n_rendered,), 0, data[1].shape[0])
             x, lab = augment_tiles(k2, data[0][idx]), data[1][idx]
+        if real is not None:
+            k1, k2 = jax.random.split(k_real)
+            idx = jax.random.randint(k1, (n_real,), 0, real[1].shape[0])
+            xr = augment_photos(k2, real[0][idx])
+            x = jnp.concatenate([x, xr])
+            lab = jnp.concatenate([lab.astype(jnp.int32), real[1][idx].astype(jnp.int32)])
         (loss, (logits, w, y)), grads = jax.value_and_grad(_loss, has_aux=True)(params, graphdef, x, lab)
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
@@ -200,6 +259,17 @@ def train(
         tile_px,
         motion_blur=data is None,
     )
+    val_real = None
+    if real_val is not None and len(real_val):
+        p_val = predict_probs((graphdef, params), real_val.tiles)
+        chosen = choose_threshold(real_val.label, p_val)
+        val_real = dict(
+            n_tiles=len(real_val),
+            counts=real_val.counts(),
+            at_0_5=binary_metrics(real_val.label, p_val, 0.5),
+            threshold=chosen["threshold"],
+            at_threshold=binary_metrics(real_val.label, p_val, chosen["threshold"]),
+        )
     if dump_test is not None:
         stats = ("label", "cov_sum", "cov_peak", "width_px", "width_m", "gsd_m", "standoff_m")
         np.savez_compressed(dump_test, probs=probs, **{k: np.asarray(getattr(tb, k)) for k in stats})
@@ -221,6 +291,9 @@ def train(
         test_motion_blur=data is None,
         n_params=n_params(model),
         brick_frac=brick_frac,
+        real_frac=real_frac if real is not None else 0.0,
+        real_train=real_train.counts() if real_train is not None else None,
+        val_real=val_real,
     )
     if out is not None:
         save_model(model, out, meta)
