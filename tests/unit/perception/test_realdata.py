@@ -84,3 +84,30 @@ def test_threshold_maximises_balanced_accuracy():
     assert got["balanced_accuracy"] == pytest.approx(best)
     pred = prob > got["threshold"]
     assert 0.5 * (pred[label == 1].mean() + (~pred[label == 0]).mean()) == pytest.approx(best)
+
+
+def test_train_cli_mixes_real_photographs_and_writes_the_validation_threshold(tmp_path, capsys):
+    """A few CPU-mode steps with --real: half of each batch from the photographs' training split,
+    the threshold of best balanced accuracy on their validation split in the weights' metadata, the
+    cut tiles kept in --real-cache and read back from it."""
+    import json
+
+    from uavjax.cli import main
+    from uavjax.perception.cnn import network
+
+    real = tmp_path / "real"
+    _write_sets(real, np.random.default_rng(1))
+    out, cache = tmp_path / "w.npz", tmp_path / "real.npz"
+    args = ["cnn", "train", "--steps", "2", "--chunk", "1", "--batch", "8", "--data-tiles", "32", "--test-tiles", "32"]
+    args += ["--widths", "4,4,8,8", "--hidden", "8", "--real", str(real), "--real-frac", "0.5"]
+    args += ["--real-cache", str(cache), "--out", str(out), "--json"]
+    assert main.main(args) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["real_frac"] == 0.5 and res["real_train"]["deepcrack"]["crack"] > 0
+    v = network.model_meta(network.load_model(out))["val_real"]
+    assert 0.0 <= v["threshold"] <= 1.0 and v["at_threshold"]["threshold"] == v["threshold"]
+    assert v["n_tiles"] == v["at_0_5"]["n_crack"] + v["at_0_5"]["n_clean"] > 0
+    assert cache.exists()
+    assert main.main(args[:-5] + ["--real-cache", str(cache), "--out", str(tmp_path / "w2.npz"), "--json"]) == 0
+    again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert again["real_train"] == res["real_train"]

@@ -1,14 +1,15 @@
 """Real photographs for training the crack CNN: tiles from ``real_cracks_train`` (never the evaluation sets).
 
-The folder (``UAVJAX_REAL_CRACKS_TRAIN``, laid out like ``shared/data/real_cracks_train``) holds
-three sets, each read by its own rule, every tile grey (OpenCV ``BGR2GRAY``, as ``cnn eval``
-reads photographs) and resized with ``INTER_AREA`` to the model's tile size:
+The folder (by convention ``$UAVJAX_REAL_CRACKS_TRAIN``, laid out like
+``shared/data/real_cracks_train``) holds three sets, each read by its own rule, every tile grey
+(OpenCV ``BGR2GRAY``, as ``cnn eval`` reads photographs) and resized with ``INTER_AREA`` to the
+model's tile size:
 
 - ``deepcrack/`` (pixel masks): tiles of ``MASK_TILE_PX`` sizes cut on a grid and labelled as
   ``cnn eval`` labels photographs (crack: at least :func:`dataset.real_min_crack_px` mask pixels
-  at that tile size; clean: none; the rest left out). The mission's camera sees 8-30 mm/px; the
-  sizes span about 1.5-4x downsampling of the photograph, the range of crack widths in pixels
-  that the mission's tiles hold.
+  at that tile size; clean: none; the rest left out). The photographs' mm per pixel is not
+  known, so three scales are cut: 1.5, 2 and 3x downsampling to the 32 px model tile (the
+  evaluation cuts 64 px tiles: 2x).
 - ``brickwork/`` and ``plaster_pavement/`` (one label per patch): a crack patch gives its
   centred square crop (a crack anywhere in it stays inside); a clean patch also gives sub-crops of
   ``PATCH_SUBCROP_PX`` at its corners and centre, which are clean too: clean brick and plaster at
@@ -30,7 +31,6 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -70,12 +70,6 @@ class RealTiles:
             m = self.source == i
             out[name] = {"crack": int(np.sum(self.label[m] == 1)), "clean": int(np.sum(self.label[m] == 0))}
         return out
-
-
-def default_root() -> Path | None:
-    """The training photographs' folder from ``UAVJAX_REAL_CRACKS_TRAIN`` (None when unset or absent)."""
-    p = os.environ.get(ENV)
-    return Path(p) if p and Path(p).is_dir() else None
 
 
 def _is_val(set_name: str, image: str, val_frac: float) -> bool:
@@ -214,4 +208,4 @@ def choose_threshold(label: np.ndarray, prob: np.ndarray, weight: np.ndarray | N
     return dict(threshold=float(thr), balanced_accuracy=float(bal[i]), tpr=float(tp[i] / pos), fpr=float(fp[i] / neg))
 
 
-__all__ = ["ENV", "RealTiles", "choose_threshold", "default_root", "load_real_tiles"]
+__all__ = ["ENV", "RealTiles", "choose_threshold", "load_real_tiles"]
