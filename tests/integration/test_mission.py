@@ -14,7 +14,7 @@ from uavjax.perception import localise
 from uavjax.sensing import camera
 from uavjax.world.scene import SHAPES, sample_scenes
 
-# CI flies 32 worlds (2-core budget: 64 took 474 s of the suite); UAVJAX_TEST_WORLDS=256 for a full check.
+# 32 worlds keep the suite within the 2-core CI budget; UAVJAX_TEST_WORLDS=256 for a full check.
 N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "32"))
 N_EMPTY = 8
 SMALL = {

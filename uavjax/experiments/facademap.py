@@ -16,7 +16,6 @@ it (matplotlib, Agg), :func:`facade_map_for_world` does both for one world of a 
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import jax
@@ -25,6 +24,7 @@ import numpy as np
 
 from uavjax.core import rotation
 from uavjax.core.geometry import closest_on_polygon, wall_frames
+from uavjax.experiments.imagelog import world_of
 from uavjax.experiments.plots import _plt
 from uavjax.experiments.results import _atomic
 from uavjax.mission import coverage, hooks
@@ -35,6 +35,7 @@ _best_gsd = jax.jit(coverage.best_gsd, static_argnames=("max_points", "max_colum
 _crack_polylines = jax.jit(facade.crack_polyline_uv)
 _closest_on_walls = jax.jit(closest_on_polygon)
 _wall_frames = jax.jit(wall_frames)
+_grid_counts = jax.jit(coverage.grid_counts)
 
 
 def _pow2(n: int) -> int:
@@ -42,16 +43,11 @@ def _pow2(n: int) -> int:
 
 
 def _grid_sizes(scene_w: Scene, grid_m: float) -> tuple[int, int]:
-    """Static ``(max_points, max_columns)`` that hold the scene's wall grid.
-
-    A host estimate with a column per wall and a row to spare (float32 rounding of the ceil), rounded
-    up to a power of two so that worlds of similar size share a compiled :func:`best_gsd`.
-    """
-    xy = np.asarray(scene_w.fp_xy_w, np.float64)[np.asarray(scene_w.fp_mask, bool)]
-    length = np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=-1)
-    n_cols = int(np.sum(np.maximum(np.ceil(length[length > 1e-6] / grid_m), 1))) + len(xy)
-    n_rows = max(math.ceil(float(scene_w.height_m) / grid_m), 1) + 1
-    return _pow2(n_cols * n_rows), _pow2(n_cols)
+    """Static ``(max_points, max_columns)`` that hold the scene's wall grid (:func:`coverage.grid_counts`),
+    rounded up to a power of two so that worlds of similar size share a compiled :func:`best_gsd`."""
+    nu, nv = jax.device_get(_grid_counts(scene_w, np.float32(grid_m)))
+    n_cols = int(np.sum(nu))
+    return _pow2(n_cols * int(nv)), _pow2(n_cols)
 
 
 def facade_map(
@@ -289,7 +285,7 @@ def facade_map_for_world(path: str | Path, cfg, params, out, w: int, title: str 
       w: the world index.
       title: the plot title (default: world, coverage, captures, faults).
     """
-    scene_w = jax.tree_util.tree_map(lambda x: np.asarray(x[w]), out.scenes)
+    scene_w = world_of(out.scenes, w)
     caps = out.caps1
     yaw = np.asarray(jax.vmap(rotation.yaw_of)(jnp.asarray(np.asarray(caps.true_quat[w]))))
     hfov, vfov, pitch = (float(np.asarray(a)[w]) for a in hooks.camera_angles(params))

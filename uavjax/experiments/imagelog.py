@@ -2,7 +2,7 @@
 
 The flight keeps each capture's tile probabilities, TRUE pose and velocity, believed pose and
 sensor-noise key, not its pixels (a frame per capture per world would dwarf the batch). For
-the few worlds a user looks at, :func:`render_captures` renders the frames again from those
+the few worlds a user looks at, :meth:`Renderer.frames` renders the frames again from those
 (the renderer is a pure function of scene, pose, velocity and key) and classifies them again;
 ``prob_repro_err`` says how closely that reproduces the probabilities of the flight.
 
@@ -33,6 +33,7 @@ from uavjax.mission import hooks
 from uavjax.mission.types import Captures, MissionOutput
 
 CSV_NAME = "captures.csv"
+RENDER_BATCH = 8  # captures rendered per call: every world's captures reuse one compiled program
 COLUMNS = (
     ["image", "t_s", "flight", "fault"]
     + [f"true_{a}" for a in ("x", "y", "z", "qw", "qx", "qy", "qz")]
@@ -68,11 +69,22 @@ class Renderer:
 
         self._frames = jax.jit(frames)
 
+    def _render(self, params_w, scene_w, pos_w, quat, vel_w, key_data):
+        """Frames of ``N`` poses in batches of :data:`RENDER_BATCH` (one compiled shape for any ``N``)."""
+        n = len(pos_w)
+        pad = (-n) % RENDER_BATCH
+        args = [np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]) for a in (pos_w, quat, vel_w, key_data)]
+        outs = [
+            self._frames(params_w, scene_w, *(jnp.asarray(a[i : i + RENDER_BATCH]) for a in args))
+            for i in range(0, n + pad, RENDER_BATCH)
+        ]
+        return tuple(np.concatenate([np.asarray(o[j]) for o in outs])[:n] for j in range(3))
+
     def render_pose(self, params_w, scene_w, pos_w, quat_wxyz, vel_w, key_data) -> np.ndarray:
         """One frame ``(H, W)`` float32 at a TRUE pose (3,), (4,), velocity (3,) and noise key data (a CSV row's)."""
-        one = lambda a, dt: jnp.asarray(np.asarray([a], dt))  # noqa: E731
+        one = lambda a, dt: np.asarray([a], dt)  # noqa: E731
         args = (one(pos_w, np.float32), one(quat_wxyz, np.float32), one(vel_w, np.float32), one(key_data, np.uint32))
-        return np.asarray(self._frames(params_w, scene_w, *args)[0])[0]
+        return self._render(params_w, scene_w, *args)[0][0]
 
     def frames(self, params_w, caps_w: Captures) -> dict[str, np.ndarray]:
         """Frames of one world's used capture slots (host arrays of that world, as :func:`world_of` gives).
@@ -86,8 +98,8 @@ class Renderer:
             t = np.asarray(caps_w.probs).shape[-1]
             e = np.zeros((0, h, wd), np.float32)
             return dict(slots=slots, image=e, crack_cov=e, probs=np.zeros((0, t)), probs_flight=np.zeros((0, t)))
-        take = lambda a: jnp.asarray(np.asarray(a)[slots])  # noqa: E731
-        img, cov, probs = self._frames(
+        take = lambda a: np.asarray(a)[slots]  # noqa: E731
+        img, cov, probs = self._render(
             params_w,
             caps_w.scene,
             take(caps_w.true_pos_w),
@@ -95,13 +107,7 @@ class Renderer:
             take(caps_w.true_vel_w),
             take(caps_w.render_key),
         )
-        return dict(
-            slots=slots,
-            image=np.asarray(img),
-            crack_cov=np.asarray(cov),
-            probs=np.asarray(probs),
-            probs_flight=np.asarray(caps_w.probs)[slots],
-        )
+        return dict(slots=slots, image=img, crack_cov=cov, probs=probs, probs_flight=np.asarray(caps_w.probs)[slots])
 
 
 def to_png_u8(image: np.ndarray) -> np.ndarray:

@@ -58,8 +58,15 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
+from uavjax.core.phases import PHASE_NAMES
+from uavjax.estimation.inertial import AIDING_SENSORS
+from uavjax.experiments.imagelog import to_png_u8
 from uavjax.mission.types import MissionOutput
+from uavjax.perception.cnn import network
+from uavjax.perception.localise import match_pairs
+from uavjax.sensing import camera, lidar
 
 APP_ID = "uavjax"
 TIMELINE = "t_s"
@@ -165,8 +172,6 @@ def _blueprint(names: Sequence[str]):
 
 def world_context(cfg, params_w, tile_px: int) -> dict[str, Any]:
     """The camera, tile and scanner layout of one world (its config tree ``params_w``) for the recording."""
-    from uavjax.perception.cnn import network
-    from uavjax.sensing import camera, lidar
 
     cam = params_w.camera
     fwd, right, down = (np.asarray(v, np.float64) for v in camera.camera_axes_b(cam))
@@ -320,7 +325,6 @@ def _euler_deg(q: np.ndarray) -> np.ndarray:
 
 def _cov_ellipsoids(cov: np.ndarray, n_sigma: float = 3.0):
     """Half sizes ``(T, 3)`` and rotations (xyzw quaternions ``(T, 4)``) of ``n_sigma`` ellipsoids of ``(T, 3, 3)``."""
-    from scipy.spatial.transform import Rotation
 
     cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
     val, vec = np.linalg.eigh(cov)
@@ -332,8 +336,6 @@ def _cov_ellipsoids(cov: np.ndarray, n_sigma: float = 3.0):
 def _log_detail(rec, root: str, arrays, keep, t, ctx, rows, series) -> None:
     """The detailed record (scan, covariance, attitude, rotors, avoidance) at the record rate."""
     import rerun as rr
-
-    from uavjax.estimation.inertial import AIDING_SENSORS
 
     def get(k):
         v = arrays.get(DETAIL + k)
@@ -353,20 +355,20 @@ def _log_detail(rec, root: str, arrays, keep, t, ctx, rows, series) -> None:
         )
         rows[f"{root}/estimate/cov"] = len(t)
         series("estimate/pos_sigma_max_m", half[:, -1] / 3.0)
-    for k, name in (("nees_pos", "estimate/nees_pos"),):
-        v = get(k)
-        if v is not None:
-            series(name, v)
+    nees = get("nees_pos")
+    if nees is not None:
+        series("estimate/nees_pos", nees)
     nis = get("nis")
     if nis is not None:
         for j, sensor in enumerate(AIDING_SENSORS):
             series(f"estimate/nis/{sensor}", nis[:, j])
     eul = _euler_deg(quat.astype(np.float64))
     est_q = get("est_quat_wxyz")
+    eul_est = None if est_q is None else _euler_deg(est_q.astype(np.float64))
     for j, ax in enumerate(("roll", "pitch", "yaw")):
         series(f"attitude/{ax}_deg/true", eul[:, j])
-        if est_q is not None:
-            series(f"attitude/{ax}_deg/est", _euler_deg(est_q.astype(np.float64))[:, j])
+        if eul_est is not None:
+            series(f"attitude/{ax}_deg/est", eul_est[:, j])
     rates = get("angvel_b")
     if rates is not None:
         for j, ax in enumerate("pqr"):
@@ -384,7 +386,7 @@ def _log_detail(rec, root: str, arrays, keep, t, ctx, rows, series) -> None:
         series("avoid/override_mps", np.linalg.norm(over, axis=-1))
     scan = get("scan_m")
     if scan is not None and ctx is not None:
-        yaw = np.deg2rad(_euler_deg(quat.astype(np.float64))[:, 2])
+        yaw = np.deg2rad(eul[:, 2])
         th = yaw[:, None] + ctx["beam_angles_rad"][None]
         hit = scan < 0.999 * ctx["lidar_max_range_m"]
         pts = pos[:, None, :] + scan[..., None] * np.stack([np.cos(th), np.sin(th), np.zeros_like(th)], -1)
@@ -398,7 +400,6 @@ def _log_detail(rec, root: str, arrays, keep, t, ctx, rows, series) -> None:
 def _transform(pos_w, quat_wxyz, cam_from_body):
     """The camera's Transform3D: translation (3,), the camera-to-world rotation as a 3x3 matrix."""
     import rerun as rr
-    from scipy.spatial.transform import Rotation
 
     q = np.asarray(quat_wxyz, np.float64)
     r_wb = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
@@ -418,8 +419,6 @@ def _log_frames(rec, root: str, frames: Sequence[Mapping[str, Any]], ctx, rows) 
     """Every capture's frame at its time: image, CNN tiles, true crack mask, frustums at true and believed pose."""
     import cv2
     import rerun as rr
-
-    from uavjax.experiments.imagelog import to_png_u8
 
     cam = f"{root}/camera"
     pinhole = rr.Pinhole(
@@ -465,8 +464,6 @@ def _log_matches(rec, root: str, arrays, ctx, static) -> None:
     """A line from every reported fault (refined, if the visits flew) to its matched true crack, labelled."""
     import rerun as rr
 
-    from uavjax.perception.localise import match_pairs
-
     refined = "refined_pos_w" in arrays and "dist_fc_refined" in arrays
     faults = arrays.get("refined_pos_w" if refined else "fault_pos_w")
     dist = arrays.get("dist_fc_refined" if refined else "dist_fc")
@@ -483,9 +480,6 @@ def _log_matches(rec, root: str, arrays, ctx, static) -> None:
 def _log_events(rec, root: str, arrays, keep, t, frames, rows) -> None:
     """A text log of what happened: phases, captures with cracks, re-imaging, avoidance, estimator events."""
     import rerun as rr
-
-    from uavjax.core.phases import PHASE_NAMES
-    from uavjax.estimation.inertial import AIDING_SENSORS
 
     events: list[tuple[float, str, str]] = []
     phase = np.asarray(arrays["phase"])[keep] if "phase" in arrays else None

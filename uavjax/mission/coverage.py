@@ -30,6 +30,14 @@ from uavjax.world.scene import Scene
 _COURT_SAMPLES = 16  # points along a court pass's centreline for unreachable_frac
 
 
+def grid_counts(scene: Scene, grid_m):
+    """Columns per footprint edge ``(V,)`` int32 (0 for padding) and rows ``()`` of the wall grid."""
+    _, _, length, _, _, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    nu = jnp.where(wm, jnp.maximum(jnp.ceil(length / grid_m - 1e-5), 1), 0).astype(jnp.int32)
+    nv = jnp.maximum(jnp.ceil(scene.height_m / grid_m - 1e-5), 1).astype(jnp.int32)
+    return nu, nv
+
+
 def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1024):
     """Cells of the footprint walls (every wall split into ``ceil(len / grid)`` columns x ``ceil(H / grid)`` rows).
 
@@ -38,9 +46,8 @@ def wall_grid(scene: Scene, grid_m, max_points: int = 8192, max_columns: int = 1
     ``col_width_m (C,)``, ``col_mask (C,)``, ``col_wall (C,)`` (footprint edge of the column);
     ``overflow`` () bool (grid larger than the static sizes).
     """
-    p0, _, length, tang, nrm, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
-    nu = jnp.where(wm, jnp.maximum(jnp.ceil(length / grid_m - 1e-5), 1), 0).astype(jnp.int32)
-    nv = jnp.maximum(jnp.ceil(scene.height_m / grid_m - 1e-5), 1).astype(jnp.int32)
+    p0, _, length, tang, nrm, _ = wall_frames(scene.fp_xy_w, scene.fp_mask)
+    nu, nv = grid_counts(scene, grid_m)
     cum = jnp.cumsum(nu)
     ncol = cum[-1]
     col = jnp.arange(max_columns)

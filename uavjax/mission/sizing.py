@@ -38,6 +38,7 @@ from flax import struct
 from uavjax.core.config import ConfigError
 from uavjax.core.geometry import wall_frames
 from uavjax.guidance import planning
+from uavjax.mission import coverage
 from uavjax.mission.hooks import camera_angles
 from uavjax.world.scene import Scene
 
@@ -122,10 +123,8 @@ def _one_world(p, scene: Scene, vfov, pitch, *, max_time_s: float, n_slow: int, 
     per_leg = jnp.ceil(leg_m / p.route.spacing_m) + n_faults + jnp.sum(pmask) + 2
     visit = (n_faults + 1) * per_leg + 2
 
-    _, _, wlen, _, _, wm = wall_frames(scene.fp_xy_w, scene.fp_mask)
-    g = p.mission.coverage_grid_m
-    cols = jnp.sum(jnp.where(wm, jnp.maximum(jnp.ceil(wlen / g - 1e-5), 1), 0))
-    rows = jnp.maximum(jnp.ceil(scene.height_m / g - 1e-5), 1)
+    nu, rows = coverage.grid_counts(scene, p.mission.coverage_grid_m)
+    cols = jnp.sum(nu)
     i32 = lambda x: jnp.asarray(x).astype(jnp.int32)  # noqa: E731
     return Needs(
         laps=i32(planning.laps_needed(scene.height_m, p.route, vfov, pitch)),
