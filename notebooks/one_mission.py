@@ -122,7 +122,7 @@ display(Image(filename=str(png)))
 renderer = imagelog.Renderer(plan.cfg)
 caps = imagelog.capture_rows(plan.cfg, imagelog.world_of(params, 0), traces, 0, renderer)
 print(f"{len(caps)} captures; largest re-classification difference {max(float(c['prob_repro_err']) for c in caps):.2g}")
-ctx = recording.world_context(plan.cfg, imagelog.world_of(params, 0), renderer.tile_px)
+ctx = recording.world_context(plan.cfg, renderer.resolve(imagelog.world_of(params, 0)), renderer.tile_px)
 if caps:
     c = caps[0]
     fig, ax = plt.subplots(figsize=(6, 4.5))

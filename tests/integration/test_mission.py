@@ -228,3 +228,23 @@ def test_world_without_cracks_reports_nothing_under_the_truth_mask(truth_run):
     assert np.all(m["n_faults"][:N_EMPTY] == 0) and np.all(m["false_alarms"][:N_EMPTY] == 0)
     assert not np.asarray(out.fault_mask)[:N_EMPTY].any()
     assert np.all(np.isnan(m["recall"][:N_EMPTY]))
+
+
+def test_stored_captures_localise_again_as_flown_and_support_prunes_monotonically(truth_run):
+    """`uavjax cnn rule` scores rules on stored captures: re-localising them under the flight's rule
+    gives the flight's faults, and a stricter support rule only removes faults."""
+    cfg, scenes, m, out = truth_run
+    mission = pipeline.Mission(cfg)
+    params = broadcast(cfg, N_WORLDS)
+    faults, fmask, dist = mission.faults_from(params, out.scenes, out.caps1)
+    np.testing.assert_array_equal(fmask, out.fault_mask)
+    np.testing.assert_array_equal(
+        np.where(fmask[..., None], faults, 0), np.where(out.fault_mask[..., None], out.faults, 0)
+    )
+    np.testing.assert_array_equal(dist, out.dist_fc)
+    counts = []
+    for votes in (1.0, 2.0, 4.0):
+        p = params.replace(localise=params.localise.replace(min_votes=jnp.full(N_WORLDS, votes)))
+        counts.append(np.asarray(mission.faults_from(p, out.scenes, out.caps1)[1]).sum(1))
+    assert (counts[1] <= counts[0]).all() and (counts[2] <= counts[1]).all()
+    assert counts[2].sum() < counts[0].sum()  # the truth mask's single-tile edges are real support

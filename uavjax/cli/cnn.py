@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 import jax
+import numpy as np
 
 from uavjax.perception.cnn import realdata
 from uavjax.perception.cnn.dataset import (
@@ -22,6 +24,11 @@ from uavjax.perception.cnn.network import DEFAULT_WEIGHTS, HIDDEN, TILE_PX, WIDT
 from uavjax.perception.cnn.training import train
 
 # ----------------------------------------------------------------------------- CLI
+
+# The rule grid (`cnn rule`): tile thresholds and cluster supports tried.
+THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.98, 0.99)
+MIN_VOTES = (1.0, 2.0, 3.0, 4.0, 6.0)
+MIN_CAPTURES = (1.0, 2.0, 3.0)
 
 
 def _positive_int(text: str) -> int:
@@ -99,6 +106,53 @@ def _cmd_eval(args) -> int:
     res["weights"] = str(args.weights or DEFAULT_WEIGHTS)
     print(json.dumps(res, default=float) if args.json else _fmt(res))
     return 0
+
+
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(t) for t in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"comma-separated numbers, got {text!r}") from None
+
+
+def _cmd_rule(args) -> int:
+    # The mission stack is imported here: `cnn train` / `eval` need only the classifier.
+    from uavjax.experiments import rule
+    from uavjax.experiments.sweepfile import load_sweep
+    from uavjax.perception.cnn import network
+
+    plan = load_sweep(args.sweep)
+    weights = args.weights or [""]
+    if plan.cfg.mission.weights not in weights:
+        print(
+            f"uavjax cnn rule: error: the sweep flies {plan.cfg.mission.weights or 'the shipped weights'!r}: "
+            "pass them as the first --weights",
+            file=sys.stderr,
+        )
+        return 2
+    worlds = np.arange(plan.n_worlds if args.worlds is None else min(args.worlds, plan.n_worlds))
+    chunks = rule.fly_inspections(
+        plan, worlds, min(args.chunk, len(worlds)), progress=not args.no_progress, cache=args.flights
+    )
+    rules = rule.grid(args.thresholds, args.min_votes, args.min_captures)
+    table = rule.rule_table(plan, chunks, weights, rules, progress=not args.no_progress)
+    ref, floor, chosen = rule.choose(table, args.tolerance, args.recall_floor)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    table.to_csv(out / "rule_table.csv", index=False)
+    meta = {w: rule.rule_metadata(r, ref, floor, plan, len(worlds)) for w, r in chosen.items()}
+    (out / "rule.json").write_text(json.dumps(dict(reference=ref, chosen=meta), indent=2, default=float))
+    md = rule.to_markdown(ref, chosen) + f"\n\nrecall floor {floor:.3f}, {len(worlds)} worlds of {args.sweep}"
+    (out / "rule.md").write_text(md + "\n")
+    print(md)
+    missing = [w for w in table.weights.unique() if w not in chosen]
+    for w in missing:
+        print(f"no rule of the grid reaches the recall floor for {w}", file=sys.stderr)
+    if args.write:
+        for w, m in meta.items():
+            network.update_meta(w, {"mission_rule": m})
+            print(f"wrote mission_rule into {w}")
+    return 1 if missing else 0
 
 
 def register_cli(subparsers) -> argparse.ArgumentParser:
@@ -180,6 +234,35 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--json", action="store_true", help="print one JSON object")
     e.set_defaults(func=_cmd_eval)
+    r = sp.add_parser(
+        "rule",
+        help="choose the mission's detection rule (threshold, min_votes, min_captures) per weights on training worlds",
+        description=(
+            "Fly the sweep's worlds' inspections once, classify their captures again with each --weights, "
+            "and score every (threshold, min_votes, min_captures) of the grid: false alarms per world and "
+            "recall of the inspection's faults. Per weights, the rule with the fewest false alarms whose "
+            "recall reaches the floor (the reference's, threshold 0.9 / 1 tile / 1 capture with the first "
+            "weights, less --tolerance; or --recall-floor) is chosen; --write stores it in the weights' "
+            "metadata, which the mission uses where localise.threshold / min_votes / min_captures are "
+            "left at their defaults. Writes rule_table.csv, rule.json and rule.md to --out."
+        ),
+    )
+    r.add_argument("sweep", help="sweep file of the training worlds (its seed apart from the evaluation's)")
+    r.add_argument("--weights", action="append", help="weights file, repeatable (default: the shipped ones)")
+    r.add_argument("--out", required=True, help="output folder")
+    r.add_argument("--worlds", type=_positive_int, default=None, help="fly only the first N worlds")
+    r.add_argument("--chunk", type=_positive_int, default=16, help="worlds per flown batch (default 16)")
+    r.add_argument("--thresholds", type=_floats, default=THRESHOLDS, help="comma-separated tile thresholds")
+    r.add_argument("--min-votes", type=_floats, default=MIN_VOTES, help="comma-separated cluster supports")
+    r.add_argument("--min-captures", type=_floats, default=MIN_CAPTURES, help="comma-separated capture supports")
+    r.add_argument(
+        "--tolerance", type=float, default=0.01, help="recall the chosen rule may lose to the reference (default 0.01)"
+    )
+    r.add_argument("--recall-floor", type=float, default=None, help="an absolute recall floor instead of --tolerance")
+    r.add_argument("--flights", default=None, help="pickle to keep / reuse the flown inspections (same sweep)")
+    r.add_argument("--write", action="store_true", help="store each chosen rule in its weights' metadata")
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=_cmd_rule)
     return p
 
 

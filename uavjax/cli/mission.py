@@ -19,6 +19,7 @@ from uavjax.core.config import broadcast
 from uavjax.experiments import facademap, imagelog, recording, sweepfile
 from uavjax.mission import settings, sizing
 from uavjax.mission.pipeline import Mission
+from uavjax.perception import localise
 from uavjax.world.scene import sample_scenes
 
 
@@ -42,10 +43,12 @@ def _mission_cmd(args) -> int:
         for k, v in metrics.items()
     }
     summary["seed"] = args.seed
-    (outdir / "summary.json").write_text(json.dumps(summary, indent=2))
     # The paper's log: every capture re-rendered at its true pose (the frame the CNN saw).
     renderer = imagelog.Renderer(cfg, mission.model)
-    params_w = imagelog.world_of(params, 0)
+    params_w = renderer.resolve(imagelog.world_of(params, 0))
+    loc = params_w.localise
+    summary["detection_rule"] = {k: float(getattr(loc, k)) for k in localise.RULE_FIELDS}
+    (outdir / "summary.json").write_text(json.dumps(summary, indent=2))
     rows = imagelog.capture_rows(cfg, params_w, out, 0, renderer)
     imagelog.write_image_log(outdir, rows, images=False)
     if args.save_images:

@@ -60,6 +60,7 @@ class Renderer:
     def __init__(self, cfg, model=None):
         self.cfg = cfg
         model = hooks.load_classifier(cfg) if model is None else model
+        self.model = model
         self.tile_px = hooks.tile_size(cfg, model)
         see = hooks.make_detector(cfg, model)
 
@@ -68,6 +69,10 @@ class Renderer:
             return jax.lax.map(lambda a: see(params, scene, *a), (pos_w, quat, vel_w, keys))
 
         self._frames = jax.jit(frames)
+
+    def resolve(self, params_w):
+        """``params_w`` with the weights' detection rule in place of the localise sentinels."""
+        return hooks.resolve_params(params_w, self.model)
 
     def _render(self, params_w, scene_w, pos_w, quat, vel_w, key_data):
         """Frames of ``N`` poses in batches of :data:`RENDER_BATCH` (one compiled shape for any ``N``)."""
@@ -122,7 +127,7 @@ def capture_rows(cfg, params_w, out: MissionOutput, w: int, renderer: Renderer) 
     / ``"_probs"``, the frame, its crack coverage and its tile probabilities.
     """
     home = np.asarray(out.scenes.home_w)[w]
-    thr = float(np.asarray(params_w.localise.threshold))
+    thr = float(np.asarray(renderer.resolve(params_w).localise.threshold))
     rows: list[dict[str, Any]] = []
     flights = [("inspection", out.caps1), ("revisit", out.caps2)]
     for flight, caps in flights:

@@ -54,8 +54,9 @@ from uavjax.core import config as cfgmod
 from uavjax.core.config import ConfigError
 from uavjax.experiments.schema import METRICS, building_columns
 from uavjax.experiments.sweepfile import Plan, _check_worlds, _setting_params, load_sweep, versions, world_inputs
-from uavjax.mission import pipeline, sizing
+from uavjax.mission import hooks, pipeline, sizing
 from uavjax.mission.settings import Config
+from uavjax.perception import localise
 
 log = logging.getLogger(__name__)
 
@@ -319,6 +320,10 @@ def _manifest(plan: Plan, chunk: int, n_chunks: int, devices) -> dict[str, Any]:
         "fingerprint": plan.fingerprint(),
         "sweep": plan.to_json(),
         "config": cfgmod.to_dict(plan.cfg),
+        # What the localise rule fields left at their sentinels resolve to.
+        "weights_rule": dict(
+            zip(localise.RULE_FIELDS, hooks.detection_rule(hooks.load_classifier(plan.cfg)), strict=True)
+        ),
         "raw": plan.raw,
         "axes": [a.to_json() for a in plan.axes],
         "settings": plan.settings,
@@ -610,7 +615,7 @@ def _record(
     renderer = imagelog.Renderer(plan.cfg)
     frames, contexts = [], []
     for i, name in enumerate(tqdm(names, desc="capture frames", unit=" worlds", disable=not progress)):
-        p_w = imagelog.world_of(params, i)
+        p_w = renderer.resolve(imagelog.world_of(params, i))
         frames.append(imagelog.capture_rows(plan.cfg, p_w, traces, i, renderer))
         contexts.append(recording.world_context(plan.cfg, p_w, renderer.tile_px))
         if save_images:

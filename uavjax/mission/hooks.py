@@ -13,6 +13,7 @@ from uavjax.estimation import estimator
 from uavjax.estimation.inertial import IDX_POS
 from uavjax.guidance import avoid, planning
 from uavjax.mission.types import Captures, EstBundle, MissionConfig
+from uavjax.perception import localise
 from uavjax.perception.cnn import network
 from uavjax.sensing import camera, sensors
 from uavjax.sim import loop
@@ -280,6 +281,19 @@ def load_classifier(cfg) -> network.CrackCNN | None:
     """The CNN ``cfg.mission`` asks for (None for the ``truth_mask`` classifier)."""
     mc = cfg.mission
     return network.load_model(mc.weights or None) if mc.classifier == "cnn" else None
+
+
+def detection_rule(model: network.CrackCNN | None) -> tuple[float, float, float]:
+    """The weights' ``(threshold, min_votes, min_captures)`` (their metadata ``mission_rule``, else the fallback).
+
+    The ``truth_mask`` classifier (``model`` None) gets the fallback too."""
+    rule = network.model_meta(model).get("mission_rule", {}) if model is not None else {}
+    return tuple(float(rule.get(k, fb)) for k, fb in zip(localise.RULE_FIELDS, localise.FALLBACK_RULE, strict=True))
+
+
+def resolve_params(params, model: network.CrackCNN | None):
+    """``params`` (a config tree, per-world or not) with the localise sentinels set from the weights' rule."""
+    return params.replace(localise=localise.resolve_rule(params.localise, detection_rule(model)))
 
 
 def tile_size(cfg, model: network.CrackCNN | None) -> int:

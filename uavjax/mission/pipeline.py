@@ -33,6 +33,7 @@ from uavjax.mission.hooks import (
     init_estimator,
     load_classifier,
     make_hooks,
+    resolve_params,
     tile_centers,
     tile_size,
     to_waypoints,
@@ -86,7 +87,11 @@ def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
         pts, w = localise.detection_points(
             p.localise, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
-        return localise.cluster(pts, w, p.localise.cluster_radius_m, nf, p.localise.min_votes)
+        lc = p.localise
+        per_capture = c.probs.shape[1]
+        return localise.cluster(
+            pts, w, lc.cluster_radius_m, nf, lc.min_votes, min_captures=lc.min_captures, points_per_capture=per_capture
+        )
 
     return jax.vmap(one)(params, scenes, c)
 
@@ -193,6 +198,11 @@ class Mission:
         self._evaluate, self._distances = stage(_evaluate), stage(_distances)
         self._flight: loop.Flight | None = None
 
+    def resolve(self, params):
+        """``params`` with the detection rule's sentinels (``localise.threshold`` < 0, ``min_votes`` 0) set
+        from the weights' metadata (:func:`uavjax.mission.hooks.detection_rule`)."""
+        return resolve_params(params, self.model)
+
     @property
     def flight(self) -> loop.Flight | None:
         """The compiled flight loop, built on the first batch (None before)."""
@@ -210,6 +220,7 @@ class Mission:
     def simulate(self, params, scenes: Scene, keys: jax.Array) -> MissionOutput:
         """The batched mission up to the matching: planning, both flights, localisation, coverage."""
         cfg = self.cfg
+        params = self.resolve(params)
         routes, scenes, movers = _timed("plan", self._plan, params, scenes, keys)
         sizing.check_routes(routes)
         worlds = loop.build_worlds(cfg, scenes)
@@ -255,6 +266,14 @@ class Mission:
             **visit,
         )
 
+    def faults_from(self, params, scenes: Scene, caps: Captures):
+        """Faults of stored inspection captures under ``params``' localise settings, without flying.
+
+        Returns ``faults_w (W, F, 3)``, ``fault_mask (W, F)`` and ``dist_fc (W, F, C)`` (to the true
+        cracks of the flown ``scenes``); ``params`` as :meth:`simulate` takes them."""
+        faults, _, _, fmask, _, _ = self._localise(self.resolve(params), scenes, caps)
+        return faults, fmask, self._distances(scenes, faults)
+
     def run_with_traces(self, params, scenes: Scene, key: jax.Array) -> tuple[dict[str, np.ndarray], MissionOutput]:
         """Fly a batch; ``(metrics, output)``: per-world metric columns (W,) and the whole output, on host.
 
@@ -264,6 +283,7 @@ class Mission:
         typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
         single = key.ndim == (0 if typed else 1)
         keys = jax.random.split(key, w) if single else key
+        params = self.resolve(params)
         out = self.simulate(params, scenes, keys)
         out = jax.device_get(out)
         return _timed("metrics", metrics_table, self.cfg, params, out), out

@@ -34,15 +34,38 @@ METHODS = ("drone_position", "wall_projection")
 @struct.dataclass
 class LocaliseConfig:
     method: str = param("wall_projection", choices=METHODS, static=True, doc="how a detection becomes a point")
-    # 0.9: at 0.5 the shipped CNN reports ~1.8 false tiles per rendered frame (models/MODEL_CARD.md).
-    threshold: float = param(0.9, lo=0.0, hi=1.0, doc="tile crack probability that counts as a detection")
+    # The detection rule belongs to the weights: chosen on rendered training worlds by `uavjax cnn rule`
+    # and kept in their metadata (``mission_rule``); weights without one get FALLBACK_RULE.
+    threshold: float = param(
+        -1.0, lo=-1.0, hi=1.0, doc="tile crack probability that counts as a detection; < 0: the weights' rule"
+    )
     cluster_radius_m: float = param(2.0, lo=0.0, lo_open=True, doc="detections closer than this merge, m")
     gate_m: float = param(1.5, lo=0.0, lo_open=True, doc="max fault-to-crack distance of a match, m")
     # The other method is scored too, from the same captures (columns ``<metric>_<method>``, before
     # the revisit); drone_position reports the drone, ~route.buffer_m (4 m) off the wall.
     other_gate_m: float = param(6.0, lo=0.0, lo_open=True, doc="gate_m of the other method's columns, m")
-    min_votes: float = param(1.0, lo=1.0, doc="detections a cluster needs to become a fault")
+    min_votes: float = param(0.0, lo=0.0, doc="detections a cluster needs to become a fault; 0: the weights' rule")
+    min_captures: float = param(
+        0.0, lo=0.0, doc="distinct captures a cluster's detections must come from; 0: the weights' rule"
+    )
     refine_radius_m: float = param(1.0, lo=0.0, lo_open=True, doc="revisit detections this close refine a fault, m")
+
+
+# The detection rule's fields, and their values for weights whose metadata has no ``mission_rule``:
+# threshold 0.9 because at 0.5 the first shipped CNN reported ~1.8 false tiles per rendered frame;
+# one tile of one capture makes a fault.
+RULE_FIELDS = ("threshold", "min_votes", "min_captures")
+FALLBACK_RULE = (0.9, 1.0, 1.0)
+
+
+def resolve_rule(cfg: LocaliseConfig, rule: tuple[float, float, float]) -> LocaliseConfig:
+    """``cfg`` with its sentinels (threshold < 0, min_votes / min_captures <= 0) replaced by ``rule``'s values.
+
+    Works on per-world arrays ``(W,)`` and scalars alike (host or traced)."""
+    thr = jnp.where(jnp.asarray(cfg.threshold) < 0, rule[0], cfg.threshold)
+    votes = jnp.where(jnp.asarray(cfg.min_votes) <= 0, rule[1], cfg.min_votes)
+    caps = jnp.where(jnp.asarray(cfg.min_captures) <= 0, rule[2], cfg.min_captures)
+    return cfg.replace(threshold=thr, min_votes=votes, min_captures=caps)
 
 
 def other_method(method: str) -> str:
@@ -91,15 +114,25 @@ def detection_points(cfg: LocaliseConfig, cam_cfg, scene: Scene, probs, est_pos_
     return pts.reshape(-1, 3), w.reshape(-1)
 
 
-def cluster(points_w, weight, radius_m, n_faults: int, min_votes, n_candidates: int | None = None):
+def cluster(
+    points_w,
+    weight,
+    radius_m,
+    n_faults: int,
+    min_votes,
+    n_candidates: int | None = None,
+    min_captures=1.0,
+    points_per_capture: int = 1,
+):
     """Greedy leader clustering of weighted points into at most ``n_faults`` faults, the best supported kept.
 
     Leader clustering (seed = the heaviest free point, members = free points within
     ``radius_m``) forms up to ``n_candidates`` clusters (default ``max(4 n_faults, 64)``).
-    Those with ``min_votes`` members compete for the ``n_faults`` slots by summed
-    member weight (support: many confident tiles beat one), and the winners keep
-    their discovery order, so with no competition the result is plain leader
-    clustering's.
+    Those with ``min_votes`` members from at least ``min_captures`` distinct captures
+    (the points come capture by capture, ``points_per_capture`` each) compete for the
+    ``n_faults`` slots by summed member weight (support: many confident tiles beat one),
+    and the winners keep their discovery order, so with no competition the result is
+    plain leader clustering's.
 
     Returns:
       faults_w (F, 3), confidence (F,) (max member weight), votes (F,), mask (F,),
@@ -117,7 +150,9 @@ def cluster(points_w, weight, radius_m, n_faults: int, min_votes, n_candidates: 
         wm = jnp.where(near, weight, 0.0)
         center = jnp.sum(wm[:, None] * points_w, 0) / jnp.maximum(jnp.sum(wm), 1e-12)
         votes = jnp.sum(near)
-        return free & ~near, (center, jnp.max(wm), votes, ok & (votes >= min_votes), jnp.sum(wm))
+        n_caps = jnp.sum(jnp.any(near.reshape(-1, points_per_capture), axis=1))
+        good = ok & (votes >= min_votes) & (n_caps >= min_captures)
+        return free & ~near, (center, jnp.max(wm), votes, good, jnp.sum(wm))
 
     free, (faults, conf, votes, mask, wsum) = jax.lax.scan(body, weight > 0, None, k)
     _, top = jax.lax.top_k(jnp.where(mask, wsum, -1.0), n_faults)

@@ -95,6 +95,21 @@ def test_save_load_roundtrip(model, tmp_path):
         network.load_model(tmp_path / "missing.npz")
 
 
+def test_mission_rule_metadata_written_and_read(model, tmp_path):
+    from uavjax.mission import hooks
+    from uavjax.perception import localise
+
+    path = network.save_model(model, tmp_path / "w.npz", {"note": "x"})
+    assert hooks.detection_rule(network.load_model(path)) == localise.FALLBACK_RULE
+    assert hooks.detection_rule(None) == localise.FALLBACK_RULE  # the truth_mask classifier
+    network.update_meta(path, {"mission_rule": {"threshold": 0.97, "min_votes": 3.0, "min_captures": 2.0}})
+    m2 = network.load_model(path)
+    assert hooks.detection_rule(m2) == (0.97, 3.0, 2.0)
+    assert network.model_meta(m2)["note"] == "x"  # the rest of the metadata kept
+    x = jnp.asarray(np.random.default_rng(0).random((4, model.tile_px, model.tile_px), np.float32))
+    np.testing.assert_array_equal(model(x), m2(x))  # the weights untouched
+
+
 def test_widen_model_keeps_the_function_and_trains_the_new_channels(model, tmp_path, capsys):
     """Widening the shipped model gives the same logits on random tiles; the new channels are live
     (non-zero gradients reach their weights); narrower sizes are refused, through the CLI naming them."""

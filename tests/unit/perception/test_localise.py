@@ -66,3 +66,34 @@ def test_refine_pools_revisit_with_inspection():
 def test_other_method(m):
     o = localise.other_method(m)
     assert o in localise.METHODS and o != m
+
+
+def test_rule_sentinels_resolve_to_the_weights_rule_and_explicit_values_stay():
+    cfg = localise.LocaliseConfig()
+    # The defaults defer to the weights.
+    assert float(cfg.threshold) < 0 and float(cfg.min_votes) == 0 and float(cfg.min_captures) == 0
+    got = localise.resolve_rule(cfg, (0.97, 3.0, 2.0))
+    assert float(got.threshold) == pytest.approx(0.97) and float(got.min_votes) == 3.0
+    assert float(got.min_captures) == 2.0
+    # Per-world arrays: a swept explicit value is kept where given, the sentinel resolved elsewhere.
+    per_world = cfg.replace(threshold=jnp.array([-1.0, 0.5, 0.0]), min_votes=jnp.array([0.0, 2.0, 1.0]))
+    got = localise.resolve_rule(per_world, (0.97, 3.0, 2.0))
+    np.testing.assert_allclose(got.threshold, [0.97, 0.5, 0.0])
+    np.testing.assert_allclose(got.min_votes, [3.0, 2.0, 1.0])
+
+
+def test_capture_support_counts_distinct_captures():
+    # Two captures of 3 points each (rows 0-2 and 3-5). Cluster A at x = 0: rows 0 and 1, both
+    # from capture 0. Cluster B at x = 5: row 2 (capture 0) and rows 3, 4 (capture 1). Row 5: none.
+    pts = jnp.array([[0.0, 0, 0], [0.1, 0, 0], [5.0, 0.1, 0], [5.05, 0, 0], [5.0, 0, 0], [9.0, 0, 0]])
+    w = jnp.array([0.9, 0.9, 0.8, 0.8, 0.95, 0.0])
+    args = (pts, w, 1.0, 4)
+
+    def kept(min_votes, min_captures):
+        _, _, votes, mask, _, _ = localise.cluster(*args, min_votes, min_captures=min_captures, points_per_capture=3)
+        return sorted(np.asarray(votes)[np.asarray(mask)].tolist())
+
+    assert kept(1.0, 1.0) == [2, 3]
+    assert kept(1.0, 2.0) == [3]  # A's two tiles come from one capture
+    assert kept(3.0, 1.0) == [3]
+    assert kept(1.0, 3.0) == []

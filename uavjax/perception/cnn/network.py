@@ -156,6 +156,21 @@ def widen_model(model: CrackCNN, widths, hidden: int, seed: int = 0) -> CrackCNN
     return wide
 
 
+def update_meta(path: str | Path, entries: dict) -> Path:
+    """Rewrite the weights file ``path`` with ``entries`` merged into its metadata (arrays unchanged)."""
+    path = Path(path)
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(bytes(data["__meta__"]).decode())
+    meta.update(entries)
+    data["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **data)
+    tmp.replace(path)
+    return path
+
+
 def model_meta(model: CrackCNN) -> dict:
     """The metadata saved with the weights (training settings and test metrics); {} if none."""
     return json.loads(getattr(model, "meta_json", "{}"))
