@@ -1,4 +1,4 @@
-"""``uavjax cnn train`` / ``uavjax cnn eval``: train and evaluate the crack classifier."""
+"""``uavjax cnn train`` / ``eval`` / ``rule``: train and evaluate the crack classifier, choose its detection rule."""
 
 from __future__ import annotations
 
@@ -122,6 +122,13 @@ def _cmd_rule(args) -> int:
     from uavjax.perception.cnn import network
 
     plan = load_sweep(args.sweep)
+    if args.write and plan.cfg.mission.classifier != "cnn":
+        print(
+            f"uavjax cnn rule: error: --write needs mission.classifier = 'cnn', the sweep has "
+            f"{plan.cfg.mission.classifier!r}",
+            file=sys.stderr,
+        )
+        return 2
     weights = args.weights or [""]
     if plan.cfg.mission.weights not in weights:
         print(
@@ -156,7 +163,7 @@ def _cmd_rule(args) -> int:
 
 
 def register_cli(subparsers) -> argparse.ArgumentParser:
-    """Add the ``cnn`` command (``train``, ``eval``) to an argparse subparsers object."""
+    """Add the ``cnn`` command (``train``, ``eval``, ``rule``) to an argparse subparsers object."""
     p = subparsers.add_parser("cnn", help="train / evaluate the crack classifier")
     sp = p.add_subparsers(dest="cnn_command", required=True)
     t = sp.add_parser("train", help="train on tiles rendered on the fly; writes one .npz of weights")

@@ -2,9 +2,8 @@
 
 A rule is ``(localise.threshold, min_votes, min_captures)``: the tile probability that counts as
 a detection, the detections a cluster needs to become a fault, and the distinct captures they must
-come from. The inspection flight does not
-depend on what the CNN says (its route is planned from the building), so one flight per world
-serves every rule and every weights file:
+come from. The inspection flight does not depend on what the CNN says (its route is planned from
+the building), so one flight per world serves every rule and every weights file:
 
 1. fly the worlds' inspections once (``mission.visit_faults`` off), keeping the captures;
 2. classify every capture again with each weights file (:class:`uavjax.experiments.imagelog.Renderer`
