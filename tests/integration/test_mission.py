@@ -248,3 +248,17 @@ def test_stored_captures_localise_again_as_flown_and_support_prunes_monotonicall
         counts.append(np.asarray(mission.faults_from(p, out.scenes, out.caps1)[1]).sum(1))
     assert (counts[1] <= counts[0]).all() and (counts[2] <= counts[1]).all()
     assert counts[2].sum() < counts[0].sum()  # the truth mask's single-tile edges are real support
+
+
+def test_rule_table_rows_are_the_missions_own_columns(truth_run):
+    """`uavjax cnn rule`'s table, scored on the flight's stored captures, has the mission's
+    (pre-revisit) false alarms and recall in the row of the rule the mission flew under."""
+    from uavjax.experiments import rule
+
+    cfg, scenes, m, out = truth_run
+    chunks = [dict(params=broadcast(cfg, N_WORLDS), scenes=out.scenes, caps=out.caps1)]
+    table = rule.rule_table(cfg, chunks, [""], [localise.FALLBACK_RULE, (0.5, 2.0, 2.0)], progress=False)
+    flown = table.iloc[0]  # the truth_mask classifier's rule is the fallback
+    assert flown.false_alarms_per_world == np.mean(m["false_alarms"])
+    assert flown.recall == np.nanmean(m["recall"])
+    assert flown.n_worlds == N_WORLDS and flown.n_worlds_with_cracks == N_WORLDS - N_EMPTY

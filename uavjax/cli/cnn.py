@@ -142,7 +142,7 @@ def _cmd_rule(args) -> int:
         plan, worlds, min(args.chunk, len(worlds)), progress=not args.no_progress, cache=args.flights
     )
     rules = rule.grid(args.thresholds, args.min_votes, args.min_captures)
-    table = rule.rule_table(plan, chunks, weights, rules, progress=not args.no_progress)
+    table = rule.rule_table(plan.cfg, chunks, weights, rules, progress=not args.no_progress)
     ref, floor, chosen = rule.choose(table, args.tolerance, args.recall_floor)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

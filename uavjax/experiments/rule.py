@@ -45,13 +45,16 @@ from uavjax.perception import localise
 from uavjax.perception.cnn import network
 
 
+def inspection_cfg(cfg):
+    """``cfg`` flying the inspection only (the rule study needs no revisit)."""
+    return cfg.replace(mission=cfg.mission.replace(visit_faults=False))
+
+
 def inspection_plan(plan: Plan) -> Plan:
-    """``plan`` flying the inspection only (the rule study needs no revisit)."""
-
-    def off(c):
-        return c.replace(mission=c.mission.replace(visit_faults=False))
-
-    return dataclasses.replace(plan, cfg=off(plan.cfg), setting_cfgs=[off(c) for c in plan.setting_cfgs])
+    """``plan`` flying the inspection only."""
+    return dataclasses.replace(
+        plan, cfg=inspection_cfg(plan.cfg), setting_cfgs=[inspection_cfg(c) for c in plan.setting_cfgs]
+    )
 
 
 def fly_inspections(
@@ -115,7 +118,7 @@ def _mean_se(x: np.ndarray) -> tuple[float, float, int]:
 
 
 def rule_table(
-    plan: Plan,
+    cfg,
     chunks: list[dict[str, Any]],
     weights: Sequence[str],
     rules: Sequence[tuple[float, float, float]],
@@ -123,18 +126,19 @@ def rule_table(
 ) -> pd.DataFrame:
     """One row per (weights, rule): false alarms per world and recall, mean and s.e.
 
+    ``cfg``: the flights' config; ``chunks``: as :func:`fly_inspections` gives them.
     ``weights``: weights files ('' = the shipped ones); the flight's own are used as flown.
     ``rules``: ``(threshold, min_votes, min_captures)`` each (:func:`grid`). Every world counts in
     every row (recall over the worlds with a crack)."""
-    plan = inspection_plan(plan)
-    mission = pipeline.Mission(plan.cfg)
+    cfg = inspection_cfg(cfg)
+    mission = pipeline.Mission(cfg)
     rows = []
     for wts in weights:
-        cfg_w = plan.cfg.replace(mission=plan.cfg.mission.replace(weights=wts))
+        cfg_w = cfg.replace(mission=cfg.mission.replace(weights=wts))
         renderer = imagelog.Renderer(cfg_w)
         if renderer.tile_px != mission.tile_px:
             raise ValueError(f"{wts or 'shipped weights'}: tile {renderer.tile_px} px, the flight's {mission.tile_px}")
-        same = wts == plan.cfg.mission.weights
+        same = wts == cfg.mission.weights
         per_chunk = []
         for c in tqdm(chunks, desc=f"classify {Path(wts).name or 'shipped'}", disable=not progress or same):
             probs = np.asarray(c["caps"].probs) if same else classify_again(renderer, c["params"], c["caps"])
@@ -227,6 +231,7 @@ __all__ = [
     "classify_again",
     "fly_inspections",
     "grid",
+    "inspection_cfg",
     "inspection_plan",
     "rule_metadata",
     "rule_table",

@@ -62,3 +62,41 @@ def test_weights_with_no_rule_holding_the_recall_get_none_and_the_reference_is_r
     grid = {("a.npz", t, v): (1.0, 1.0) for t, v in itertools.product((0.5, 0.95), (1.0, 2.0))}
     with pytest.raises(ValueError, match="reference"):
         rule.choose(_table(grid))
+
+
+def _sweep(tmp_path, classifier="truth_mask"):
+    p = tmp_path / "s.toml"
+    p.write_text(f'[mission]\nclassifier = "{classifier}"\n\n[sweep]\nseed = 3\nbuildings = 3\n')
+    return p
+
+
+def test_flights_cache_is_reused_only_for_the_same_plan_worlds_and_chunk(tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from uavjax.experiments.sweepfile import load_sweep
+
+    flown = []
+
+    def fake_fly(plan, idx, size, traces, fn):  # stands in for the flight: records what was asked
+        assert traces and not plan.cfg.mission.visit_faults  # inspection only
+        idx = [int(i) for i in idx]
+        flown.append(idx)
+        return None, SimpleNamespace(scenes=f"scenes{idx}", caps1=f"caps{idx}"), None
+
+    monkeypatch.setattr(rule, "fly_worlds", fake_fly)
+    plan, cache = load_sweep(_sweep(tmp_path)), tmp_path / "f.pkl"
+    a = rule.fly_inspections(plan, [0, 1, 2], 2, progress=False, cache=cache)
+    assert flown == [[0, 1], [2]] and cache.exists()
+    b = rule.fly_inspections(plan, [0, 1, 2], 2, progress=False, cache=cache)
+    assert len(flown) == 2  # reused
+    assert [c["caps"] for c in b] == [c["caps"] for c in a] == ["caps[0, 1]", "caps[2]"]
+    assert b[1]["params"].localise.threshold.shape == (1,)  # per-world values rebuilt from the plan
+    rule.fly_inspections(plan, [0, 1, 2], 3, progress=False, cache=cache)  # another chunk: flown again
+    assert flown[-1] == [0, 1, 2]
+
+
+def test_rule_cli_refuses_to_write_a_rule_without_cnn_weights(tmp_path, capsys):
+    from uavjax.cli import main as cli
+
+    assert cli.main(["cnn", "rule", str(_sweep(tmp_path)), "--out", str(tmp_path / "o"), "--write"]) == 2
+    assert "classifier" in capsys.readouterr().err and not (tmp_path / "o").exists()
