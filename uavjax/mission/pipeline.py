@@ -199,8 +199,8 @@ class Mission:
         self._flight: loop.Flight | None = None
 
     def resolve(self, params):
-        """``params`` with the detection rule's sentinels (``localise.threshold`` < 0, ``min_votes`` 0) set
-        from the weights' metadata (:func:`uavjax.mission.hooks.detection_rule`)."""
+        """``params`` with the detection rule's sentinels (``localise.threshold`` < 0, ``min_votes`` and
+        ``min_captures`` 0) set from the weights' metadata (:func:`uavjax.mission.hooks.detection_rule`)."""
         return resolve_params(params, self.model)
 
     @property
