@@ -9,6 +9,7 @@ from wall_reference import wall_yaw_errors
 
 from uavjax.core import phases, rotation
 from uavjax.core.config import broadcast
+from uavjax.experiments import rule
 from uavjax.mission import coverage, hooks, pipeline, settings
 from uavjax.perception import localise
 from uavjax.sensing import camera
@@ -253,8 +254,6 @@ def test_stored_captures_localise_again_as_flown_and_support_prunes_monotonicall
 def test_rule_table_rows_are_the_missions_own_columns(truth_run):
     """`uavjax cnn rule`'s table, scored on the flight's stored captures, has the mission's
     (pre-revisit) false alarms and recall in the row of the rule the mission flew under."""
-    from uavjax.experiments import rule
-
     cfg, scenes, m, out = truth_run
     chunks = [dict(params=broadcast(cfg, N_WORLDS), scenes=out.scenes, caps=out.caps1)]
     table = rule.rule_table(cfg, chunks, [""], [localise.FALLBACK_RULE, (0.5, 2.0, 2.0)], progress=False)

@@ -1,11 +1,14 @@
 """The detection-rule choice (`uavjax cnn rule`) on hand-made tables."""
 
 import itertools
+from types import SimpleNamespace
 
 import pandas as pd
 import pytest
 
+from uavjax.cli import main as cli
 from uavjax.experiments import rule
+from uavjax.experiments.sweepfile import load_sweep
 
 
 def _table(values: dict) -> pd.DataFrame:
@@ -71,10 +74,6 @@ def _sweep(tmp_path, classifier="truth_mask"):
 
 
 def test_flights_cache_is_reused_only_for_the_same_plan_worlds_and_chunk(tmp_path, monkeypatch):
-    from types import SimpleNamespace
-
-    from uavjax.experiments.sweepfile import load_sweep
-
     flown = []
 
     def fake_fly(plan, idx, size, traces, fn):  # stands in for the flight: records what was asked
@@ -96,7 +95,5 @@ def test_flights_cache_is_reused_only_for_the_same_plan_worlds_and_chunk(tmp_pat
 
 
 def test_rule_cli_refuses_to_write_a_rule_without_cnn_weights(tmp_path, capsys):
-    from uavjax.cli import main as cli
-
     assert cli.main(["cnn", "rule", str(_sweep(tmp_path)), "--out", str(tmp_path / "o"), "--write"]) == 2
     assert "classifier" in capsys.readouterr().err and not (tmp_path / "o").exists()
