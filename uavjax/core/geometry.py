@@ -10,6 +10,17 @@ import jax
 import jax.numpy as jnp
 
 
+def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
+    """Euclidean norm of ``x`` over ``axis`` with a finite gradient (0) at ``x = 0``.
+
+    ``jnp.linalg.norm``'s gradient at 0 is 0/0; inside a differentiated loop its zero cotangent
+    times that NaN poisons every gradient (a drone at rest has a zero velocity error).
+    """
+    sq = jnp.sum(x * x, axis=axis)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
 def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):
     """Wall segments of a footprint polygon.
 
@@ -70,7 +81,7 @@ def closest_on_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array):
 def box_sdf_m(p, center, half):
     """Signed distance from points ``p (..., 3)`` to axis-aligned boxes ``center, half (..., 3)``; ``(...)``."""
     q = jnp.abs(p - center) - half
-    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
 def cylinder_sdf_m(p, center, radius_m, half_h_m):
@@ -78,10 +89,10 @@ def cylinder_sdf_m(p, center, radius_m, half_h_m):
 
     ``center (K, 3)``, ``radius_m, half_h_m (K,)`` m.
     """
-    radial = jnp.linalg.norm(p[:2] - center[:, :2], axis=-1) - radius_m
+    radial = safe_norm(p[:2] - center[:, :2]) - radius_m
     axial = jnp.abs(p[2] - center[:, 2]) - half_h_m
     q = jnp.stack([radial, axial], -1)
-    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
+    return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, -1), 0.0)
 
 
 def ray_capped_cylinder_m(radius_m, half_h_m, pnt, vec, with_cap: bool = False):

@@ -18,6 +18,8 @@ cannot poison the others.
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -149,6 +151,7 @@ def make_rollout(
     hooks: Hooks | None = None,
     mx_axes=None,
     detail: bool = False,
+    n_slow: int | None = None,
 ):
     """Batched rollout ``(mx, params, wps, state) -> (state, Trajectory)`` over worlds (leading ``(W,)`` axis).
 
@@ -161,6 +164,10 @@ def make_rollout(
     ``detail`` adds ``Trajectory.detail`` at every record tick: body rates, rotor thrusts, clearance,
     the waypoint index and what ``hooks.probe`` returns (for recordings of a few worlds: it costs
     memory per record tick and world, and nothing the flight computes depends on it).
+
+    ``n_slow`` flies exactly that many slow ticks with ``lax.scan`` instead of the ``while`` loop up
+    to ``sim.max_time_s`` that stops once every world is done: the same steps (a done world is kept
+    as it is either way), but reverse-differentiable, for gradients through a flight segment.
     """
     hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
@@ -282,7 +289,7 @@ def make_rollout(
         left = hover & complete & ~diverged
         advanced = wp_idx != s.wp_idx
         metrics = Metrics(
-            path_length_m=m.path_length_m + jnp.where(diverged, 0.0, jnp.linalg.norm(d1.qpos[0:3] - truth.pos_w)),
+            path_length_m=m.path_length_m + jnp.where(diverged, 0.0, geometry.safe_norm(d1.qpos[0:3] - truth.pos_w)),
             energy_j=jnp.where(diverged, m.energy_j, energy),
             collisions=m.collisions + (touching & ~m.in_contact & ~diverged).astype(jnp.int32),
             in_contact=touching,
@@ -359,9 +366,10 @@ def make_rollout(
 
     batched_tick = jax.vmap(world_slow_tick, in_axes=(mx_axes, 0, 0, 0, 0, None))
 
+    n_ticks = sim.n_slow if n_slow is None else int(n_slow)
+
     def rollout(mx, params, wps: Waypoints, state: SimState):
-        n_slow = sim.n_slow
-        t_all = n_slow * n_rec
+        t_all = n_ticks * n_rec
         w = state.t_s.shape[0]
         extra0 = None
         if detail:  # the detailed record's layout: one slow tick's rows (W, n_rec, ...) over the horizon
@@ -381,24 +389,38 @@ def make_rollout(
 
         def cond(c):
             k, s, _ = c
-            return (k < n_slow) & jnp.any(~(s.done | s.diverged))
+            return (k < n_ticks) & jnp.any(~(s.done | s.diverged))
 
-        def body(c):
-            k, s, tr = c
+        def keep(idle, new, old):
+            return jnp.where(idle.reshape((w,) + (1,) * (new.ndim - 1)), old, new)
+
+        def tick(k, s):
+            """Slow tick ``k`` of the batch: ``(state, rows (W, n_rec, ...), idle (W,))``."""
             # A world done or diverged before this slow tick keeps its state and record (its new
-            # ones are thrown away below); meanwhile it is parked out of every contact, so it
-            # costs the batch no constraint-solver iterations.
+            # ones are thrown away); meanwhile it is parked out of every contact, so it costs the
+            # batch no constraint-solver iterations.
             idle = s.done | s.diverged  # (W,)
             s_new, rows = batched_tick(mx, params, wps, s, idle, k)
             if hooks.slow is not None:
                 s_new = hooks.slow(params, mx, s_new, wps, mx_axes)
+            return jax.tree_util.tree_map(partial(keep, idle), s_new, s), rows, idle
+
+        if n_slow is not None:
+
+            def scan_body(s, k):
+                s, rows, idle = tick(k, s)
+                return s, jax.tree_util.tree_map(lambda r: keep(idle, r, jnp.zeros_like(r)), rows)
+
+            state, rows = jax.lax.scan(scan_body, state, jnp.arange(n_ticks))  # rows (n_ticks, W, n_rec, ...)
+            flat = lambda r: jnp.moveaxis(r, 0, 1).reshape((w, t_all) + r.shape[3:])  # noqa: E731
+            return state, jax.tree_util.tree_map(flat, rows)
+
+        def body(c):
+            k, s, tr = c
+            s, rows, idle = tick(k, s)
             put = lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 1)  # noqa: E731
             tr_new = jax.tree_util.tree_map(put, tr, rows)
-
-            def keep(new, old):
-                return jnp.where(idle.reshape((w,) + (1,) * (new.ndim - 1)), old, new)
-
-            return k + 1, jax.tree_util.tree_map(keep, s_new, s), jax.tree_util.tree_map(keep, tr_new, tr)
+            return k + 1, s, jax.tree_util.tree_map(partial(keep, idle), tr_new, tr)
 
         _, state, traj = jax.lax.while_loop(cond, body, (jnp.array(0), state, traj0))
         return state, traj

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core import geometry
 from uavjax.core.config import param
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.vehicle import airframe
@@ -75,7 +76,7 @@ class AttitudeCmd:
 
 
 def _clamp_norm(v: jax.Array, limit: jax.Array) -> tuple[jax.Array, jax.Array]:
-    n = jnp.linalg.norm(v)
+    n = geometry.safe_norm(v)
     scale = jnp.minimum(1.0, limit / jnp.maximum(n, 1e-9))
     return v * scale, scale < 1.0
 
@@ -106,7 +107,7 @@ def velocity_loop(cfg: ControlConfig, st: ControlState, vel_w, vel_sp_w, yaw_sp_
     f_w = airframe.MASS_KG * (acc + jnp.array([0.0, 0.0, GRAVITY_MPS2])) + cfg.drag_n_s_m * vel_w
     f_w = f_w.at[2].set(jnp.maximum(f_w[2], 0.1 * airframe.MASS_KG * GRAVITY_MPS2))
     tilt_max = jnp.deg2rad(cfg.max_tilt_deg)
-    horiz = jnp.linalg.norm(f_w[:2])
+    horiz = geometry.safe_norm(f_w[:2])
     max_h = f_w[2] * jnp.tan(tilt_max)
     tilt_sat = horiz > max_h
     f_w = f_w.at[:2].multiply(jnp.minimum(1.0, max_h / jnp.maximum(horiz, 1e-9)))

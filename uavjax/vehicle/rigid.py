@@ -33,7 +33,7 @@ import mujoco
 import numpy as np
 from flax import struct
 
-from uavjax.core import rotation
+from uavjax.core import geometry, rotation
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.vehicle import airframe
 
@@ -125,7 +125,7 @@ def _resolve(pos_w, vel_w, gap_m, normal_w):
     vn = jnp.dot(vel_w, normal_w)
     dvn = jnp.where(hit, jnp.maximum(-vn, 0.0), 0.0)
     v_t = vel_w - vn * normal_w
-    speed_t = jnp.linalg.norm(v_t)
+    speed_t = geometry.safe_norm(v_t)
     cut = jnp.minimum(speed_t, FRICTION * dvn) / jnp.maximum(speed_t, 1e-12)
     vel = vel_w + dvn * normal_w - cut * v_t
     pos = jnp.where(hit, pos_w - gap_m * normal_w, pos_w)
