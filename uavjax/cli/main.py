@@ -1,4 +1,4 @@
-"""``uavjax`` command line: sweep, report, mission, figure6, bench, cnn."""
+"""``uavjax`` command line: sweep, report, mission, figure6, bench, cnn, tune."""
 
 from __future__ import annotations
 
@@ -10,14 +10,14 @@ from pathlib import Path
 
 import jax
 
-from uavjax.cli import bench, cnn, figure6, mission, sweep
+from uavjax.cli import bench, cnn, figure6, mission, sweep, tune
 from uavjax.core.config import ConfigError
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="uavjax", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
-    for mod in (sweep, mission, figure6, bench, cnn):
+    for mod in (sweep, mission, figure6, bench, cnn, tune):
         mod.register_cli(sub)
     return p
 

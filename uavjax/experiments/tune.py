@@ -26,9 +26,11 @@ Objectives (per world, over the segment's valid record ticks, 10 Hz):
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -37,7 +39,7 @@ import numpy as np
 import optax
 
 from uavjax.core.config import ConfigError
-from uavjax.experiments import sweepfile
+from uavjax.experiments import results, sweepfile
 from uavjax.experiments.sweepfile import Plan
 from uavjax.mission import pipeline
 from uavjax.mission.hooks import to_waypoints
@@ -320,8 +322,8 @@ def initial_values(spec: TuneSpec) -> np.ndarray:
     return np.array([float(get_path(spec.train.cfg, k.path)) for k in spec.knobs])
 
 
-def _batch(plan: Plan):
-    worlds = np.arange(plan.n_worlds)
+def _batch(plan: Plan, n_worlds: int | None = None):
+    worlds = np.arange(plan.n_worlds if n_worlds is None else min(n_worlds, plan.n_worlds))
     return sweepfile.world_inputs(plan, worlds)
 
 
@@ -380,17 +382,26 @@ def run_tune(spec: TuneSpec, seg: Segments | None = None, log=print) -> dict[str
     )
 
 
-def evaluate(spec: TuneSpec, plan: Plan, values_list: Sequence[np.ndarray], seg: Segments | None = None):
-    """The objective over ``horizon_s`` per world for each value set: ``(len(values_list), W)`` arrays by part.
+def evaluate(
+    spec: TuneSpec,
+    plan: Plan,
+    values_list: Sequence[np.ndarray],
+    seg: Segments | None = None,
+    n_segments: int | None = None,
+    n_worlds: int | None = None,
+):
+    """The objective per world for each value set over ``n_segments`` segments from take-off (default:
+    ``horizon_s``), on the plan's first ``n_worlds`` worlds (default: all).
 
-    The segments are chained from take-off with the same noise, so every value set flies the same
-    worlds and the differences are paired.
+    Returns ``({part: (len(values_list), W)}, simulated world-seconds per value set)``.
+
+    Every value set flies the same worlds with the same noise, so the differences are paired.
     """
     seg = Segments(plan.cfg, spec.knobs, spec.objective, spec.weights, spec.segment_s) if seg is None else seg
-    params, scenes, keys = _batch(plan)
+    params, scenes, keys = _batch(plan, n_worlds)
     worlds, wps, state0, params = seg.start(params, scenes, keys)
     n_w = int(scenes.home_w.shape[0])
-    per_epoch = max(1, int(round(spec.horizon_s / seg.segment_s)))
+    per_epoch = max(1, int(round(spec.horizon_s / seg.segment_s))) if n_segments is None else int(n_segments)
     out: dict[str, list] = {}
     for values in values_list:
         z = jnp.array([k.to_z(v) for k, v in zip(spec.knobs, values, strict=True)])
@@ -423,3 +434,164 @@ def grid_points(spec: TuneSpec) -> list[np.ndarray]:
     for i, vals in axes:
         points = [np.where(np.arange(len(base)) == i, v, p) for p in points for v in vals]
     return points
+
+
+def paired_rows(names: Sequence[str], parts: Mapping[str, np.ndarray], ci: float = 0.95) -> list[dict[str, Any]]:
+    """Per value set: each part's mean over worlds, and the first set's paired difference to it with a
+    bootstrap CI (``parts[k]`` is ``(len(names), W)``, as :func:`evaluate` returns)."""
+    rows = []
+    rng = np.random.default_rng(0)
+    for i, name in enumerate(names):
+        row: dict[str, Any] = {"values": name}
+        for k, v in parts.items():
+            if k == "n":
+                continue
+            row[k] = float(np.mean(v[i]))
+            if i:
+                d = v[0] - v[i]
+                lo, hi = results.bootstrap_ci(d, np.mean, 2000, ci, rng)
+                row[f"{k}_diff"] = float(np.mean(d))
+                row[f"{k}_diff_lo"], row[f"{k}_diff_hi"] = lo, hi
+        rows.append(row)
+    return rows
+
+
+def toml_fragment(knobs: Sequence[Knob], values: np.ndarray, comment: str = "") -> str:
+    """The tuned values as a TOML fragment any sweep or tune file can start from."""
+    sections: dict[str, list[str]] = {}
+    for k, v in zip(knobs, values, strict=True):
+        head, _, name = k.path.rpartition(".")
+        sections.setdefault(head, []).append(f"{name} = {float(v)!r}")
+    lines = [f"# {line}" for line in comment.splitlines()] if comment else []
+    for head, items in sections.items():
+        lines += ["", f"[{head}]", *items]
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def curve_png(history: Sequence[Mapping[str, Any]], knobs: Sequence[Knob], path) -> None:
+    """The objective per step (coloured by segment of the horizon) and each knob's value per step."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    step = np.array([h["step"] for h in history])
+    fig, axes = plt.subplots(1 + len(knobs), 1, figsize=(7, 2.2 * (1 + len(knobs))), sharex=True)
+    ax = axes[0]
+    sc = ax.scatter(step, [h["loss_mean"] for h in history], c=[h["segment"] for h in history], s=12, cmap="viridis")
+    fig.colorbar(sc, ax=ax, label="segment of the horizon")
+    ax.set_ylabel("objective (mean over worlds)")
+    for ax, k in zip(axes[1:], knobs, strict=True):
+        ax.plot(step, [h[k.path] for h in history])
+        ax.set_ylabel(k.path)
+    axes[-1].set_xlabel("optimiser step")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(spec: TuneSpec, out_dir, seg: Segments | None = None, grid: bool = True, log=print) -> dict[str, Any]:
+    """``uavjax tune``: tune on the training worlds, search the grid at the same simulated budget, and
+    compare tuned / file's values / best grid point on the held-out worlds. Writes into ``out_dir``:
+    tuned.toml, history.csv, curve.png, grid.csv, heldout.csv (per world), report.json, report.md."""
+    import pandas as pd
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    seg = Segments(spec.train.cfg, spec.knobs, spec.objective, spec.weights, spec.segment_s) if seg is None else seg
+    res = run_tune(spec, seg, log=log)
+    pd.DataFrame(res["history"]).to_csv(out / "history.csv", index=False)
+    curve_png(res["history"], spec.knobs, out / "curve.png")
+    base = initial_values(spec)
+    names, sets = ["tuned", "file"], [res["values"], base]
+    grid_info: dict[str, Any] = {}
+    if grid and spec.grid:
+        points = grid_points(spec)
+        # The same simulated world-seconds as the tuning's forward flights (steps x segment x worlds),
+        # spent on whole horizons: every point flies the first n_grid training worlds.
+        per_epoch = max(1, int(round(spec.horizon_s / seg.segment_s)))
+        n_grid = max(1, int(res["budget_world_s"] // (len(points) * per_epoch * seg.segment_s)))
+        t0 = time.perf_counter()
+        g_parts, g_budget = evaluate(spec, spec.train, points, seg, n_worlds=n_grid)
+        g_loss = g_parts["loss"].mean(1)
+        best = int(np.argmin(g_loss))
+        rows = [
+            dict(zip([k.path for k in spec.knobs], map(float, p), strict=True), loss=float(v))
+            for p, v in zip(points, g_loss, strict=True)
+        ]
+        pd.DataFrame(rows).to_csv(out / "grid.csv", index=False)
+        grid_info = dict(
+            points=len(points),
+            worlds=int(g_parts["loss"].shape[1]),
+            budget_world_s=g_budget * len(points),
+            wall_s=time.perf_counter() - t0,
+            best=dict(zip([k.path for k in spec.knobs], map(float, points[best]), strict=True)),
+        )
+        names.append("best_grid")
+        sets.append(points[best])
+    t0 = time.perf_counter()
+    h_parts, h_budget = evaluate(spec, spec.heldout, sets, seg)
+    held_wall = time.perf_counter() - t0
+    per_world = {f"{k}[{n}]": h_parts[k][i] for k in h_parts for i, n in enumerate(names)}
+    pd.DataFrame(per_world).to_csv(out / "heldout.csv", index_label="world")
+    table = paired_rows(names, h_parts)
+    frag = toml_fragment(spec.knobs, res["values"], f"uavjax tune {spec.source} ({spec.objective} objective)")
+    (out / "tuned.toml").write_text(frag)
+    report = dict(
+        source=spec.source,
+        objective=spec.objective,
+        weights=dataclasses.asdict(spec.weights),
+        knobs=[dataclasses.asdict(k) for k in spec.knobs],
+        values=dict(
+            zip(names, [dict(zip([k.path for k in spec.knobs], map(float, v), strict=True)) for v in sets], strict=True)
+        ),
+        tune=dict(
+            steps=spec.steps,
+            segment_s=seg.segment_s,
+            horizon_s=spec.horizon_s,
+            worlds=res["n_worlds"],
+            budget_world_s=res["budget_world_s"],
+            wall_s=res["wall_s"],
+            first_step_s=res["first_step_s"],
+        ),
+        grid=grid_info,
+        heldout=dict(worlds=int(h_parts["loss"].shape[1]), wall_s=held_wall, table=table),
+        device=str(jax.devices()[0]),
+    )
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(report_markdown(report))
+    return report
+
+
+def report_markdown(report: Mapping[str, Any]) -> str:
+    """The held-out table (means, paired differences tuned - other with 95% CIs) and the budgets."""
+    t, g, h = report["tune"], report["grid"], report["heldout"]
+    lines = [
+        f"# uavjax tune {report['source']} ({report['objective']} objective)",
+        "",
+        f"Tuning: {t['steps']} steps of {t['segment_s']:g} s on {t['worlds']} worlds "
+        f"({t['budget_world_s']:.0f} simulated world-s forward, plus the backward pass), {t['wall_s']:.0f} s wall "
+        f"(first step, compile included: {t['first_step_s']:.0f} s).",
+    ]
+    if g:
+        lines.append(
+            f"Grid: {g['points']} points, each over the horizon on the first {g['worlds']} training worlds "
+            f"({g['budget_world_s']:.0f} simulated world-s), {g['wall_s']:.0f} s wall; best {g['best']}."
+        )
+    lines += ["", f"Held-out worlds: {h['worlds']} (each value set over the tuning horizon from take-off).", ""]
+    table = h["table"]
+    parts = [k for k in table[0] if k != "values"]
+    lines.append("| values | " + " | ".join(report["values"][table[0]["values"]]) + " | " + " | ".join(parts) + " |")
+    lines.append("|---" * (1 + len(report["values"]["tuned"]) + len(parts)) + "|")
+    for row in table:
+        vals = report["values"][row["values"]]
+        cells = [f"{v:.4g}" for v in vals.values()]
+        for k in parts:
+            c = f"{row[k]:.4g}"
+            if f"{k}_diff" in row:
+                c += (
+                    f" (tuned - this: {row[k + '_diff']:+.3g} [{row[k + '_diff_lo']:+.3g}, {row[k + '_diff_hi']:+.3g}])"
+                )
+            cells.append(c)
+        lines.append(f"| {row['values']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
