@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 
+import numpy as np
+
 from uavjax.experiments import tune
 
 
@@ -12,6 +14,16 @@ def _cmd(args) -> int:
     spec = tune.load_tune(args.file)
     if args.steps is not None:
         spec = dataclasses.replace(spec, steps=args.steps)
+    if args.check_gradient:
+        seg = tune.Segments(spec.train.cfg, spec.knobs, spec.objective, spec.weights, spec.segment_s)
+        rows = tune.gradient_check(spec, seg, warmup=args.check_gradient, h=args.fd_step)
+        print("knob world grad fd rel_err comparable")
+        for r in rows:
+            print(f"{r['knob']} {r['world']} {r['grad']:.6g} {r['fd']:.6g} {r['rel_err']:.3g} {r['comparable']}")
+        ok = [r["rel_err"] for r in rows if r["comparable"]]
+        if ok:
+            print(f"comparable {len(ok)}/{len(rows)}: relative error median {np.median(ok):.2g}, max {max(ok):.2g}")
+        return 0
     report = tune.run(spec, args.out, grid=not args.no_grid)
     print(tune.report_markdown(report))
     print(f"wrote {args.out}/tuned.toml, history.csv, curve.png, heldout.csv, report.json, report.md")
@@ -35,4 +47,12 @@ def register_cli(sub) -> None:
     p.add_argument("--out", required=True, help="output directory")
     p.add_argument("--steps", type=int, default=None, help="optimiser steps (default: tune.steps)")
     p.add_argument("--no-grid", action="store_true", help="skip the grid search")
+    p.add_argument(
+        "--check-gradient",
+        type=int,
+        default=0,
+        metavar="K",
+        help="instead of tuning: jax.grad of segment K+1 (after K from take-off) against central differences",
+    )
+    p.add_argument("--fd-step", type=float, default=1e-3, help="finite-difference step (optimiser coordinates)")
     p.set_defaults(func=_cmd)

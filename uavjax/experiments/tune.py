@@ -130,7 +130,10 @@ def objective_terms(kind: str, w: Weights, traj, wps, clearance_m) -> dict[str, 
     mean = lambda x: jnp.sum(valid * x) / n  # noqa: E731
     if kind == "estimate":
         err2 = jnp.sum((traj.est_pos_w - traj.pos_w) ** 2, -1)
-        return dict(loss=mean(err2), est_err_ms_m2=mean(err2), n=jnp.sum(valid))
+        return dict(loss=mean(err2), est_err_ms_m2=mean(err2), n=jnp.sum(valid), _targets=jnp.sum(traj.target_w))
+    # Equal in two flights iff (almost surely) they flew to the same waypoints at every record tick:
+    # where they did not, a waypoint switch moved between them (a jump no derivative sees).
+    targets = jnp.sum(valid[:, None] * traj.target_w)
     d2 = route_distance_sq(traj.pos_w, wps.pos_w, wps.mask)
     lag = _safe_norm(traj.pos_w - traj.target_w)
     pen = w.clear_tau_m * jax.nn.softplus((w.clear_safe_m - clearance_m) / w.clear_tau_m)
@@ -142,6 +145,7 @@ def objective_terms(kind: str, w: Weights, traj, wps, clearance_m) -> dict[str, 
         clear_pen_m=mean(pen),
         clear_min_m=jnp.min(jnp.where(traj.valid, clearance_m, jnp.inf)),
         n=jnp.sum(valid),
+        _targets=targets,
     )
 
 
@@ -358,7 +362,7 @@ def run_tune(spec: TuneSpec, seg: Segments | None = None, log=print) -> dict[str
         finite = np.all(np.isfinite(g_w), axis=1)
         g = jnp.asarray(np.mean(g_w[finite], 0) if finite.any() else np.zeros(len(spec.knobs)), z.dtype)
         row = dict(step=step, segment=k_seg, worlds_finite=int(finite.sum()))
-        row.update({f"{k}_mean": float(np.mean(np.asarray(v))) for k, v in parts.items() if k != "n"})
+        row.update({f"{k}_mean": float(np.mean(np.asarray(v))) for k, v in parts.items() if k != "n" and k[0] != "_"})
         for i, knob in enumerate(spec.knobs):
             row[knob.path] = float(knob.from_z(z[i]))
             row[f"grad[{knob.path}]"] = float(g[i])
@@ -413,6 +417,8 @@ def evaluate(
             n = np.asarray(parts["n"], np.float64)
             for k, v in parts.items():
                 v = np.asarray(v, np.float64)
+                if k[0] == "_":
+                    continue
                 if k == "n":
                     acc["n"] = acc.get("n", 0.0) + v
                 elif k == "clear_min_m":
@@ -595,3 +601,41 @@ def report_markdown(report: Mapping[str, Any]) -> str:
             cells.append(c)
         lines.append(f"| {row['values']} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def gradient_check(spec: TuneSpec, seg: Segments, warmup: int = 1, h: float = 1e-3) -> list[dict[str, Any]]:
+    """jax.grad of one segment against central differences, per training world and knob.
+
+    The segment starts after ``warmup`` segments from take-off at the file's values; ``h`` is the
+    step in the optimiser's coordinates. A world is ``comparable`` when both probes flew to the same
+    waypoints at every record tick: elsewhere a waypoint switch moved between them, a jump of the
+    piecewise smooth loss that no derivative sees.
+    """
+    params, scenes, keys = _batch(spec.train)
+    worlds, wps, state, params = seg.start(params, scenes, keys)
+    n_w, n_k = int(scenes.home_w.shape[0]), len(spec.knobs)
+    z = jnp.array([k.to_z(v) for k, v in zip(spec.knobs, initial_values(spec), strict=True)])
+    z_w = jnp.broadcast_to(z, (n_w, n_k))
+    for _ in range(warmup):
+        _, state = seg.loss(z_w, worlds, params, wps, state)
+    _, g, _ = seg.loss_and_grad(z_w, worlds, params, wps, state)
+    g = np.asarray(g, np.float64)
+    rows = []
+    for i, knob in enumerate(spec.knobs):
+        e = jnp.zeros(n_k).at[i].set(h)
+        p_plus, _ = seg.loss(z_w + e, worlds, params, wps, state)
+        p_minus, _ = seg.loss(z_w - e, worlds, params, wps, state)
+        fd = (np.asarray(p_plus["loss"], np.float64) - np.asarray(p_minus["loss"], np.float64)) / (2 * h)
+        same = np.asarray(p_plus["_targets"]) == np.asarray(p_minus["_targets"])
+        for w in range(n_w):
+            rows.append(
+                dict(
+                    knob=knob.path,
+                    world=w,
+                    grad=float(g[w, i]),
+                    fd=float(fd[w]),
+                    rel_err=float(abs(g[w, i] - fd[w]) / max(abs(fd[w]), 1e-12)),
+                    comparable=bool(same[w]),
+                )
+            )
+    return rows
