@@ -21,6 +21,12 @@ def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
     return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
 
 
+def safe_sqrt(x: jax.Array) -> jax.Array:
+    """``sqrt(max(x, 0))`` with a finite gradient (0) where ``x <= 0`` (``sqrt``'s is infinite at 0)."""
+    pos = x > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
 def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):
     """Wall segments of a footprint polygon.
 

@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from uavjax.core import geometry
 from uavjax.core.config import ConfigError
 from uavjax.core.rotation import (
     quat_conj,
@@ -129,7 +130,7 @@ def true_ins_vector(sens: SensorsConfig, sstate: SensorState, pos_w, vel_w) -> j
 
 def position_error_m(est_pos_w, true_pos_w) -> jax.Array:
     """Euclidean position error (m), over the last axis."""
-    return jnp.linalg.norm(jnp.asarray(est_pos_w) - jnp.asarray(true_pos_w), axis=-1)
+    return geometry.safe_norm(jnp.asarray(est_pos_w) - jnp.asarray(true_pos_w))
 
 
 def ins_nees(state: INSState, x_true: jax.Array, block: str = "pos") -> jax.Array:
@@ -151,4 +152,4 @@ def attitude_error_rad(q_a: jax.Array, q_b: jax.Array) -> jax.Array:
     q_a = q_a / jnp.linalg.norm(q_a, axis=-1, keepdims=True)
     q_b = q_b / jnp.linalg.norm(q_b, axis=-1, keepdims=True)
     d = quat_mul(quat_conj(q_a), q_b)
-    return 2.0 * jnp.arctan2(jnp.linalg.norm(d[..., 1:], axis=-1), jnp.abs(d[..., 0]))
+    return 2.0 * jnp.arctan2(geometry.safe_norm(d[..., 1:]), jnp.abs(d[..., 0]))

@@ -508,6 +508,7 @@ def run(spec: TuneSpec, out_dir, seg: Segments | None = None, grid: bool = True,
     res = run_tune(spec, seg, log=log)
     pd.DataFrame(res["history"]).to_csv(out / "history.csv", index=False)
     curve_png(res["history"], spec.knobs, out / "curve.png")
+    spread = gradient_spread(res["history"], spec.knobs)
     base = initial_values(spec)
     names, sets = ["tuned", "file"], [res["values"], base]
     grid_info: dict[str, Any] = {}
@@ -560,6 +561,7 @@ def run(spec: TuneSpec, out_dir, seg: Segments | None = None, grid: bool = True,
             wall_s=res["wall_s"],
             first_step_s=res["first_step_s"],
         ),
+        gradient_spread=spread,
         grid=grid_info,
         heldout=dict(worlds=int(h_parts["loss"].shape[1]), wall_s=held_wall, table=table),
         device=str(jax.devices()[0]),
@@ -567,6 +569,24 @@ def run(spec: TuneSpec, out_dir, seg: Segments | None = None, grid: bool = True,
     (out / "report.json").write_text(json.dumps(report, indent=2))
     (out / "report.md").write_text(report_markdown(report))
     return report
+
+
+def gradient_spread(history: Sequence[Mapping[str, Any]], knobs: Sequence[Knob]) -> dict[str, dict[str, float]]:
+    """Per knob, over the steps: the median |gradient| (mean over worlds), the median std of the
+    per-world gradients, and the median of their ratio |mean| / (std / sqrt(worlds)) (the mean's
+    signal-to-noise ratio)."""
+    out = {}
+    for k in knobs:
+        g = np.array([h[f"grad[{k.path}]"] for h in history])
+        sd = np.array([h[f"grad_std[{k.path}]"] for h in history])
+        n = np.array([h["worlds_finite"] for h in history], np.float64)
+        snr = np.abs(g) / np.maximum(sd / np.sqrt(np.maximum(n, 1.0)), 1e-30)
+        out[k.path] = dict(
+            abs_mean_median=float(np.nanmedian(np.abs(g))),
+            std_across_worlds_median=float(np.nanmedian(sd)),
+            snr_median=float(np.nanmedian(snr)),
+        )
+    return out
 
 
 def report_markdown(report: Mapping[str, Any]) -> str:
@@ -583,6 +603,12 @@ def report_markdown(report: Mapping[str, Any]) -> str:
         lines.append(
             f"Grid: {g['points']} points, each over the horizon on the first {g['worlds']} training worlds "
             f"({g['budget_world_s']:.0f} simulated world-s), {g['wall_s']:.0f} s wall; best {g['best']}."
+        )
+    for path, sp in report.get("gradient_spread", {}).items():
+        lines.append(
+            f"Gradient of {path} (optimiser coordinates, per step, median over steps): |mean over worlds| "
+            f"{sp['abs_mean_median']:.3g}, std across worlds {sp['std_across_worlds_median']:.3g}, "
+            f"mean / standard error {sp['snr_median']:.2g}."
         )
     lines += ["", f"Held-out worlds: {h['worlds']} (each value set over the tuning horizon from take-off).", ""]
     table = h["table"]

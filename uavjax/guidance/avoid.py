@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from uavjax.core import rotation
+from uavjax.core import geometry, rotation
 from uavjax.core.config import ConfigError, param
 from uavjax.core.rotation import yaw_of
 from uavjax.sensing.lidar import LidarConfig, beam_angles, beam_dirs_w, scan
@@ -195,7 +195,7 @@ def _rot(v2, ang):
 
 
 def _unit(v, eps=1e-6):
-    n = jnp.linalg.norm(v)
+    n = geometry.safe_norm(v)
     return jnp.where(n > eps, v / jnp.maximum(n, eps), jnp.zeros_like(v)), n > eps
 
 
@@ -252,7 +252,8 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     if cfg.frame == "goal":
         g_b = _rot(goal_dir_w[:2], -yaw_rad)
         _, ok = _unit(g_b)
-        heading_b = jnp.where(ok, jnp.arctan2(g_b[1], g_b[0]), 0.0)
+        # arctan2(0, 0) has no gradient: the unused branch gets a harmless argument.
+        heading_b = jnp.where(ok, jnp.arctan2(jnp.where(ok, g_b[1], 0.0), jnp.where(ok, g_b[0], 1.0)), 0.0)
     a = rotation.wrap_angle(angles_rad - heading_b)
     front, left, right = sectors(cfg, a)
     d_f = jnp.min(jnp.where(front, ranges_m, jnp.inf))
@@ -284,7 +285,7 @@ def _paper(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
         vp_s = _rot(_rot(vel_path_w[:2], -yaw_rad), -heading_b)
         fwd = jnp.where(f, jnp.minimum(vp_s[0], 0.0), vp_s[0])
         v_s = jnp.where(case == ENCLOSED, jnp.stack([v_s[0], 0.0]), jnp.stack([fwd, v_s[1]]))
-        v_s = v_s * jnp.minimum(1.0, cfg.max_speed_mps / jnp.maximum(jnp.linalg.norm(v_s), 1e-9))
+        v_s = v_s * jnp.minimum(1.0, cfg.max_speed_mps / jnp.maximum(geometry.safe_norm(v_s), 1e-9))
     v_xy = _rot(_rot(v_s, heading_b), yaw_rad)
     vel = jnp.where(engaged, jnp.concatenate([v_xy, vel_path_w[2:]]), vel_path_w)
     st = _finish(state, engaged, dt_s, ranges_m, case=case, **pid)
@@ -318,7 +319,7 @@ def _compact_segments(ranges_m, th, seen):
     ok = exists & any_seen & (chord < 1.5) & (first > 0) & (last < b - 1)
     cnt = jax.ops.segment_sum(jnp.ones(b), seg, num_segments=b)
     cen = jax.ops.segment_sum(pts, seg, num_segments=b) / jnp.maximum(cnt, 1.0)[:, None]
-    u_c = cen / jnp.maximum(jnp.linalg.norm(cen, axis=-1, keepdims=True), 1e-6)
+    u_c = cen / jnp.maximum(geometry.safe_norm(cen)[:, None], 1e-6)
     near = jax.ops.segment_min(ranges_m, seg, num_segments=b)
     return cen + 0.5 * chord[:, None] * u_c, ok, near
 
@@ -333,7 +334,7 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     t_scan = state.t_since_scan_s + dt_s
     cen, ok, near = _compact_segments(ranges_m, th, seen)
     # Associate: the compact segment nearest the predicted track if within 1 m, else the nearest one.
-    gap = jnp.where(ok, jnp.linalg.norm(cen - c_pred, axis=-1), jnp.inf)
+    gap = jnp.where(ok, geometry.safe_norm(cen - c_pred), jnp.inf)
     j_trk = jnp.argmin(gap)
     j_near = jnp.argmin(jnp.where(ok, near, jnp.inf))
     same = state.obs_valid & (gap[j_trk] < 1.0)
@@ -347,7 +348,7 @@ def _track(cfg, state, ranges_m, th, seen, new_scan, v_own, dt_s):
     hits = jnp.where(same & (age < 0.5), state.obs_hits + 1, jnp.where(same, 1, 0))
     alive = state.obs_valid & (age < cfg.memory_s)
     upd = new_scan & found
-    speed = jnp.linalg.norm(v_upd)
+    speed = geometry.safe_norm(v_upd)
     settled = hits >= cfg.track_min_scans
     # A track that has moved stays a mover (it may stop to turn round).
     moving = (state.obs_moving & same) | (settled & (speed > cfg.moving_mps))
@@ -412,7 +413,7 @@ def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     u_o, _ = _unit(v_o)
     x = -c  # drone relative to the obstacle
     along = jnp.dot(x, u_o)
-    tau = along / jnp.maximum(jnp.linalg.norm(v_o), 1e-6)  # time until the mover reaches the drone's abeam
+    tau = along / jnp.maximum(geometry.safe_norm(v_o), 1e-6)  # time until the mover reaches the drone's abeam
     left_o = jnp.stack([-u_o[1], u_o[0]])
     off = jnp.dot(x, left_o)
     side_new = jnp.where(jnp.abs(off) > 0.1, jnp.sign(off), jnp.where(jnp.dot(vp, left_o) >= 0, 1.0, -1.0))
@@ -424,7 +425,7 @@ def _field(cfg, state, ranges_m, angles_rad, vel_path_w, yaw_rad, goal_dir_w, dt
     v = v + jnp.where(threat, jnp.maximum(need - jnp.dot(v, away), 0.0), 0.0) * away
     engaged = engaged | threat
 
-    v_n = jnp.linalg.norm(v)
+    v_n = geometry.safe_norm(v)
     v = v * jnp.minimum(1.0, cfg.max_speed_mps / jnp.maximum(v_n, 1e-9))
     vel = jnp.where(engaged, jnp.concatenate([v, vel_path_w[2:]]), vel_path_w)
     st = _finish(
@@ -502,7 +503,7 @@ def safety_stop(
     toward = vel_w[:2] @ u
     excess = 0.0 if vel_est_w is None else jnp.clip(closing_mps - vel_est_w[:2] @ u, 0.0, MAX_CLOSING_MPS)
     inside = d < stop_m
-    allowed = jnp.sqrt(2.0 * brake_mps2 * jnp.maximum(d - stop_m, 0.0)) - excess
+    allowed = geometry.safe_sqrt(2.0 * brake_mps2 * (d - stop_m)) - excess
     new = jnp.where(inside, jnp.minimum(toward, 0.0) - push * (stop_m - d) - excess, jnp.minimum(toward, allowed))
     on = (stop_m > 0) & (inside | (toward > allowed))  # stop_m 0: the whole guard off
     v_xy = vel_w[:2] + (new - toward) * u
@@ -513,7 +514,7 @@ def safety_stop(
     r2 = jnp.where(behind, ranges_m, jnp.inf)
     k = jnp.argmin(r2)
     u2 = jnp.stack([jnp.cos(ang_w[k]), jnp.sin(ang_w[k])])
-    allowed2 = jnp.sqrt(2.0 * brake_mps2 * jnp.maximum(r2[k] - stop_m, 0.0))
+    allowed2 = geometry.safe_sqrt(2.0 * brake_mps2 * (r2[k] - stop_m))
     v_xy = v_xy - jnp.maximum(v_xy @ u2 - jnp.where(jnp.isfinite(r2[k]), allowed2, jnp.inf), 0.0) * u2
     return jnp.where(on, jnp.concatenate([v_xy, vel_w[2:]]), vel_w), on
 

@@ -104,6 +104,12 @@ def _parked(d, idle):
     return d.replace(qpos=qpos, qvel=jnp.where(idle, 0.0, d.qvel))
 
 
+def _safe_arccos(x):
+    """``arccos(clip(x, -1, 1))`` with a finite gradient at and beyond +-1 (a level drone has ``x = 1``)."""
+    inner = jnp.abs(x) < 1.0
+    return jnp.where(inner, jnp.arccos(jnp.where(inner, x, 0.0)), jnp.where(x > 0, 0.0, jnp.pi))
+
+
 def _finite_tree(tree) -> jax.Array:
     leaves = [
         jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
@@ -272,7 +278,7 @@ def make_rollout(
         phase = wps.phase[i]
         clear = clearance_m(mx, d1.qpos[0:3], n_boxes, n_obs_cyls)
         flying = ~(done | diverged)
-        tilt = jnp.arccos(jnp.clip(rotation.quat_to_rotmat(d1.qpos[3:7])[2, 2], -1.0, 1.0))
+        tilt = _safe_arccos(rotation.quat_to_rotmat(d1.qpos[3:7])[2, 2])
         # Hover waypoint response of the controller, on the position it flies on (the estimate, or
         # the truth): overshoot along the approach from the previous waypoint, settling from the
         # first entry into the hover radius to the last exit. (Flown on the estimate, the true body's

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from uavjax.core.config import ConfigError
-from uavjax.experiments import tune
+from uavjax.experiments import sweepfile, tune
 
 # Two worlds, 2-s segments (one camera tick), 4-s horizon; the grid's two points at the tuning's
 # budget fly 2 worlds (4 steps x 2 s x 2 worlds over 2 points x 4 s), so every flight of the test
@@ -70,6 +70,9 @@ def test_knobs_round_trip_and_grid_and_fragment():
     frag = tune.toml_fragment(spec.knobs, np.array([1.25, 0.375]), "tuned\nby test")
     back = tomllib.loads(frag)
     assert back["control"]["pid"] == {"kp": 1.25, "kd": 0.375}
+    # The fragment is a sweep file's config section: a sweep made of it flies the tuned gains.
+    plan = sweepfile.parse_sweep({**back, "sweep": {"buildings": 1}}, "fragment")
+    assert (plan.cfg.control.pid.kp, plan.cfg.control.pid.kd) == (1.25, 0.375)
 
 
 def test_route_distance_against_dense_sampling():
