@@ -486,6 +486,17 @@ def curve_png(history: Sequence[Mapping[str, Any]], knobs: Sequence[Knob], path)
     ax = axes[0]
     sc = ax.scatter(step, [h["loss_mean"] for h in history], c=[h["segment"] for h in history], s=12, cmap="viridis")
     fig.colorbar(sc, ax=ax, label="segment of the horizon")
+    # One epoch flies the whole horizon once: its mean is the horizon's objective at (nearly) one setting.
+    seg_ix = np.array([h["segment"] for h in history])
+    starts = np.flatnonzero(seg_ix == 0)
+    if len(starts) > 1:
+        bounds = np.append(starts, len(history))
+        loss = np.array([h["loss_mean"] for h in history])
+        mid = [(a + b - 1) / 2 for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        ax.plot(
+            mid, [loss[a:b].mean() for a, b in zip(bounds[:-1], bounds[1:], strict=True)], "k.-", label="epoch mean"
+        )
+        ax.legend(loc="upper right")
     ax.set_ylabel("objective (mean over worlds)")
     for ax, k in zip(axes[1:], knobs, strict=True):
         ax.plot(step, [h[k.path] for h in history])
