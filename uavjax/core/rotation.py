@@ -51,10 +51,26 @@ def quat_to_rotmat(q: jax.Array) -> jax.Array:
     )
 
 
+@jax.custom_jvp
+def _half_sinc(angle):
+    """``sin(angle / 2) / angle``, with a derivative that stays finite as ``angle -> 0``."""
+    return 0.5 * jnp.sinc(angle / (2 * jnp.pi))
+
+
+@_half_sinc.defjvp
+def _half_sinc_jvp(primals, tangents):
+    # jnp.sinc's own derivative is 0/0 at the tiny angles of a body at rest (its x^2 underflows).
+    (a,), (da,) = primals, tangents
+    small = jnp.abs(a) < 1e-2
+    a_safe = jnp.where(small, 1.0, a)
+    exact = (0.5 * a_safe * jnp.cos(0.5 * a_safe) - jnp.sin(0.5 * a_safe)) / a_safe**2
+    return _half_sinc(a), jnp.where(small, -a / 24.0, exact) * da
+
+
 def quat_from_rotvec(v: jax.Array) -> jax.Array:
     """Quaternion of the rotation by angle ``|v|`` about ``v`` (rad), ``(3,) -> (4,)``."""
     angle = jnp.sqrt(jnp.sum(v * v) + jnp.finfo(v.dtype).tiny)
-    half_sinc = 0.5 * jnp.sinc(angle / (2 * jnp.pi))  # sin(angle/2) / angle
+    half_sinc = _half_sinc(angle)  # sin(angle/2) / angle
     return jnp.concatenate([jnp.cos(0.5 * angle)[None], half_sinc * v])
 
 

@@ -323,8 +323,13 @@ def ins_predict(cfg: EstimationConfig, state: INSState, accel_b, quat_wxyz, dt) 
 
 def _gated(cfg, state: INSState, i: int, z, H, R, active) -> INSState:
     """Update for aiding sensor ``i`` (index in AIDING_SENSORS: 0 baro, 1 range, 2 GPS, 3 pad, 4 scan), NIS-gated."""
-    x_new, P_new, value = _update(state.x, state.P, z, H, R, True)
     active = jnp.asarray(active).astype(bool)
+    # An inactive sensor's measurement may be inf or NaN (no return, marker out of view); its update is
+    # thrown away below, but the derivative of that branch would still be 0 * NaN: feed it a no-op.
+    z = jnp.where(active, z, 0.0)
+    H = jnp.where(active, H, 0.0)
+    R = jnp.where(active, R, jnp.eye(R.shape[0], dtype=R.dtype))
+    x_new, P_new, value = _update(state.x, state.P, z, H, R, True)
     ok = active & (value <= cfg.gate_nis)
     x = jnp.where(ok, x_new, state.x)
     P = jnp.where(ok, P_new, state.P)
