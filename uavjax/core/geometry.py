@@ -6,25 +6,45 @@ Polygons are padded ``(P, 2)`` vertex arrays with a ``(P,)`` mask, counter-clock
 
 from __future__ import annotations
 
+from functools import partial
+
 import jax
 import jax.numpy as jnp
 
 
-def safe_norm(x: jax.Array, axis: int = -1) -> jax.Array:
-    """Euclidean norm of ``x`` over ``axis`` with a finite gradient (0) at ``x = 0``.
+@partial(jax.custom_jvp, nondiff_argnums=(1, 2))
+def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array:
+    """``jnp.linalg.norm(x, axis=axis, keepdims=keepdims)`` with a finite derivative (0) at ``x = 0``.
 
-    ``jnp.linalg.norm``'s gradient at 0 is 0/0; inside a differentiated loop its zero cotangent
-    times that NaN poisons every gradient (a drone at rest has a zero velocity error).
+    The plain norm's derivative there is 0/0; inside a differentiated loop its zero cotangent times
+    that NaN poisons every gradient (a drone at rest has a zero velocity error). The value is the
+    plain norm's own computation, so results are bit for bit those of ``jnp.linalg.norm``.
     """
-    sq = jnp.sum(x * x, axis=axis)
-    pos = sq > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return jnp.linalg.norm(x, axis=axis, keepdims=keepdims)
 
 
+@safe_norm.defjvp
+def _safe_norm_jvp(axis, keepdims, primals, tangents):
+    (x,), (dx,) = primals, tangents
+    n = safe_norm(x, axis, keepdims)
+    pos = n > 0
+    dn = jnp.sum(x * dx, axis=axis, keepdims=keepdims) / jnp.where(pos, n, 1.0)
+    return n, jnp.where(pos, dn, 0.0)
+
+
+@jax.custom_jvp
 def safe_sqrt(x: jax.Array) -> jax.Array:
-    """``sqrt(max(x, 0))`` with a finite gradient (0) where ``x <= 0`` (``sqrt``'s is infinite at 0)."""
+    """``jnp.sqrt(x)`` for ``x >= 0`` with a finite derivative (0) at 0 (``sqrt``'s is infinite there:
+    ``sqrt(max(x, 0))`` has a 0 * inf derivative wherever ``x <= 0``). Bit for bit ``jnp.sqrt``."""
+    return jnp.sqrt(x)
+
+
+@safe_sqrt.defjvp
+def _safe_sqrt_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    y = safe_sqrt(x)
     pos = x > 0
-    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+    return y, jnp.where(pos, 0.5 * dx / jnp.where(pos, y, 1.0), 0.0)
 
 
 def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):

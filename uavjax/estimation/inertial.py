@@ -398,7 +398,7 @@ def ins_update_range(
     pred, grad, hit_pred = beam_range(state.x[IDX_POS], beam_dir_w(quat_wxyz).astype(dtype), geom)
     H = jnp.zeros((1, N_STATES), dtype).at[0, IDX_POS].set(grad)
     # A pointing error d_alpha moves the hit by range * tan(incidence) * d_alpha; |grad| = 1 / cos(incidence).
-    tan_inc = geometry.safe_sqrt(grad @ grad - 1.0)
+    tan_inc = geometry.safe_sqrt(jnp.maximum(grad @ grad - 1.0, 0.0))
     point = jnp.asarray(cfg.range_pointing_sigma_rad, dtype) * jnp.where(hit_pred, pred, 0.0) * tan_inc
     R = jnp.reshape(jnp.asarray(cfg.r_range_m, dtype) ** 2 + point**2, (1, 1))
     z = jnp.reshape(jnp.asarray(range_m, dtype) - pred + grad @ state.x[IDX_POS], (1,))
@@ -494,7 +494,7 @@ def _associate(pts_w, dirs_w, ok, geom: BuildingGeom, assoc_m):
 
 def _scan_normal_eq(cfg: EstimationConfig, e, n, c, r, ok, dtype):
     """Weighted point-to-wall normal equations ``J (2, 2)``, ``g (2,)`` and the point count."""
-    tan_inc = geometry.safe_sqrt(1.0 - c**2) / jnp.maximum(c, 1e-3)
+    tan_inc = geometry.safe_sqrt(jnp.maximum(1.0 - c**2, 0.0)) / jnp.maximum(c, 1e-3)
     var = jnp.asarray(cfg.r_scan_m, dtype) ** 2 + (jnp.asarray(cfg.range_pointing_sigma_rad, dtype) * r * tan_inc) ** 2
     w = jnp.where(ok, 1.0 / var, 0.0)
     J = jnp.einsum("k,ki,kj->ij", w, n, n)

@@ -319,7 +319,7 @@ def _compact_segments(ranges_m, th, seen):
     ok = exists & any_seen & (chord < 1.5) & (first > 0) & (last < b - 1)
     cnt = jax.ops.segment_sum(jnp.ones(b), seg, num_segments=b)
     cen = jax.ops.segment_sum(pts, seg, num_segments=b) / jnp.maximum(cnt, 1.0)[:, None]
-    u_c = cen / jnp.maximum(geometry.safe_norm(cen)[:, None], 1e-6)
+    u_c = cen / jnp.maximum(geometry.safe_norm(cen, -1, True), 1e-6)
     near = jax.ops.segment_min(ranges_m, seg, num_segments=b)
     return cen + 0.5 * chord[:, None] * u_c, ok, near
 
@@ -503,7 +503,7 @@ def safety_stop(
     toward = vel_w[:2] @ u
     excess = 0.0 if vel_est_w is None else jnp.clip(closing_mps - vel_est_w[:2] @ u, 0.0, MAX_CLOSING_MPS)
     inside = d < stop_m
-    allowed = geometry.safe_sqrt(2.0 * brake_mps2 * (d - stop_m)) - excess
+    allowed = geometry.safe_sqrt(2.0 * brake_mps2 * jnp.maximum(d - stop_m, 0.0)) - excess
     new = jnp.where(inside, jnp.minimum(toward, 0.0) - push * (stop_m - d) - excess, jnp.minimum(toward, allowed))
     on = (stop_m > 0) & (inside | (toward > allowed))  # stop_m 0: the whole guard off
     v_xy = vel_w[:2] + (new - toward) * u
@@ -514,7 +514,7 @@ def safety_stop(
     r2 = jnp.where(behind, ranges_m, jnp.inf)
     k = jnp.argmin(r2)
     u2 = jnp.stack([jnp.cos(ang_w[k]), jnp.sin(ang_w[k])])
-    allowed2 = geometry.safe_sqrt(2.0 * brake_mps2 * (r2[k] - stop_m))
+    allowed2 = geometry.safe_sqrt(2.0 * brake_mps2 * jnp.maximum(r2[k] - stop_m, 0.0))
     v_xy = v_xy - jnp.maximum(v_xy @ u2 - jnp.where(jnp.isfinite(r2[k]), allowed2, jnp.inf), 0.0) * u2
     return jnp.where(on, jnp.concatenate([v_xy, vel_w[2:]]), vel_w), on
 

@@ -104,10 +104,17 @@ def _parked(d, idle):
     return d.replace(qpos=qpos, qvel=jnp.where(idle, 0.0, d.qvel))
 
 
+@jax.custom_jvp
 def _safe_arccos(x):
-    """``arccos(clip(x, -1, 1))`` with a finite gradient at and beyond +-1 (a level drone has ``x = 1``)."""
+    """``arccos(clip(x, -1, 1))`` with a finite derivative at and beyond +-1 (a level drone has ``x = 1``)."""
+    return jnp.arccos(jnp.clip(x, -1.0, 1.0))
+
+
+@_safe_arccos.defjvp
+def _safe_arccos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
     inner = jnp.abs(x) < 1.0
-    return jnp.where(inner, jnp.arccos(jnp.where(inner, x, 0.0)), jnp.where(x > 0, 0.0, jnp.pi))
+    return _safe_arccos(x), jnp.where(inner, -dx / jnp.sqrt(jnp.where(inner, 1.0 - x * x, 1.0)), 0.0)
 
 
 def _finite_tree(tree) -> jax.Array:
