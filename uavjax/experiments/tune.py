@@ -41,7 +41,7 @@ import optax
 from uavjax.core.config import ConfigError
 from uavjax.experiments import results, sweepfile
 from uavjax.experiments.sweepfile import Plan
-from uavjax.mission import pipeline
+from uavjax.mission import pipeline, sizing
 from uavjax.mission.hooks import to_waypoints
 from uavjax.mission.sizing import set_path
 from uavjax.sim import loop
@@ -179,10 +179,15 @@ class Segments:
         self._grad = self._value = None
 
     def start(self, params, scenes, keys):
-        """Routes, worlds and the take-off states of a batch: ``(worlds, waypoints, state0)``."""
+        """Routes, worlds and the take-off states of a batch: ``(worlds, waypoints, state0, params)``.
+
+        Routes that do not fit the config's buffers are refused (``sizing.check_routes``: the file
+        must set ``route.max_laps`` / ``route.max_waypoints`` for big buildings; tuning does not size).
+        """
         m = self.mission
         params = m.resolve(params)
         routes, scenes, movers = m._plan(params, scenes, keys)
+        sizing.check_routes(routes)
         worlds = loop.build_worlds(self.cfg, scenes)
         state0 = m._prepare(params, scenes, keys, routes, movers, worlds.mx_single)
         wps = to_waypoints(routes)
