@@ -25,10 +25,13 @@ def safe_norm(x: jax.Array, axis: int = -1, keepdims: bool = False) -> jax.Array
 
 @safe_norm.defjvp
 def _safe_norm_jvp(axis, keepdims, primals, tangents):
+    # The plain norm's own derivative where it is finite: the flights take derivatives of distances
+    # (contact normals, range-sensor Jacobians), and a rewritten formula would round differently.
     (x,), (dx,) = primals, tangents
     n = safe_norm(x, axis, keepdims)
     pos = n > 0
-    dn = jnp.sum(x * dx, axis=axis, keepdims=keepdims) / jnp.where(pos, n, 1.0)
+    x_safe = jnp.where(pos if keepdims else jnp.expand_dims(pos, axis), x, 1.0)
+    _, dn = jax.jvp(lambda v: jnp.linalg.norm(v, axis=axis, keepdims=keepdims), (x_safe,), (dx,))
     return n, jnp.where(pos, dn, 0.0)
 
 
@@ -42,9 +45,9 @@ def safe_sqrt(x: jax.Array) -> jax.Array:
 @safe_sqrt.defjvp
 def _safe_sqrt_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
-    y = safe_sqrt(x)
     pos = x > 0
-    return y, jnp.where(pos, 0.5 * dx / jnp.where(pos, y, 1.0), 0.0)
+    _, dy = jax.jvp(jnp.sqrt, (jnp.where(pos, x, 1.0),), (dx,))
+    return safe_sqrt(x), jnp.where(pos, dy, 0.0)
 
 
 def wall_frames(fp_xy_w: jax.Array, fp_mask: jax.Array):

@@ -114,7 +114,8 @@ def _safe_arccos(x):
 def _safe_arccos_jvp(primals, tangents):
     (x,), (dx,) = primals, tangents
     inner = jnp.abs(x) < 1.0
-    return _safe_arccos(x), jnp.where(inner, -dx / jnp.sqrt(jnp.where(inner, 1.0 - x * x, 1.0)), 0.0)
+    _, dy = jax.jvp(lambda v: jnp.arccos(jnp.clip(v, -1.0, 1.0)), (jnp.where(inner, x, 0.0),), (dx,))
+    return _safe_arccos(x), jnp.where(inner, dy, 0.0)
 
 
 def _finite_tree(tree) -> jax.Array:
