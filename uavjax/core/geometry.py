@@ -110,7 +110,8 @@ def closest_on_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array):
 def box_sdf_m(p, center, half):
     """Signed distance from points ``p (..., 3)`` to axis-aligned boxes ``center, half (..., 3)``; ``(...)``."""
     q = jnp.abs(p - center) - half
-    return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
+    # Outside a box (where the drone always is) max(q, 0) is not 0: the plain norm's derivative holds.
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
 def cylinder_sdf_m(p, center, radius_m, half_h_m):
@@ -118,10 +119,10 @@ def cylinder_sdf_m(p, center, radius_m, half_h_m):
 
     ``center (K, 3)``, ``radius_m, half_h_m (K,)`` m.
     """
-    radial = safe_norm(p[:2] - center[:, :2]) - radius_m
+    radial = jnp.linalg.norm(p[:2] - center[:, :2], axis=-1) - radius_m
     axial = jnp.abs(p[2] - center[:, 2]) - half_h_m
     q = jnp.stack([radial, axial], -1)
-    return safe_norm(jnp.maximum(q, 0.0)) + jnp.minimum(jnp.max(q, -1), 0.0)
+    return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, -1), 0.0)
 
 
 def ray_capped_cylinder_m(radius_m, half_h_m, pnt, vec, with_cap: bool = False):

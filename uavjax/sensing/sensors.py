@@ -24,7 +24,6 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from uavjax.core import geometry
 from uavjax.core.config import ConfigError, param
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.core.geometry import wall_frames
@@ -245,7 +244,7 @@ def building_distance(pos_w: jax.Array, geom: BuildingGeom) -> jax.Array:
     the nearest face of the box containing the point (a bound of the true value).
     """
     q = jnp.abs(pos_w - geom.box_center_w) - geom.box_half_m  # (K, 3)
-    outside = geometry.safe_norm(jnp.maximum(q, 0.0))
+    outside = jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1)
     inside = jnp.minimum(jnp.max(q, axis=-1), 0.0)
     d = jnp.where(geom.box_mask, outside + inside, jnp.inf)
     return jnp.min(d)
