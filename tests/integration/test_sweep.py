@@ -18,7 +18,7 @@ import scipy.stats
 
 from uavjax.core.config import ConfigError
 from uavjax.core.geometry import wall_frames
-from uavjax.experiments import recording, report, results, runner, schema, sweepfile
+from uavjax.experiments import recording, report, results, runner, schema, sweepfile, tune
 
 ROOT = Path(__file__).resolve().parents[2]
 BAD = sorted((ROOT / "tests" / "sweeps_bad").glob("*.toml"))
@@ -64,6 +64,10 @@ def test_shipped_sweeps_validate():
         f.stem for f in files
     }
     for f in files:
+        if f.stem.startswith("tune_"):  # tune files (uavjax tune): a sweep file plus [tune]
+            spec = tune.load_tune(f)
+            assert spec.train.n_worlds >= 1 and spec.heldout.n_worlds >= 1
+            continue
         plan = sweepfile.load_sweep(f)
         assert plan.n_worlds >= 1
 
