@@ -38,6 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from uavjax.core import geometry
 from uavjax.core.config import ConfigError
 from uavjax.experiments import results, sweepfile
 from uavjax.experiments.sweepfile import Plan
@@ -114,11 +115,6 @@ def route_distance_sq(pos_w, route_w, route_mask):
     return jnp.min(d2, axis=1)
 
 
-def _safe_norm(x, eps: float = 1e-9):
-    """Euclidean norm over the last axis whose gradient is finite at 0."""
-    return jnp.sqrt(jnp.sum(x * x, -1) + eps)
-
-
 def objective_terms(kind: str, w: Weights, traj, wps, clearance_m) -> dict[str, jax.Array]:
     """One world's objective and its parts over a segment's record: every value ``()``.
 
@@ -135,7 +131,7 @@ def objective_terms(kind: str, w: Weights, traj, wps, clearance_m) -> dict[str, 
     # where they did not, a waypoint switch moved between them (a jump no derivative sees).
     targets = jnp.sum(valid[:, None] * traj.target_w)
     d2 = route_distance_sq(traj.pos_w, wps.pos_w, wps.mask)
-    lag = _safe_norm(traj.pos_w - traj.target_w)
+    lag = geometry.safe_norm(traj.pos_w - traj.target_w)
     pen = w.clear_tau_m * jax.nn.softplus((w.clear_safe_m - clearance_m) / w.clear_tau_m)
     loss = w.track * mean(d2) + w.lag * mean(lag) + w.clear * mean(pen)
     return dict(
