@@ -97,12 +97,15 @@ def _localise(cfg, tile_px: int, params, scenes: Scene, c: Captures):
 
 
 def _plan_visits(cfg, tile_px: int, params, scenes, faults, fmask, s1: SimState):
-    """Fault-visit routes and the state to fly them from (landed at home, fresh buffer)."""
+    """Fault-visit routes and the state to fly them from (landed at home, fresh buffer).
+
+    The route's slots and waypoint buffer are ``cfg``'s (sized after the inspection), not ``params``'."""
     _, nt = tile_centers(cfg, tile_px)
     _, _, pitch = camera_angles(params)
-    visit_routes = jax.vmap(lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route, f, fm, s.home_w, pi))(
-        scenes, params, faults, fmask, pitch
-    )
+    sizes = dict(max_faults=cfg.route.max_faults, max_waypoints=cfg.route.max_waypoints)
+    visit_routes = jax.vmap(
+        lambda s, p, f, fm, pi: visits.plan_fault_visits(s, p.route.replace(**sizes), f, fm, s.home_w, pi)
+    )(scenes, params, faults, fmask, pitch)
     caps2 = jax.vmap(lambda s, r: empty_captures(cfg.mission.max_captures, nt, s, r, True))(scenes, visit_routes)
     s2 = s1.replace(
         wp_idx=jnp.zeros_like(s1.wp_idx),
@@ -197,6 +200,32 @@ class Mission:
         self._plan_visits, self._refine = stage(_plan_visits), stage(_refine)
         self._evaluate, self._distances = stage(_evaluate), stage(_distances)
         self._flight: loop.Flight | None = None
+        # Stages of the fault slots and visit waypoints sized after the inspection (sizing.fault_slots):
+        # (max_faults, max_waypoints) -> (localise, localise_other, plan_visits), the config's own first.
+        r = cfg.route
+        self._slot_stages = {(r.max_faults, r.max_waypoints): (self._localise, self._localise_other, self._plan_visits)}
+
+    def _stages(self, n_faults: int, n_waypoints: int):
+        """(localise, localise with the other method, plan_visits) at ``n_faults`` slots, ``n_waypoints``."""
+        key = (n_faults, n_waypoints)
+        if key not in self._slot_stages:
+            c = self.cfg.replace(route=self.cfg.route.replace(max_faults=n_faults, max_waypoints=n_waypoints))
+            c_other = c.replace(localise=c.localise.replace(method=self.other_method))
+            stage = lambda fn, cc: jax.jit(partial(fn, cc, self.tile_px))  # noqa: E731
+            self._slot_stages[key] = (stage(_localise, c), stage(_localise, c_other), stage(_plan_visits, c))
+        return self._slot_stages[key]
+
+    def _faults(self, params, scenes: Scene, caps: Captures):
+        """``(n_faults, localise's outputs)``: the inspection's faults, with slots for every qualifying
+        cluster (``route.max_faults`` grown by :func:`uavjax.mission.sizing.fault_slots` while one
+        was left out, up to the limit; ``mission.auto_size`` off keeps the setting)."""
+        nf, nwp = self.cfg.route.max_faults, self.cfg.route.max_waypoints
+        out = _timed("localise", self._stages(nf, nwp)[0], params, scenes, caps)
+        while (grown := sizing.fault_slots(self.cfg, nf, out[3], out[5])) > nf:
+            log.info("route.max_faults: %d -> %d (qualifying fault clusters left out)", nf, grown)
+            nf = grown
+            out = _timed("localise", self._stages(nf, nwp)[0], params, scenes, caps)
+        return nf, out
 
     def resolve(self, params):
         """``params`` with the detection rule's sentinels (``localise.threshold`` < 0, ``min_votes`` and
@@ -227,13 +256,19 @@ class Mission:
         state0 = _timed("prepare", self._prepare, params, scenes, keys, routes, movers, worlds.mx_single)
         s1, tr1 = _timed("fly inspection", self._fly, params, worlds, routes, state0)
         c1: Captures = s1.aux
-        faults, conf, votes, fmask, fweight, fdropped = _timed("localise", self._localise, params, scenes, c1)
+        nf, (faults, conf, votes, fmask, fweight, fdropped) = self._faults(params, scenes, c1)
+        nwp = cfg.route.max_waypoints
         params_o = params.replace(localise=params.localise.replace(method=self.other_method))
-        faults_o, _, _, fmask_o, _, _ = self._localise_other(params_o, scenes, c1)
+        faults_o, _, _, fmask_o, _, _ = self._stages(nf, nwp)[1](params_o, scenes, c1)
         visit = {}
         refined, final = faults, s1
         if cfg.mission.visit_faults:
-            visit_routes, s2_0 = self._plan_visits(params, scenes, faults, fmask, s1)
+            visit_routes, s2_0 = self._stages(nf, nwp)[2](params, scenes, faults, fmask, s1)
+            grown = sizing.visit_waypoints(cfg, visit_routes)
+            if grown > nwp:
+                # A longer buffer only adds padding: the flight program compiles once more for its shape.
+                log.info("route.max_waypoints: %d -> %d for the fault visits", nwp, grown)
+                visit_routes, s2_0 = self._stages(nf, grown)[2](params, scenes, faults, fmask, s1)
             s2, tr2 = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
             refined = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
             visit = dict(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
@@ -271,7 +306,7 @@ class Mission:
 
         Returns ``faults_w (W, F, 3)``, ``fault_mask (W, F)`` and ``dist_fc (W, F, C)`` (to the true
         cracks of the flown ``scenes``); ``params`` as :meth:`simulate` takes them."""
-        faults, _, _, fmask, _, _ = self._localise(self.resolve(params), scenes, caps)
+        _, (faults, _, _, fmask, _, _) = self._faults(self.resolve(params), scenes, caps)
         return faults, fmask, self._distances(scenes, faults)
 
     def run_with_traces(self, params, scenes: Scene, key: jax.Array) -> tuple[dict[str, np.ndarray], MissionOutput]:

@@ -19,9 +19,16 @@ no physics); :func:`fit` raises the settings that are too small (rounded up, so 
 sweeps share compiled programs) or, with ``mission.auto_size`` off, refuses the run with a
 message naming the setting and the value it needs. The horizon ``sim.max_time_s`` is checked
 against the planned inspection flight (a warning: a short horizon is a legitimate choice for
-a quick look; the worlds it cuts show ``finished = False``). What a plan cannot bound
-(captures beyond the bound in mode "distance", more faults than ``route.max_faults``) stays
-a per-world counter in the results (``capture_overflow``, ``fault_overflow``, ...).
+a quick look; the worlds it cuts show ``finished = False``).
+
+The fault slots cannot be sized from the plan: how many clusters qualify depends on what
+the classifier says. They are sized after the inspection, before the visit flight
+(:func:`fault_slots`, :func:`visit_waypoints`; ``Mission.simulate`` applies them with
+``mission.auto_size`` on): ``route.max_faults`` grows until every qualifying cluster has a
+slot (up to its limit, 256), and the visit route's waypoint buffer grows to what the planned
+visit needs. What stays possible (more clusters than the limit; captures beyond the bound in
+mode "distance") is a per-world counter in the results (``fault_overflow``,
+``capture_overflow``, ...).
 """
 
 from __future__ import annotations
@@ -237,6 +244,42 @@ def fit(cfg, needs: Needs, world_ids=None) -> tuple[object, dict]:
     return cfg, report
 
 
+FAULT_QUANTUM = 16  # fault slots grow in steps of this (few distinct compiled stages)
+WAYPOINT_QUANTUM = 256
+
+
+def fault_slots(cfg, n_faults: int, fault_mask, dropped) -> int:
+    """Fault slots for every qualifying cluster of a batch: ``n_faults`` or more (host).
+
+    ``fault_mask (W, F)`` and ``dropped (W,)`` come from :func:`uavjax.perception.localise.cluster`
+    at ``F = n_faults`` slots. Returns ``F`` when nothing was dropped (or ``auto_size`` is off),
+    else the slots the neediest world wants (kept + dropped; at least ``F + 1``, since a leftover
+    point needs more candidate clusters, which grow with the slots), rounded up to
+    :data:`FAULT_QUANTUM`, at most the setting's limit.
+    """
+    have = int(n_faults)
+    dropped = np.asarray(dropped)
+    hi = int(_hi(cfg, "route.max_faults"))
+    if not cfg.mission.auto_size or not np.any(dropped > 0) or have >= hi:
+        return have
+    need = int(np.max(np.sum(np.asarray(fault_mask), axis=-1) + dropped))
+    need = max(need, have + 1)
+    return min(hi, int(math.ceil(need / FAULT_QUANTUM) * FAULT_QUANTUM))
+
+
+def visit_waypoints(cfg, routes: planning.Route) -> int:
+    """The waypoint buffer the planned visit routes need: ``route.max_waypoints`` or more (host).
+
+    ``routes`` are the batch's visit routes planned at ``route.max_waypoints``; when one overflowed
+    (and ``auto_size`` is on) its ``n_needed``, rounded up to :data:`WAYPOINT_QUANTUM`.
+    """
+    have = int(cfg.route.max_waypoints)
+    need = int(np.max(np.asarray(routes.n_needed)))
+    if not cfg.mission.auto_size or need <= have:
+        return have
+    return min(int(_hi(cfg, "route.max_waypoints")), int(math.ceil(need / WAYPOINT_QUANTUM) * WAYPOINT_QUANTUM))
+
+
 def check_routes(routes: planning.Route) -> None:
     """Refuse (ConfigError) a batch whose inspection routes did not fit, before it flies."""
     capped = np.asarray(routes.laps_capped)
@@ -275,7 +318,8 @@ def overflow_warnings(counts: dict[str, int], n_worlds: int) -> list[str]:
         "laps_capped": "fewer laps than the building needs (route.max_laps)",
         "capture_overflow": "inspection captures dropped (mission.max_captures)",
         "visit_capture_overflow": "fault-visit captures dropped (mission.max_captures)",
-        "fault_overflow": "fault clusters left out, the best supported kept (route.max_faults)",
+        "fault_overflow": "fault clusters left out, the best supported kept (route.max_faults at its limit, "
+        "or mission.auto_size off)",
         "coverage_overflow": "coverage grid truncated (mission.coverage_max_cells / coverage_max_columns)",
         "unfinished": "mission not finished within sim.max_time_s",
     }

@@ -115,7 +115,9 @@ def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, re
 class MissionOutput:
     """Everything a batch of missions produced, batched ``(W, ...)`` (host or device arrays).
 
-    The ``*_refined`` / visit fields are None when ``mission.visit_faults`` is off.
+    The ``*_refined`` / visit fields are None when ``mission.visit_faults`` is off. ``F`` is
+    ``route.max_faults``, or more where the batch's qualifying clusters needed more slots
+    (:func:`uavjax.mission.sizing.fault_slots`); the visit routes' ``N`` likewise.
     """
 
     scenes: Scene  # the worlds as flown (obstacles placed)
@@ -127,7 +129,7 @@ class MissionOutput:
     fault_conf: jax.Array  # (W, F) summed tile confidence per fault
     fault_votes: jax.Array  # (W, F) detections per fault
     fault_mask: jax.Array  # (W, F) bool
-    fault_dropped: jax.Array  # (W,) int32, qualifying clusters left out (more than max_faults)
+    fault_dropped: jax.Array  # (W,) int32, qualifying clusters left out (more than F slots)
     fault_mask_other: jax.Array  # (W, F) bool, the other localisation method's faults
     dist_fc_other: jax.Array  # (W, F, C) m, the other method's fault-to-crack distances
     final: SimState  # state at the end of the mission (after the visits, if flown)

@@ -128,3 +128,44 @@ def test_mission_refuses_an_unsized_batch_before_flying():
     with pytest.raises(ConfigError, match="route.max_laps"):
         mission.run(broadcast(cfg, 1), scenes, jax.random.key(0))
     assert mission.flight is None  # nothing flew
+
+
+def test_fault_slots_grow_to_every_qualifying_cluster():
+    cfg = settings.from_mapping({"route": {"max_faults": 4}})
+    full = np.ones((3, 4), bool)
+    # Nothing left out: the setting stays.
+    assert sizing.fault_slots(cfg, 4, full, np.zeros(3, np.int32)) == 4
+    # World 1 kept 4 and left out 21: 25 slots wanted, rounded up to the quantum.
+    assert sizing.fault_slots(cfg, 4, full, np.array([0, 21, 3])) == 32
+    # Only leftover points (the +1 of cluster's count) with free slots: more candidates, so more slots.
+    assert sizing.fault_slots(cfg, 4, np.zeros((1, 4), bool), np.array([1])) == 16
+    # At most the setting's limit; with auto_size off, never more than the setting.
+    assert sizing.fault_slots(cfg, 4, full, np.array([0, 1000, 0])) == 256
+    strict = settings.from_mapping({"route": {"max_faults": 4}, "mission": {"auto_size": False}})
+    assert sizing.fault_slots(strict, 4, full, np.array([0, 21, 3])) == 4
+
+
+def test_visit_buffer_grows_to_the_planned_route_and_only_pads_it():
+    """Sixteen faults on a hall's walls need more than a 64-waypoint buffer: the visit buffer is
+    raised to what the planned route needs, and a longer buffer only adds padding."""
+    cfg = settings.from_mapping({"route": {"max_faults": 16, "max_waypoints": 64}})
+    s0 = _one(_building(*HALL))
+    fp = np.asarray(s0.fp_xy_w)[np.asarray(s0.fp_mask)]
+    ring = np.concatenate([fp, fp[:1]])
+    pts = np.concatenate([np.linspace(a, b, 4, endpoint=False) for a, b in zip(ring[:-1], ring[1:], strict=True)])
+    faults = jnp.asarray(np.concatenate([pts, np.full((16, 1), 2.0)], axis=1), jnp.float32)
+    plan = jax.jit(visits.plan_fault_visits)
+    mask = jnp.ones(16, bool)
+    short = plan(s0, cfg.route, faults, mask, s0.home_w)
+    assert bool(short.overflow)
+    n = sizing.visit_waypoints(cfg, short)
+    assert n % sizing.WAYPOINT_QUANTUM == 0 and n >= int(short.n_needed) > 64
+    fitted = plan(s0, cfg.route.replace(max_waypoints=n), faults, mask, s0.home_w)
+    assert not bool(fitted.overflow) and int(fitted.n) == int(short.n_needed)
+    # Planned into twice the buffer, the first n rows are the same route.
+    longer = plan(s0, cfg.route.replace(max_waypoints=2 * n), faults, mask, s0.home_w)
+    for field in ("pos_w", "yaw_rad", "phase", "capture", "hover_s", "fault_index", "mask"):
+        np.testing.assert_array_equal(np.asarray(getattr(longer, field))[:n], np.asarray(getattr(fitted, field)), field)
+    assert not np.asarray(longer.mask)[n:].any()
+    strict = cfg.replace(mission=cfg.mission.replace(auto_size=False))
+    assert sizing.visit_waypoints(strict, short) == 64
