@@ -554,9 +554,16 @@ def route_deviation_m(pos_w, valid, route_pos_w, route_mask) -> jax.Array:
     return jnp.where(valid, d, 0.0)
 
 
-def deviation_summary(pos_w, valid, route_pos_w, route_mask):
-    """``(max, mean, rms)`` m of :func:`route_deviation_m` over the valid samples."""
-    d = route_deviation_m(pos_w, valid, route_pos_w, route_mask)
+def deviation_summary(pos_w, valid, route_pos_w, route_mask, chunk: int = 512):
+    """``(max, mean, rms)`` m of :func:`route_deviation_m` over the valid samples.
+
+    The samples go ``chunk`` at a time (memory ~ chunk x N per world, not T x N: ~1 GB for a
+    1,500-s record against a 2,048-waypoint route); each sample's distance is the same either way.
+    """
+    t = pos_w.shape[0]
+    pad = (-t) % chunk
+    pieces = (jnp.pad(pos_w, ((0, pad), (0, 0))).reshape(-1, chunk, 3), jnp.pad(valid, (0, pad)).reshape(-1, chunk))
+    d = jax.lax.map(lambda a: route_deviation_m(a[0], a[1], route_pos_w, route_mask), pieces).reshape(-1)[:t]
     n = jnp.maximum(jnp.sum(valid), 1)
     return jnp.max(d), jnp.sum(d) / n, jnp.sqrt(jnp.sum(d * d) / n)
 

@@ -174,13 +174,16 @@ def refine(cfg: LocaliseConfig, faults_w, fault_mask, fault_weight, points_w, we
     otherwise it stays. (Moving to the revisit points alone made the error worse:
     their poses come from one hover, so their estimate errors do not average out.)
     """
-    f = faults_w.shape[0]
-    own = owner[None, :] == jnp.arange(f)[:, None]  # (F,P)
-    near = jnp.linalg.norm(points_w[None] - faults_w[:, None], axis=-1) <= cfg.refine_radius_m
-    wm = jnp.where(own & near, weight[None], 0.0)
-    tot = jnp.sum(wm, 1)
+    r = cfg.refine_radius_m
+
+    def row(args):  # one fault's own near points: (P,) at a time, not a faults x points x 3 array
+        i, fault = args
+        wm = jnp.where((owner == i) & (jnp.linalg.norm(points_w - fault, axis=-1) <= r), weight, 0.0)
+        return jnp.sum(wm), jnp.sum(wm[:, None] * points_w, 0)
+
+    tot, near_sum = jax.lax.map(row, (jnp.arange(faults_w.shape[0]), faults_w), batch_size=8)
     w0 = jnp.where(fault_mask, fault_weight, 0.0)
-    pooled = w0[:, None] * faults_w + jnp.sum(wm[..., None] * points_w[None], 1)
+    pooled = w0[:, None] * faults_w + near_sum
     new = pooled / jnp.maximum(w0 + tot, 1e-12)[:, None]
     return jnp.where(((tot > 0) & fault_mask)[:, None], new, faults_w)
 
