@@ -153,7 +153,9 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""
         c: Captures = s.aux
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
-        pos = s.data.qpos[0:3]
+        # The drone decides on what it believes (the position the controller flies on), as a real
+        # one must: on the truth, a viewpoint held on an estimate 0.6 m off was never re-imaged.
+        pos = s.est.nav_pos_w if s.est is not None else s.data.qpos[0:3]
         rc = params.route
         if rc.capture_mode == "time":
             due_lap = s.t_s - c.last_t_s >= rc.capture_interval_s - 1e-3
@@ -195,7 +197,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
             mask=put(c.mask, True),
             fault=put(c.fault, fault),
             last_t_s=jnp.where(due, s.t_s, c.last_t_s),
-            last_pos_w=jnp.where(due, pos, c.last_pos_w),
+            last_pos_w=jnp.where(due, est_pos, c.last_pos_w),
         )
         return s.replace(aux=c)
 
