@@ -4,23 +4,16 @@ every fault is reported and visited, and nothing is counted as left out."""
 import jax
 import numpy as np
 import pytest
+from buildings import fixed_building
 
 from uavjax.core.config import broadcast
 from uavjax.mission import hooks, pipeline, settings, sizing
 from uavjax.perception import localise
-from uavjax.world.scene import SHAPES, sample_scenes
+from uavjax.world.scene import sample_scenes
 
 # Six cracks on a 10 x 8 x 4 m block, seen by the true crack mask: more clusters than 2 slots.
 SIX_CRACKS = {
     "sim": {"max_time_s": 300.0, "physics": "analytic"},
-    "scene": {
-        "length_m": [10.0, 10.0],
-        "width_m": [8.0, 8.0],
-        "height_m": [4.0, 4.0],
-        "shape_probs": [1.0 if s == "rect" else 0.0 for s in SHAPES],
-        "offset_m": 0.0,
-        "n_cracks": 6,
-    },
     "camera": {"width_px": 128, "height_px": 96},
     "mission": {"classifier": "truth_mask", "nav_source": "truth", "coverage_max_gsd_m": 0.08},
     "route": {"max_faults": 2},
@@ -30,6 +23,7 @@ SIX_CRACKS = {
 @pytest.fixture(scope="module")
 def flown():
     cfg = settings.from_mapping(SIX_CRACKS)
+    cfg = cfg.replace(scene=fixed_building("rect", 10.0, 8.0, 4.0, n_cracks=6))
     scenes = sample_scenes(jax.random.key(5), cfg.scene, 1)
     fitted, _ = sizing.fit(cfg, sizing.world_needs(cfg, broadcast(cfg, 1), scenes))
     mission = pipeline.Mission(fitted)

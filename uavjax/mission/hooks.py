@@ -105,6 +105,12 @@ def make_detector(cfg, model: network.CrackCNN | None):
     return see
 
 
+def believed_pos_w(s: SimState) -> jax.Array:
+    """The position (3,) m the drone believes it is at: the one its controller flies on (the
+    estimate; the truth under the truth switch)."""
+    return s.est.nav_pos_w if s.est is not None else s.data.qpos[0:3]
+
+
 def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
 
@@ -153,9 +159,10 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""
         c: Captures = s.aux
         i = jnp.minimum(s.wp_idx, jnp.sum(wps.mask) - 1)
-        # The drone decides on what it believes (the position the controller flies on), as a real
-        # one must: on the truth, a viewpoint held on an estimate 0.6 m off was never re-imaged.
-        pos = s.est.nav_pos_w if s.est is not None else s.data.qpos[0:3]
+        # A drone can only decide on what it believes, and the follower holds viewpoints on that
+        # position: testing the truth would miss every viewpoint the estimate is off from by more
+        # than the revisit radius.
+        pos = believed_pos_w(s)
         rc = params.route
         if rc.capture_mode == "time":
             due_lap = s.t_s - c.last_t_s >= rc.capture_interval_s - 1e-3
@@ -176,7 +183,7 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         d = s.data
         pos = d.qpos[0:3]
         # The pose the drone believes (the estimate; the truth under the truth switch).
-        est_pos = s.est.nav_pos_w if s.est is not None else pos
+        est_pos = believed_pos_w(s)
         est_q = s.est.nav_quat if s.est is not None else d.qpos[3:7]
         m = c.mask.shape[0]
         slot = jnp.where(c.revisit, jnp.maximum(fault, 0), c.n)
