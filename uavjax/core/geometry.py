@@ -79,6 +79,23 @@ def dot2(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
+def dot_short(a, b):
+    """Dot product over a short last axis (2 or 3), ``(..., D) -> (...)``, written out term by term.
+
+    Same sum as :func:`dot2` (left to right); XLA:CPU runs a reduce over so few elements as a slow
+    library fusion, the written-out sum as plain element-wise code (per-pixel work in the camera).
+    """
+    acc = a[..., 0] * b[..., 0]
+    for i in range(1, max(a.shape[-1], b.shape[-1])):
+        acc = acc + a[..., i] * b[..., i]
+    return acc
+
+
+def norm_short(a):
+    """Euclidean norm over a short last axis, ``(..., D) -> (...)`` (see :func:`dot_short`)."""
+    return jnp.sqrt(dot_short(a, a))
+
+
 def point_in_polygon(xy: jax.Array, poly_xy: jax.Array, poly_mask: jax.Array) -> jax.Array:
     """Crossing-number test of points ``xy (..., 2)`` against a padded polygon ``(P, 2)``; ``(...,)`` bool."""
     a, b, _, _, _, m = wall_frames(poly_xy, poly_mask)

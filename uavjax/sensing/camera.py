@@ -176,8 +176,10 @@ def _any_box_hit(o, d, center, half, mask):
     inv = 1.0 / dd
     t1 = (center[None] - half[None] - o[:, None]) * inv
     t2 = (center[None] + half[None] - o[:, None]) * inv
-    tin = jnp.max(jnp.minimum(t1, t2), -1)
-    tout = jnp.min(jnp.maximum(t1, t2), -1)
+    tlo, thi = jnp.minimum(t1, t2), jnp.maximum(t1, t2)
+    # over the 3 axes, written out: XLA:CPU runs a reduce over so few elements slowly (dot_short)
+    tin = jnp.maximum(jnp.maximum(tlo[..., 0], tlo[..., 1]), tlo[..., 2])
+    tout = jnp.minimum(jnp.minimum(thi[..., 0], thi[..., 1]), thi[..., 2])
     return jnp.any(mask[None] & (tout >= jnp.maximum(tin, 0.0)) & (tout > 1e-4), axis=-1)
 
 
@@ -243,12 +245,12 @@ def raycast(scene: Scene, origin_w, dir_w, max_range_m=500.0) -> Hit:
     # wall of a building side hit: nearest footprint edge with a matching normal
     p0, _, length, tangent, wnormal, wmask = wall_frames(scene.fp_xy_w, scene.fp_mask)
     rel = point[:, None, :2] - p0[None]  # (N,V,2)
-    s = jnp.clip(jnp.sum(rel * tangent[None], -1), 0.0, length[None])
-    dist = jnp.linalg.norm(rel - s[..., None] * tangent[None], axis=-1)
-    mis = 1.0 - jnp.sum(normal[:, None, :2] * wnormal[None], -1)
+    s = jnp.clip(geometry.dot_short(rel, tangent[None]), 0.0, length[None])
+    dist = geometry.norm_short(rel - s[..., None] * tangent[None])
+    mis = 1.0 - geometry.dot_short(normal[:, None, :2], wnormal[None])
     score = jnp.where(wmask[None], dist + 10.0 * mis, jnp.inf)
     e = jnp.argmin(score, axis=-1).astype(jnp.int32)
-    u = jnp.sum(rel[jnp.arange(n), e] * tangent[e], -1)
+    u = geometry.dot_short(rel[jnp.arange(n), e], tangent[e])
     code = jnp.where(sky, SKY, jnp.where(is_gnd, GROUND, jnp.where(is_obs, OBSTACLE, jnp.where(roof, ROOF, e)))).astype(
         jnp.int32
     )
@@ -302,7 +304,7 @@ def _shade(cfg, scene, look, geom, origin_w, d_un):
     sun_f = sun_f * sun_relief
     nz = n_s[:, 2]
     e_amb = 0.5 * (1.0 + nz) + 0.5 * (1.0 - nz) * look.ground_base * (1.0 + look.sun_ratio * jnp.sin(look.sun_el_rad))
-    lam = jnp.maximum(jnp.sum(n_s * sun, -1), 0.0)
+    lam = jnp.maximum(geometry.dot_short(n_s, sun), 0.0)
     start = hit.point_w + 2e-3 * hit.normal_w
     shadow = _any_box_hit(start, sun, scene.box_center_w, scene.box_half_m, scene.box_mask)
     if scene.obs_box_center_w.shape[0] > 0:

@@ -774,10 +774,53 @@ def crack_coverage(geom: CrackGeom, crack_wall, wall_idx, u_m, v_m, sigma_m):
     u_m, v_m, sigma_m, wall_idx = jax.lax.optimization_barrier((u_m, v_m, sigma_m, wall_idx))
     seg_ok = geom.valid[:, :-1] & geom.valid[:, 1:]
     on = (crack_wall[None, :] == wall_idx[:, None]) & jnp.any(seg_ok, axis=-1)[None, :]  # (N, C)
-    # Off the cracked walls everything below is masked to zero: a frame that sees none of them
-    # skips it (a real branch when one world is rendered at a time).
+    # Only samples within reach of a crack on their wall can see it (crack_reach_m): they are gathered
+    # and shaded CRACK_PASS_SAMPLES at a time, the rest stay exactly zero, as the full kernel gives them.
+    # A frame that sees no crack runs no pass (a real loop when one world is rendered at a time).
+    n = u_m.shape[0]
+    near = on & (_bbox_distance_m(geom, u_m, v_m) < crack_reach_m(geom, sigma_m))  # (N, C)
+    hit = jnp.any(near, axis=1)
+    m = min(CRACK_PASS_SAMPLES, n)
+    n_pad = -(-n // m) * m
+    slot = jnp.where(hit, jnp.cumsum(hit.astype(jnp.int32)) - 1, n_pad)
+    rows = jnp.full((n_pad,), n, jnp.int32).at[slot].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+
+    def one_pass(j, acc):
+        r = jax.lax.dynamic_slice_in_dim(rows, j * m, m)  # padding rows (n) are dropped on write
+        g = jnp.minimum(r, n - 1)
+        out = _crack_coverage(geom, on[g], u_m[g], v_m[g], sigma_m[g], seg_ok)
+        return tuple(a.at[r].set(o, mode="drop") for a, o in zip(acc, out, strict=True))
+
     z = jnp.zeros_like(u_m)
-    return jax.lax.cond(jnp.any(on), lambda: _crack_coverage(geom, on, u_m, v_m, sigma_m, seg_ok), lambda: (z, z, z))
+    n_pass = (jnp.sum(hit.astype(jnp.int32)) + m - 1) // m
+    return jax.lax.fori_loop(0, n_pass, one_pass, (z, z, z))
+
+
+CRACK_PASS_SAMPLES = 4096  # samples per pass of the crack-coverage kernel (a frame has ~110k)
+
+
+def _bbox_distance_m(geom: CrackGeom, u_m, v_m) -> jax.Array:
+    """Distance (m) from wall samples ``(N,)`` to each crack's bounding box of valid points, ``(N, C)``."""
+    inf = jnp.float32(jnp.inf)
+    u, v = geom.uv_m[..., 0], geom.uv_m[..., 1]
+    lo_u, hi_u = jnp.min(jnp.where(geom.valid, u, inf), -1), jnp.max(jnp.where(geom.valid, u, -inf), -1)
+    lo_v, hi_v = jnp.min(jnp.where(geom.valid, v, inf), -1), jnp.max(jnp.where(geom.valid, v, -inf), -1)
+    du = jnp.maximum(jnp.maximum(lo_u[None] - u_m[:, None], u_m[:, None] - hi_u[None]), 0.0)
+    dv = jnp.maximum(jnp.maximum(lo_v[None] - v_m[:, None], v_m[:, None] - hi_v[None]), 0.0)
+    return jnp.sqrt(du * du + dv * dv)
+
+
+def crack_reach_m(geom: CrackGeom, sigma_m) -> jax.Array:
+    """Distance (m) from crack ``c`` beyond which a sample of footprint std ``sigma_m (N,)`` gets exactly
+    zero coverage, darkening and width from it, ``(N, C)``.
+
+    The widest term is the halo, ``line_coverage(d_eff, 3 w + 2 mm, sqrt(sigma^2 + w^2 / 4))``; a
+    ``line_coverage`` is exactly 0 in float32 once both edges are over 5.5 stds away (``ndtr`` rounds
+    to 0 there), and ``d_eff`` is at least the distance to the polyline less the wiggle, ``|off| <=
+    1.6 * 4 * wiggle_m`` (``|gnoise| <= 4``). With ``w`` the crack's widest point: ``d >= 1.5 w +
+    1 mm + 5.5 (sigma + w / 2) + 6.4 wiggle``. The 7 stds and 2 mm here leave a margin."""
+    w = jnp.max(geom.width_m, axis=-1)[None]  # (1, C)
+    return 5.0 * w + 0.002 + 7.0 * sigma_m[:, None] + 7.0 * geom.wiggle_m[None]
 
 
 def _crack_coverage(geom: CrackGeom, on, u_m, v_m, sigma_m, seg_ok):

@@ -416,6 +416,38 @@ def test_line_coverage_conserves_area():
     np.testing.assert_allclose(peak, 0.005 / (math.sqrt(2 * math.pi) * 0.02), rtol=0.02)
 
 
+def test_crack_coverage_shades_only_samples_within_reach_and_equals_the_full_kernel():
+    """The gathered passes give every sample exactly what the full kernel gives it (zero beyond
+    ``crack_reach_m``): samples around both cracks of a scene, footprints 0.1 mm - 5 cm, three passes."""
+    cfg = SceneConfig(n_cracks=2, crack_width_mm=(0.5, 50.0), crack_len_m=(0.3, 2.0))
+    for seed in range(3):
+        s = sample_scene(jax.random.PRNGKey(seed), cfg)
+        g = facade.crack_geometry(s)
+        rng = np.random.default_rng(seed)
+        n = 2 * facade.CRACK_PASS_SAMPLES + 1000
+        c = rng.integers(0, 2, n)  # the crack each sample is drawn around
+        pts = np.asarray(g.uv_m)[c, rng.integers(0, g.uv_m.shape[1], n)]
+        ok = np.asarray(g.valid)[c, 0]
+        off = rng.normal(size=(n, 2)) * np.exp(rng.uniform(np.log(1e-3), np.log(2.0), (n, 1)))
+        u, v = (jnp.asarray(pts[:, i] + off[:, i], jnp.float32) for i in (0, 1))
+        sigma = jnp.asarray(np.exp(rng.uniform(np.log(1e-4), np.log(0.05), n)), jnp.float32)
+        wall = jnp.asarray(np.where(rng.uniform(size=n) < 0.9, np.asarray(s.crack_wall)[c], 7), jnp.int32)
+        got = jax.jit(facade.crack_coverage)(g, s.crack_wall, wall, u, v, sigma)
+        seg_ok = g.valid[:, :-1] & g.valid[:, 1:]
+        on = (s.crack_wall[None, :] == wall[:, None]) & jnp.any(seg_ok, -1)[None, :]
+        ref = jax.jit(facade._crack_coverage)(g, on, u, v, sigma, seg_ok)
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        cov = np.asarray(ref[0])
+        if ok.any():
+            assert (cov > 0.01).sum() > 100  # the samples do see the cracks ...
+        reach = np.asarray(facade.crack_reach_m(g, sigma))
+        near = (np.asarray(facade._bbox_distance_m(g, u, v)) < reach) & np.asarray(on)
+        assert n // 8 < (~near.any(1)).sum()  # ... many are left out of the passes ...
+        assert near.any(1).sum() > facade.CRACK_PASS_SAMPLES  # ... and the rest take two passes
+        assert np.all(cov[~near.any(1)] == 0.0)
+
+
 def test_texture_is_seeded_and_antialiased():
     u = jnp.asarray(np.random.default_rng(0).uniform(0, 8, 4000), jnp.float32)
     v = jnp.asarray(np.random.default_rng(1).uniform(0, 6, 4000), jnp.float32)
