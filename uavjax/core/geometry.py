@@ -82,8 +82,9 @@ def dot2(a, b):
 def dot_short(a, b):
     """Dot product over a short last axis (2 or 3), ``(..., D) -> (...)``, written out term by term.
 
-    Same sum as :func:`dot2` (left to right); XLA:CPU runs a reduce over so few elements as a slow
-    library fusion, the written-out sum as plain element-wise code (per-pixel work in the camera).
+    The terms of :func:`dot2`, summed left to right. XLA:CPU runs a reduce over so few elements as a
+    slow library fusion, the written-out sum as plain element-wise code (per-pixel work in the
+    camera). Where XLA then fuses the producers differently the last bits can change: check.
     """
     acc = a[..., 0] * b[..., 0]
     for i in range(1, max(a.shape[-1], b.shape[-1])):

@@ -418,7 +418,7 @@ def test_line_coverage_conserves_area():
 
 def test_crack_coverage_shades_only_samples_within_reach_and_equals_the_full_kernel():
     """The gathered passes give every sample exactly what the full kernel gives it (zero beyond
-    ``crack_reach_m``): samples around both cracks of a scene, footprints 0.1 mm - 5 cm, three passes."""
+    ``crack_reach_m``): samples around both cracks of a scene, footprints 0.1 mm - 5 cm, 2-3 passes."""
     cfg = SceneConfig(n_cracks=2, crack_width_mm=(0.5, 50.0), crack_len_m=(0.3, 2.0))
     for seed in range(3):
         s = sample_scene(jax.random.PRNGKey(seed), cfg)
