@@ -2,7 +2,7 @@
 
     python tools/profile_frame.py [N_FRAMES] [TOP]
 
-Renders ``N_FRAMES`` (default 8) vision-bench poses (``bench.bench_vision``'s: 2-6 m off a wall, 80 %
+Renders ``N_FRAMES`` (default 8) vision-bench poses (``bench.vision_poses``: 2-6 m off a wall, 80 %
 facing a crack) and classifies their tiles, one frame at a time as a CPU sweep does (``lax.map``),
 traces one run with ``jax.profiler`` and prints the ``TOP`` (default 30) XLA thunks by time per frame,
 each with its output shape and the source lines it came from (the compiled HLO's stack frames).
@@ -22,9 +22,9 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from uavjax.perception.cnn import dataset, network
+from uavjax.experiments import bench
+from uavjax.perception.cnn import network
 from uavjax.sensing import camera
-from uavjax.world.scene import sample_scene
 
 
 def _source_lines(hlo: str):
@@ -58,14 +58,7 @@ def _source_lines(hlo: str):
 
 def main(n_frames: int = 8, top: int = 30) -> None:
     cam = camera.CameraConfig()
-
-    def pose(k):
-        ks = jax.random.split(k, 3)
-        scene = sample_scene(ks[0], dataset.TRAIN_SCENE)
-        pos, quat, _, _ = dataset._view(ks[1], cam, scene, network.TILE_PX, 0.8, (2.0, 6.0), frame=True)
-        return scene, pos, quat, ks[2]
-
-    args = jax.jit(jax.vmap(pose))(jax.random.split(jax.random.key(0), n_frames))
+    args = bench.vision_poses(cam, n_frames)
     gs = network.split_model(network.load_model())
 
     def one(a):

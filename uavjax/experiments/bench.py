@@ -147,6 +147,19 @@ def bench_sweep(n_worlds: int, path=None, chunk: int | None = None, save: str | 
     )
 
 
+def vision_poses(cam: camera.CameraConfig, n_frames: int):
+    """``(scenes, pos_w, quat_wxyz, keys)`` of ``n_frames`` training-scene worlds, one camera pose each
+    2-6 m off a wall (80 % facing a crack, as ``uavjax cnn eval`` renders them), batched on axis 0."""
+
+    def pose(k):
+        ks = jax.random.split(k, 3)
+        scene = sample_scene(ks[0], dataset.TRAIN_SCENE)
+        pos, quat, _, _ = dataset._view(ks[1], cam, scene, network.TILE_PX, 0.8, (2.0, 6.0), frame=True)
+        return scene, pos, quat, ks[2]
+
+    return jax.jit(jax.vmap(pose))(jax.random.split(jax.random.key(0), n_frames))
+
+
 def bench_vision(n_frames: int) -> list[dict]:
     """Rendered frames/s of the mission camera and classified tiles/s of the shipped CNN.
 
@@ -157,14 +170,7 @@ def bench_vision(n_frames: int) -> list[dict]:
     """
 
     cam = camera.CameraConfig()
-
-    def pose(k):
-        ks = jax.random.split(k, 3)
-        scene = sample_scene(ks[0], dataset.TRAIN_SCENE)
-        pos, quat, _, _ = dataset._view(ks[1], cam, scene, network.TILE_PX, 0.8, (2.0, 6.0), frame=True)
-        return scene, pos, quat, ks[2]
-
-    scenes, pos, quat, keys = jax.jit(jax.vmap(pose))(jax.random.split(jax.random.key(0), n_frames))
+    scenes, pos, quat, keys = vision_poses(cam, n_frames)
     render = jax.vmap(lambda sc, p, q, k: camera.render(cam, sc, p, q, jnp.zeros(3), k)[0])
     c_render, t_render = _timed(render, scenes, pos, quat, keys)
     images = jax.jit(render)(scenes, pos, quat, keys)
