@@ -437,7 +437,11 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
     assert [p.returncode for p in procs] == [0, 0], errs[0][-2000:] + errs[1][-2000:]
     m = runner.read_manifest(out)
     assert m["process_count"] == 2 and m["status"] == "done" and m["n_chunks"] == 4
-    assert [c["chunk"] for c in m["timings"]["chunks"]] == [0, 2]  # process 0's share
+    t = m["timings"]
+    # Process 0 gathers every process's chunk rows; the rate is over the wall time of the flights.
+    assert [(c["chunk"], c["process"]) for c in t["chunks"]] == [(0, 0), (1, 1), (2, 0), (3, 1)]
+    assert t["worlds_per_s"] == pytest.approx(4 / t["flown_s"])
+    assert t["flown_s"] < t["chunks_s"] * 2
     pd.testing.assert_frame_equal(results.read_table(out), ref)
     assert ref["recall"].nunique() == 4  # the stand-in tells the worlds apart
     with pytest.raises(ConfigError, match="--distributed"):
@@ -452,3 +456,43 @@ def test_report_remakes_summary_and_plots(tiny):
     written = report.report(out)
     assert out / "summary.csv" in written and (out / "plots" / "rates.png").exists()
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
+
+
+def test_workers_start_distributed_peers_of_the_same_command(tmp_path, monkeypatch):
+    """``uavjax sweep --workers 3`` starts processes 1 and 2 as ``--distributed`` peers of the same sweep
+    (same file, chunk and --set overrides, no recording) and is process 0 itself; a failing worker makes
+    the command fail. The peers' chunk split and the gathered table are the two-process test's."""
+    from uavjax.cli import main as cli_main
+    from uavjax.cli import sweep as cli_sweep
+
+    started, inits = [], []
+
+    class FakeProc:
+        def __init__(self, cmd, stdout=None, stderr=None):
+            started.append(cmd)
+            self.returncode = 0 if len(started) == 1 else 3
+
+        def poll(self):
+            return self.returncode
+
+        def wait(self):
+            return self.returncode
+
+        def terminate(self):
+            pass
+
+    monkeypatch.setattr(cli_sweep.subprocess, "Popen", FakeProc)
+    monkeypatch.setattr(cli_sweep, "init_distributed", inits.append)
+    monkeypatch.setattr(cli_sweep, "run_sweep", lambda *a, **k: None)
+    out = tmp_path / "out"
+    argv = ["sweep", "my.toml", "--out", str(out), "--chunk", "8", "--workers", "3", "--set", "sweep.buildings=4"]
+    assert cli_main.main(argv) == 1  # worker 2 exited with 3
+    assert len(started) == 2 and (out / "workers" / "worker_2.log").exists()
+    port = int(inits[0].split(",")[0].split(":")[1])
+    assert inits == [f"localhost:{port},3,0"]
+    for i, cmd in enumerate(started, start=1):
+        assert cmd[:3] == [sys.executable, "-m", "uavjax.cli.main"]
+        peer = cli_main.build_parser().parse_args(cmd[3:])
+        assert (peer.file, peer.out, peer.chunk, peer.set) == ("my.toml", str(out), 8, ["sweep.buildings=4"])
+        assert peer.distributed == f"localhost:{port},3,{i}" and peer.workers == 1 and peer.no_recording
+    assert cli_main.main(["sweep", "--workers", "2", "--distributed", "localhost:1,2,0"]) == 2

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import socket
+import subprocess
+import sys
 from pathlib import Path
 
 from uavjax.core.config import ConfigError
@@ -20,23 +23,75 @@ def _parse_record(text: str) -> list[int]:
         raise ConfigError(f"--record: expected world indices like 3,17,42, got {text!r}") from None
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("localhost", 0))
+        return s.getsockname()[1]
+
+
+def _start_workers(args, out: str, n: int, port: int) -> list[subprocess.Popen]:
+    """Processes 1..n-1 of a ``--workers n`` sweep: this command again as ``--distributed`` peers.
+
+    Their output goes to ``OUT/workers/worker_I.log``; they fly their share of the chunks and wait
+    at the runner's barrier for process 0 (this one), which writes the tables and the recording.
+    """
+    argv = [sys.executable, "-m", "uavjax.cli.main", "sweep"] + ([args.file] if args.file else [])
+    argv += ["--out", out, "--no-progress", "--no-recording"]
+    argv += (["--resume"] if args.resume else []) + (["--fly-only"] if args.fly_only else [])
+    argv += ["--chunk", str(args.chunk)] if args.chunk is not None else []
+    for t in args.set or []:
+        argv += ["--set", t]
+    logs = Path(out) / "workers"
+    logs.mkdir(parents=True, exist_ok=True)
+    procs = []
+    for i in range(1, n):
+        with open(logs / f"worker_{i}.log", "w") as fh:
+            cmd = argv + ["--distributed", f"localhost:{port},{n},{i}"]
+            procs.append(subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT))
+    return procs
+
+
 def cmd_sweep(args) -> int:
-    """``uavjax sweep [FILE] --out DIR [--resume] [--chunk N] [--record W,...] [--fly-only] [--distributed ...]``."""
+    """``uavjax sweep [FILE] --out DIR [--resume] [--chunk N] [--record W,...] [--fly-only] [--workers N]``.
+
+    (or ``--distributed [HOST:PORT,N,I]``, one of N processes started elsewhere.)
+    """
     out = args.out or str(Path("runs") / (Path(args.file).stem if args.file else "default"))
-    if args.distributed:
+    if args.workers < 1:
+        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    if args.workers > 1 and args.distributed:
+        raise ConfigError("--workers starts its own processes on this machine; it does not combine with --distributed")
+    procs: list[subprocess.Popen] = []
+    if args.workers > 1:
+        port = _free_port()
+        procs = _start_workers(args, out, args.workers, port)
+        init_distributed(f"localhost:{port},{args.workers},0")
+    elif args.distributed:
         init_distributed(args.distributed)
-    table = run_sweep(
-        args.file,
-        out,
-        resume=args.resume,
-        chunk=args.chunk,
-        record=_parse_record(args.record or ""),
-        progress=not args.no_progress,
-        fly_only=args.fly_only,
-        recording=not args.no_recording,
-        save_images=args.save_images,
-        overrides=[parse_override(t) for t in args.set or []],
-    )
+    try:
+        table = run_sweep(
+            args.file,
+            out,
+            resume=args.resume,
+            chunk=args.chunk,
+            record=_parse_record(args.record or ""),
+            progress=not args.no_progress,
+            fly_only=args.fly_only,
+            recording=not args.no_recording,
+            save_images=args.save_images,
+            overrides=[parse_override(t) for t in args.set or []],
+        )
+    except BaseException:
+        for p in procs:  # an error or Ctrl-C here: the workers would wait at the barrier
+            p.terminate()
+        raise
+    finally:
+        for p in procs:
+            p.wait()
+    failed = [i + 1 for i, p in enumerate(procs) if p.returncode != 0]
+    if failed:
+        print(f"uavjax sweep: worker(s) {failed} failed: see {out}/workers/", file=sys.stderr)
+        return 1
     if table is not None:
         rec = "" if args.no_recording else ", recording.rrd" + (", images/" if args.save_images else "")
         print(f"{len(table)} worlds -> {out}/results.parquet, cracks.parquet, summary.csv, plots/{rec}")
@@ -88,6 +143,14 @@ def register_cli(subparsers) -> None:
         "--fly-only",
         action="store_true",
         help="fly and write the chunks only (no tables, plots, recording: pandas/pyarrow/rerun not needed)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="fly the chunks in N processes on this machine (one XLA:CPU program keeps about one core "
+        "busy: on a CPU machine, one worker per core; on a GPU, keep 1)",
     )
     p.add_argument(
         "--distributed",

@@ -198,6 +198,44 @@ def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") ->
     os.replace(tmp, path)
 
 
+def timing_path(out_dir: Path, k: int) -> Path:
+    """A chunk's timing row, written beside it by a process other than 0 of a multi-process run."""
+    return chunk_path(out_dir, k).with_suffix(".json")
+
+
+def _gather_timings(out: Path, own: list[dict], n_chunks: int) -> list[dict]:
+    """Every process's chunk timing rows (``own``: this process's, with a resumed run's older rows)."""
+    rows = {c["chunk"]: c for c in own}
+    for k in range(n_chunks):
+        p = timing_path(out, k)
+        if p.exists():
+            rows[k] = json.loads(p.read_text())
+    return [rows[k] for k in sorted(rows)]
+
+
+def _rates(chunks: list[dict], n_proc: int, flown_s: float) -> dict[str, float | None]:
+    """Throughput figures of a run's chunk rows (``timings`` in the manifest).
+
+    One process: worlds over the summed chunk wall times. Several processes fly at once, so the
+    rate is the worlds over ``flown_s`` (the wall time from the first chunk to the barrier), and the
+    rate without compiles adds up each process's own steady rate (chunks after its first).
+    """
+    run_s = sum(c["wall_s"] for c in chunks)
+    n_worlds = sum(c["worlds"] for c in chunks)
+    steady = [c for c in chunks if not c.get("compiles")]
+    per_proc: dict[int, list[dict]] = {}
+    for c in steady:
+        per_proc.setdefault(c.get("process", 0), []).append(c)
+    steady_rate = sum(sum(c["worlds"] for c in cs) / sum(c["wall_s"] for c in cs) for cs in per_proc.values())
+    wall_s = run_s if n_proc == 1 else flown_s
+    return dict(
+        chunks_s=run_s,
+        flown_s=flown_s,
+        worlds_per_s=n_worlds / wall_s if wall_s > 0 else None,
+        worlds_per_s_without_compile=steady_rate if steady else None,
+    )
+
+
 def _write_json(path: Path, obj: Any) -> None:
     _atomic_write(path, lambda fh: json.dump(obj, fh, indent=2, default=str), mode="w")
 
@@ -475,6 +513,7 @@ def run_sweep(
     cached: list[tuple[np.ndarray, Any]] = []
     bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
     timings = manifest["timings"]
+    t_fly = time.perf_counter()
     try:
         for k, worlds in todo:
             t0 = time.perf_counter()
@@ -485,9 +524,10 @@ def run_sweep(
                 cols = run_chunk(plan, worlds, chunk, devices, sp, fn)
             _atomic_write(chunk_path(out, k), lambda fh, cols=cols: np.savez(fh, **cols))
             dt = time.perf_counter() - t0
-            timings["chunks"].append(
-                {"chunk": k, "worlds": int(len(worlds)), "wall_s": dt, "process": pid, "compiles": k == todo[0][0]}
-            )
+            row = {"chunk": k, "worlds": int(len(worlds)), "wall_s": dt, "process": pid, "compiles": k == todo[0][0]}
+            timings["chunks"].append(row)
+            if n_proc > 1:  # process 0 gathers every process's rows after the barrier
+                _write_json(timing_path(out, k), row)
             bar.update(len(worlds))
             bar.set_postfix(chunk=f"{k + 1}/{n_chunks}")
             if pid == 0:
@@ -503,6 +543,8 @@ def run_sweep(
         multihost_utils.sync_global_devices("uavjax-sweep-chunks")
         if pid != 0:
             return None
+        timings["chunks"] = _gather_timings(out, timings["chunks"], n_chunks)
+    flown_s = time.perf_counter() - t_fly
     if fly_only:
         manifest.update(status="flown")
         _write_json(out / "manifest.json", manifest)
@@ -537,17 +579,7 @@ def run_sweep(
         _record(plan, table, picks, rec_worlds, out, traces_fn, chunk, cached, sp, save_images, progress)
     t_end = time.perf_counter()
 
-    steady = [c for c in timings["chunks"] if not c.get("compiles")]
-    run_s = sum(c["wall_s"] for c in timings["chunks"])
-    timings.update(
-        total_s=t_end - t_start,
-        chunks_s=run_s,
-        record_s=t_end - t_rec,
-        worlds_per_s=plan.n_worlds / run_s if run_s > 0 else None,
-        worlds_per_s_without_compile=(
-            sum(c["worlds"] for c in steady) / sum(c["wall_s"] for c in steady) if steady else None
-        ),
-    )
+    timings.update(total_s=t_end - t_start, record_s=t_end - t_rec, **_rates(timings["chunks"], n_proc, flown_s))
     manifest.update(
         status="done", finished=time.strftime("%Y-%m-%dT%H:%M:%S%z"), recorded=picks | {"record": rec_worlds}
     )
