@@ -408,7 +408,8 @@ def test_four_host_devices_give_the_same_table(tiny):
 def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
     """Multi-host runs (``--distributed``): two processes on this machine, coordinated through
     ``jax.distributed``, fly alternate chunks into one directory; process 0 assembles the table, which
-    equals the one-process table. The missions are stand-ins (tests/fake_mission.py)."""
+    equals the one-process table. The missions are stand-ins (tests/fake_mission.py). Process 1
+    finishes 35 s after process 0, longer than a gloo collective waits (30 s): the barrier holds."""
     import socket
 
     import fake_mission
@@ -422,11 +423,12 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
         port = s.getsockname()[1]
     out = tmp_path / "two"
     code = (
-        f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
+        f"import sys, time; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
         "from uavjax.experiments import runner;"
         f"runner.init_distributed('localhost:{port},2,' + sys.argv[1]);"
         f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=1, progress=False, fn=fake_mission.run_batch,"
-        " recording=False, make_plots=False)"
+        " recording=False, make_plots=False,"
+        " on_chunk=lambda k: time.sleep(35.0) if k == 3 else None)"
     )
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     procs = [
@@ -441,7 +443,7 @@ def test_two_processes_split_the_chunks_and_give_the_same_table(tmp_path):
     # Process 0 gathers every process's chunk rows; the rate is over the wall time of the flights.
     assert [(c["chunk"], c["process"]) for c in t["chunks"]] == [(0, 0), (1, 1), (2, 0), (3, 1)]
     assert t["worlds_per_s"] == pytest.approx(4 / t["flown_s"])
-    assert t["flown_s"] < t["chunks_s"] * 2
+    assert t["flown_s"] > 35.0  # process 0 waited at the barrier for process 1
     pd.testing.assert_frame_equal(results.read_table(out), ref)
     assert ref["recall"].nunique() == 4  # the stand-in tells the worlds apart
     with pytest.raises(ConfigError, match="--distributed"):
@@ -478,7 +480,7 @@ def test_workers_start_distributed_peers_of_the_same_command(tmp_path, monkeypat
         def wait(self):
             return self.returncode
 
-        def terminate(self):
+        def kill(self):
             pass
 
     monkeypatch.setattr(cli_sweep.subprocess, "Popen", FakeProc)

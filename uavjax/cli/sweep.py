@@ -83,7 +83,7 @@ def cmd_sweep(args) -> int:
         )
     except BaseException:
         for p in procs:  # an error or Ctrl-C here: the workers would wait at the barrier
-            p.terminate()
+            p.kill()  # not terminate(): jax.distributed's preemption notifier takes SIGTERM
         raise
     finally:
         for p in procs:

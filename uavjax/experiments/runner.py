@@ -89,6 +89,21 @@ def init_distributed(spec: str = "auto") -> None:
     jax.distributed.initialize(**kw)
 
 
+BARRIER_TIMEOUT_S = 7 * 24 * 3600.0  # processes wait for the slowest one's chunks, however long
+
+
+def _barrier(name: str) -> None:
+    """Wait until every process of a ``jax.distributed`` run reaches ``name``.
+
+    Through the coordination service's barrier (as jax's own checkpointing does), not a collective:
+    ``multihost_utils.sync_global_devices`` is a gloo all-gather on CPU, which gives up after 30 s, and
+    the processes reach the end of their chunks minutes apart.
+    """
+    from jax._src import distributed
+
+    distributed.global_state.client.wait_at_barrier(name, int(BARRIER_TIMEOUT_S * 1000))
+
+
 def _local_devices() -> list:
     return list(jax.local_devices())
 
@@ -538,9 +553,7 @@ def run_sweep(
         bar.close()
 
     if n_proc > 1:
-        from jax.experimental import multihost_utils
-
-        multihost_utils.sync_global_devices("uavjax-sweep-chunks")
+        _barrier("uavjax-sweep-chunks")
         if pid != 0:
             return None
         timings["chunks"] = _gather_timings(out, timings["chunks"], n_chunks)
