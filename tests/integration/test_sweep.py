@@ -460,14 +460,48 @@ def test_report_remakes_summary_and_plots(tiny):
     pd.testing.assert_frame_equal(pd.read_csv(out / "summary.csv"), before)
 
 
-def test_workers_start_distributed_peers_of_the_same_command(tmp_path, monkeypatch):
-    """``uavjax sweep --workers 3`` starts processes 1 and 2 as ``--distributed`` peers of the same sweep
-    (same file, chunk and --set overrides, no recording) and is process 0 itself; a failing worker makes
-    the command fail. The peers' chunk split and the gathered table are the two-process test's."""
+def test_local_shards_split_the_chunks_and_give_the_same_table(tmp_path):
+    """``--workers`` runs (``run_sweep(shard=(i, n))``): process 0 clears, writes the manifest and starts
+    its peer in ``on_start``; the peer, an independent process, flies the odd chunks; process 0 waits for
+    it in ``wait_peers``, gathers both processes' chunk timings and writes the one-process table."""
+    import fake_mission
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY_SWEEP)
+    kw = dict(progress=False, fn=fake_mission.run_batch, recording=False, make_plots=False)
+    ref = runner.run_sweep(f, tmp_path / "one", chunk=1, **kw)
+    out = tmp_path / "two"
+    peer = []
+
+    def start(chunk):
+        code = (
+            f"import sys; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
+            "from uavjax.experiments import runner;"
+            f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk={chunk}, progress=False,"
+            " fn=fake_mission.run_batch, recording=False, make_plots=False, shard=(1, 2))"
+        )
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        peer.append(subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.PIPE, text=True))
+
+    def wait():
+        err = peer[0].communicate(timeout=300)[1]
+        assert peer[0].returncode == 0, err[-2000:]
+
+    table = runner.run_sweep(f, out, chunk=1, shard=(0, 2), on_start=start, wait_peers=wait, **kw)
+    pd.testing.assert_frame_equal(table, ref)
+    t = runner.read_manifest(out)["timings"]
+    assert [(c["chunk"], c["process"]) for c in t["chunks"]] == [(0, 0), (1, 1), (2, 0), (3, 1)]
+    assert t["worlds_per_s"] == pytest.approx(4 / t["flown_s"])
+
+
+def test_workers_start_peers_of_the_same_command(tmp_path, monkeypatch):
+    """``uavjax sweep --workers 3`` is process 0 of 3 and starts processes 1 and 2 as ``--shard`` peers of
+    the same sweep (same file, the resolved chunk size, the --set overrides, no recording); a failing
+    peer fails the command."""
     from uavjax.cli import main as cli_main
     from uavjax.cli import sweep as cli_sweep
 
-    started, inits = [], []
+    started, calls = [], []
 
     class FakeProc:
         def __init__(self, cmd, stdout=None, stderr=None):
@@ -483,18 +517,21 @@ def test_workers_start_distributed_peers_of_the_same_command(tmp_path, monkeypat
         def kill(self):
             pass
 
+    def fake_run_sweep(*a, shard=None, on_start=None, wait_peers=None, **k):
+        calls.append(shard)
+        on_start(8)
+        wait_peers()
+
     monkeypatch.setattr(cli_sweep.subprocess, "Popen", FakeProc)
-    monkeypatch.setattr(cli_sweep, "init_distributed", inits.append)
-    monkeypatch.setattr(cli_sweep, "run_sweep", lambda *a, **k: None)
+    monkeypatch.setattr(cli_sweep, "run_sweep", fake_run_sweep)
     out = tmp_path / "out"
-    argv = ["sweep", "my.toml", "--out", str(out), "--chunk", "8", "--workers", "3", "--set", "sweep.buildings=4"]
-    assert cli_main.main(argv) == 1  # worker 2 exited with 3
-    assert len(started) == 2 and (out / "workers" / "worker_2.log").exists()
-    port = int(inits[0].split(",")[0].split(":")[1])
-    assert inits == [f"localhost:{port},3,0"]
+    argv = ["sweep", "my.toml", "--out", str(out), "--workers", "3", "--set", "sweep.buildings=4"]
+    with pytest.raises(RuntimeError, match=r"worker\(s\) \[2\] failed"):
+        cli_main.main(argv)
+    assert calls == [(0, 3)] and len(started) == 2 and (out / "workers" / "worker_2.log").exists()
     for i, cmd in enumerate(started, start=1):
         assert cmd[:3] == [sys.executable, "-m", "uavjax.cli.main"]
         peer = cli_main.build_parser().parse_args(cmd[3:])
         assert (peer.file, peer.out, peer.chunk, peer.set) == ("my.toml", str(out), 8, ["sweep.buildings=4"])
-        assert peer.distributed == f"localhost:{port},3,{i}" and peer.workers == 1 and peer.no_recording
+        assert cli_sweep._parse_shard(peer.shard) == (i, 3) and peer.workers == 1 and peer.no_recording
     assert cli_main.main(["sweep", "--workers", "2", "--distributed", "localhost:1,2,0"]) == 2

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import socket
+import argparse
 import subprocess
 import sys
 from pathlib import Path
@@ -23,32 +23,53 @@ def _parse_record(text: str) -> list[int]:
         raise ConfigError(f"--record: expected world indices like 3,17,42, got {text!r}") from None
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("localhost", 0))
-        return s.getsockname()[1]
+def _parse_shard(text: str) -> tuple[int, int]:
+    try:
+        i, n = (int(t) for t in text.split(","))
+    except ValueError:
+        raise ConfigError(f"--shard: expected I,N, got {text!r}") from None
+    if not 0 < i < n:
+        raise ConfigError(f"--shard: expected I,N with 0 < I < N, got {text!r}")
+    return i, n
 
 
-def _start_workers(args, out: str, n: int, port: int) -> list[subprocess.Popen]:
-    """Processes 1..n-1 of a ``--workers n`` sweep: this command again as ``--distributed`` peers.
+class _Peers:
+    """Processes 1..n-1 of a ``--workers n`` sweep: this command again, each flying its share of the chunks.
 
-    Their output goes to ``OUT/workers/worker_I.log``; they fly their share of the chunks and wait
-    at the runner's barrier for process 0 (this one), which writes the tables and the recording.
+    They are independent processes (no ``jax.distributed``): each compiles for its own CPU device, so
+    the persistent compile cache serves them as it serves a one-process run. Their output goes to
+    ``OUT/workers/worker_I.log``.
     """
-    argv = [sys.executable, "-m", "uavjax.cli.main", "sweep"] + ([args.file] if args.file else [])
-    argv += ["--out", out, "--no-progress", "--no-recording"]
-    argv += (["--resume"] if args.resume else []) + (["--fly-only"] if args.fly_only else [])
-    argv += ["--chunk", str(args.chunk)] if args.chunk is not None else []
-    for t in args.set or []:
-        argv += ["--set", t]
-    logs = Path(out) / "workers"
-    logs.mkdir(parents=True, exist_ok=True)
-    procs = []
-    for i in range(1, n):
-        with open(logs / f"worker_{i}.log", "w") as fh:
-            cmd = argv + ["--distributed", f"localhost:{port},{n},{i}"]
-            procs.append(subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT))
-    return procs
+
+    def __init__(self, args, out: str, n: int):
+        self.args, self.out, self.n = args, out, n
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, chunk: int) -> None:
+        a = self.args
+        argv = [sys.executable, "-m", "uavjax.cli.main", "sweep"] + ([a.file] if a.file else [])
+        argv += ["--out", self.out, "--chunk", str(chunk), "--no-progress", "--no-recording"]
+        argv += ["--resume"] if a.resume else []
+        for t in a.set or []:
+            argv += ["--set", t]
+        logs = Path(self.out) / "workers"
+        logs.mkdir(parents=True, exist_ok=True)
+        for i in range(1, self.n):
+            with open(logs / f"worker_{i}.log", "w") as fh:
+                cmd = argv + ["--shard", f"{i},{self.n}"]
+                self.procs.append(subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT))
+
+    def wait(self) -> None:
+        """Return once every peer has exited; raise if one failed (its chunks are missing)."""
+        failed = [i for i, p in enumerate(self.procs, start=1) if p.wait() != 0]
+        if failed:
+            raise RuntimeError(f"uavjax sweep: worker(s) {failed} failed: see {self.out}/workers/")
+
+    def kill(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def cmd_sweep(args) -> int:
@@ -59,15 +80,12 @@ def cmd_sweep(args) -> int:
     out = args.out or str(Path("runs") / (Path(args.file).stem if args.file else "default"))
     if args.workers < 1:
         raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
-    if args.workers > 1 and args.distributed:
+    if args.workers > 1 and (args.distributed or args.shard):
         raise ConfigError("--workers starts its own processes on this machine; it does not combine with --distributed")
-    procs: list[subprocess.Popen] = []
-    if args.workers > 1:
-        port = _free_port()
-        procs = _start_workers(args, out, args.workers, port)
-        init_distributed(f"localhost:{port},{args.workers},0")
-    elif args.distributed:
+    if args.distributed:
         init_distributed(args.distributed)
+    peers = _Peers(args, out, args.workers) if args.workers > 1 else None
+    shard = (0, args.workers) if peers else (_parse_shard(args.shard) if args.shard else None)
     try:
         table = run_sweep(
             args.file,
@@ -80,18 +98,14 @@ def cmd_sweep(args) -> int:
             recording=not args.no_recording,
             save_images=args.save_images,
             overrides=[parse_override(t) for t in args.set or []],
+            shard=shard,
+            on_start=peers.start if peers else None,
+            wait_peers=peers.wait if peers else None,
         )
     except BaseException:
-        for p in procs:  # an error or Ctrl-C here: the workers would wait at the barrier
-            p.kill()  # not terminate(): jax.distributed's preemption notifier takes SIGTERM
+        if peers:  # an error or Ctrl-C here: stop the peers too
+            peers.kill()
         raise
-    finally:
-        for p in procs:
-            p.wait()
-    failed = [i + 1 for i, p in enumerate(procs) if p.returncode != 0]
-    if failed:
-        print(f"uavjax sweep: worker(s) {failed} failed: see {out}/workers/", file=sys.stderr)
-        return 1
     if table is not None:
         rec = "" if args.no_recording else ", recording.rrd" + (", images/" if args.save_images else "")
         print(f"{len(table)} worlds -> {out}/results.parquet, cracks.parquet, summary.csv, plots/{rec}")
@@ -152,6 +166,7 @@ def register_cli(subparsers) -> None:
         help="fly the chunks in N processes on this machine (one XLA:CPU program keeps about one core "
         "busy: on a CPU machine, one worker per core; on a GPU, keep 1)",
     )
+    p.add_argument("--shard", default=None, help=argparse.SUPPRESS)  # I,N: a --workers peer (set by it)
     p.add_argument(
         "--distributed",
         nargs="?",

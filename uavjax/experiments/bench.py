@@ -31,7 +31,7 @@ import numpy as np
 from uavjax.core.config import broadcast
 from uavjax.core.constants import GRAVITY_MPS2
 from uavjax.experiments import runner, sweepfile
-from uavjax.mission import pipeline, settings
+from uavjax.mission import hooks, pipeline, settings
 from uavjax.perception.cnn import dataset, network
 from uavjax.sensing import camera
 from uavjax.sim import loop
@@ -166,19 +166,29 @@ def bench_vision(n_frames: int) -> list[dict]:
     ``n_frames`` worlds, one frame each at the default camera, posed 2-6 m off a wall (as
     ``uavjax cnn eval`` renders them); the rendering is ``camera.render`` exactly as a capture
     calls it (noise, shading, crack coverage), the classification ``cnn.classify_tiles`` on
-    every tile of each frame, both vmapped over the frames and timed after compiling.
+    every tile of each frame, both timed after compiling. The frames go in buckets of
+    ``hooks.bucket_size`` worlds, as a mission's captures do: one at a time on a CPU (so the
+    renderer's branches are real branches), vmapped in buckets of up to 64 on a GPU.
     """
 
     cam = camera.CameraConfig()
     scenes, pos, quat, keys = vision_poses(cam, n_frames)
-    render = jax.vmap(lambda sc, p, q, k: camera.render(cam, sc, p, q, jnp.zeros(3), k)[0])
+    bucket = hooks.bucket_size(n_frames)
+
+    def in_buckets(fn):
+        """``fn`` over the leading axis, ``bucket`` frames vmapped at a time (``lax.map``'s batch size)."""
+        return lambda *a: jax.lax.map(lambda x: fn(*x), a, batch_size=bucket if bucket > 1 else None)
+
+    render = in_buckets(lambda sc, p, q, k: camera.render(cam, sc, p, q, jnp.zeros(3), k)[0])
     c_render, t_render = _timed(render, scenes, pos, quat, keys)
     images = jax.jit(render)(scenes, pos, quat, keys)
     gs = network.split_model(network.load_model())
-    classify = jax.vmap(lambda im: network.classify_tiles(gs, im))
+    classify = in_buckets(lambda im: network.classify_tiles(gs, im))
     c_cnn, t_cnn = _timed(classify, images)
     n_tiles = int(np.prod(jax.eval_shape(classify, images).shape[1:]))
-    common = dict(n_frames=n_frames, width_px=cam.width_px, height_px=cam.height_px, device=_device())
+    common = dict(
+        n_frames=n_frames, frames_per_bucket=bucket, width_px=cam.width_px, height_px=cam.height_px, device=_device()
+    )
     return [
         dict(stage="camera", **common, images_per_s=n_frames / t_render, compile_s=c_render, run_s=t_render),
         dict(

@@ -366,7 +366,7 @@ def run_chunk(
 # The runner
 
 
-def _manifest(plan: Plan, chunk: int, n_chunks: int, devices) -> dict[str, Any]:
+def _manifest(plan: Plan, chunk: int, n_chunks: int, devices, n_proc: int) -> dict[str, Any]:
     return {
         "sweep_file": str(Path(plan.source).resolve()) if Path(plan.source).exists() else plan.source,
         "sweep_sha256": plan.text_sha256,
@@ -387,7 +387,7 @@ def _manifest(plan: Plan, chunk: int, n_chunks: int, devices) -> dict[str, Any]:
         "versions": versions(),
         "devices": [str(d) for d in devices],
         "platform": devices[0].platform,
-        "process_count": jax.process_count(),
+        "process_count": n_proc,
         "argv": sys.argv,
         "status": "running",
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -433,6 +433,9 @@ def run_sweep(
     fly_only: bool = False,
     overrides: Sequence[tuple[str, Any]] = (),
     save_images: bool = False,
+    shard: tuple[int, int] | None = None,
+    on_start: Callable[[int], None] | None = None,
+    wait_peers: Callable[[], None] | None = None,
 ):
     """Run a sweep file (``None``: the built-in default) into ``out_dir``.
 
@@ -460,6 +463,14 @@ def run_sweep(
         elsewhere finds every chunk finished and writes the outputs).
       overrides: ``(dotted key, value)`` pairs set in the sweep file before it is validated
         (:func:`uavjax.experiments.sweepfile.load_sweep`; ``uavjax sweep --set``).
+      shard: ``(i, n)``: this is process ``i`` of ``n`` independent processes on one machine
+        (``uavjax sweep --workers n``; no ``jax.distributed``, so each compiles for its own device 0
+        and the compile cache serves them all). It flies chunks ``k % n == i``. Process 0 clears,
+        writes the manifest, calls ``on_start``, flies its share, calls ``wait_peers`` (which returns
+        once the others have exited) and assembles; the others only fly and return ``None``.
+      on_start: called with the chunk size once the outputs are cleared and the manifest written
+        (where process 0 starts its peers).
+      wait_peers: called by process 0 of a ``shard`` run after its own chunks.
 
     Returns:
       The results table (``pandas.DataFrame``, one row per world); ``None`` with ``fly_only``.
@@ -472,7 +483,7 @@ def run_sweep(
     record = _check_worlds(list(record), plan.n_worlds, "--record")
     devices = _local_devices()
     n_dev = len(devices)
-    pid, n_proc = jax.process_index(), jax.process_count()
+    pid, n_proc = shard if shard is not None else (jax.process_index(), jax.process_count())
 
     old = None
     if resume and (out / "manifest.json").exists():
@@ -495,7 +506,7 @@ def run_sweep(
     n_chunks = math.ceil(plan.n_worlds / chunk)
     (out / "chunks").mkdir(parents=True, exist_ok=True)
 
-    manifest = _manifest(plan, chunk, n_chunks, devices)
+    manifest = _manifest(plan, chunk, n_chunks, devices, n_proc)
     manifest["sizing"] = sized
     manifest["warnings"] = list(plan.warnings)
     if pid == 0:
@@ -507,6 +518,8 @@ def run_sweep(
         manifest["resumed"] = old.get("resumed", 0) + 1
     if pid == 0:
         _write_json(out / "manifest.json", manifest)
+        if on_start is not None:
+            on_start(chunk)
 
     # Small sweeps keep every world's traces, so the recording needs no second flight; their
     # flights keep the detailed record the recording shows (nothing flown depends on it).
@@ -553,7 +566,10 @@ def run_sweep(
         bar.close()
 
     if n_proc > 1:
-        _barrier("uavjax-sweep-chunks")
+        if shard is None:
+            _barrier("uavjax-sweep-chunks")
+        elif pid == 0 and wait_peers is not None:
+            wait_peers()
         if pid != 0:
             return None
         timings["chunks"] = _gather_timings(out, timings["chunks"], n_chunks)

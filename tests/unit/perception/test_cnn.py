@@ -279,6 +279,7 @@ def test_bench_vision_reports_throughput():
     assert cam["stage"] == "camera" and net["stage"] == "cnn"
     assert (cam["width_px"], cam["height_px"]) == (384, 288)
     assert net["tiles_per_frame"] == 12 * 9
+    assert cam["frames_per_bucket"] == (1 if jax.default_backend() == "cpu" else 2)  # as a mission renders
     # The rates are the counts over the timed run (not the compile), frames and tiles alike.
     assert cam["images_per_s"] == pytest.approx(2 / cam["run_s"]) and cam["run_s"] < cam["compile_s"] + cam["run_s"]
     assert net["patches_per_s"] == pytest.approx(2 * 12 * 9 / net["run_s"])
