@@ -264,6 +264,10 @@ def test_auto_chunk_size_divides_the_work_evenly():
     size = runner.auto_chunk_size(cfg, 1000, [cpu])
     assert size <= runner.CPU_CHUNK_CAP and math.ceil(1000 / size) * size - 1000 < math.ceil(1000 / size)
     assert runner.auto_chunk_size(cfg, 10, [cpu] * 4) == 12
+    # Processes sharing the chunks (--workers): at least one chunk each, in equal numbers.
+    assert runner.auto_chunk_size(cfg, 10, [cpu], n_proc=2) == 5
+    assert runner.auto_chunk_size(cfg, 1000, [cpu], n_proc=3) == math.ceil(1000 / 6)
+    assert runner.auto_chunk_size(cfg, 1, [cpu], n_proc=2) == 1
 
 
 # --------------------------------------------------------------------------------------------------

@@ -129,12 +129,13 @@ def estimate_world_bytes(cfg: Config) -> int:
     return 4 * (4 * buffers + 256 * 1024)
 
 
-def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None) -> int:
+def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None, n_proc: int = 1) -> int:
     """Worlds per chunk: fits half the device memory, capped, a multiple of the device count.
 
     On CPU the cap is ``CPU_CHUNK_CAP`` (compute, not memory, is the limit there).
 
-    The chunks are then made equal so the padding of the last one is small.
+    The chunks are then made equal so the padding of the last one is small, and at least as many
+    as the ``n_proc`` processes sharing them (a multiple of it), so none of them idles.
     """
     devices = _local_devices() if devices is None else list(devices)
     n_dev = len(devices)
@@ -163,6 +164,8 @@ def auto_chunk_size(cfg: Config, n_worlds: int, devices: Sequence | None = None)
             cap = min(cap, CPU_CHUNK_CAP)
     cap = max(n_dev, cap // n_dev * n_dev)
     n_chunks = max(1, math.ceil(n_worlds / cap))
+    if n_worlds >= n_proc:
+        n_chunks = math.ceil(n_chunks / n_proc) * n_proc
     size = math.ceil(n_worlds / n_chunks)
     return math.ceil(size / n_dev) * n_dev
 
@@ -499,7 +502,7 @@ def run_sweep(
     elif not resume and pid == 0:
         _clear_outputs(out)
     if chunk is None:
-        chunk = auto_chunk_size(plan.cfg, plan.n_worlds, devices)
+        chunk = auto_chunk_size(plan.cfg, plan.n_worlds, devices, n_proc)
     elif chunk < 1:
         raise ConfigError(f"--chunk: must be >= 1, got {chunk}")
     chunk = math.ceil(chunk / n_dev) * n_dev
