@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-.PHONY: setup run test test-slow lint bench
+.PHONY: setup run test test-slow lint bench crazyflow-env bench-crazyflow
 setup: $(STAMP)
 
 run: $(STAMP)
@@ -31,3 +31,15 @@ test-slow: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/uavjax bench --worlds 256,1024 --steps 500
+
+# crazyflow (the peer simulator, analytic dynamics) pins a jax other than uavjax's, so it gets its own
+# environment; `uavjax bench --stages crazyflow` runs it there, beside uavjax's flight loop in the same run.
+CF_VENV := .venv-crazyflow
+$(CF_VENV)/.installed:
+	test -x $(CF_VENV)/bin/python || $(PY) -m venv $(CF_VENV)
+	$(CF_VENV)/bin/pip install -q crazyflow
+	touch $@
+crazyflow-env: $(CF_VENV)/.installed
+
+bench-crazyflow: $(STAMP) $(CF_VENV)/.installed
+	$(BIN)/uavjax bench --worlds 64,1024 --steps 5000 --stages closed_loop_analytic,crazyflow

@@ -6,8 +6,9 @@ Stages:
                    contacts, metrics, divergence checks), flying a long leg from 2 m up
   ``closed_loop_nocontact`` / ``_analytic`` / ``_landed``   the same without contacts, on the
                    analytic body (``sim.physics = "analytic"``), with 1/8 of the worlds landed
-  ``crazyflow``    crazyflow's own batched attitude-control sim on the same device,
-                   reported with its ratio to ``closed_loop`` (only if installed)
+  ``crazyflow``    crazyflow's own batched attitude-control sim on the same device, in
+                   its own environment (``make crazyflow-env``: it pins another jax), with
+                   its ratios to ``closed_loop`` / ``closed_loop_analytic`` of the same run
   ``sweep``        whole missions of a sweep file (``--sweep``, default: the built-in
                    default sweep), its first ``n_worlds`` worlds in the sweep's own
                    chunks, exactly as ``uavjax sweep`` flies them (columns to ``--save``)
@@ -240,21 +241,39 @@ compile_s = time.perf_counter() - t0
 t0 = time.perf_counter()
 s.step(n)
 jax.block_until_ready(s.data.states.pos)
-print(json.dumps(dict(compile_s=compile_s, run_s=time.perf_counter() - t0)))
+print(json.dumps(dict(compile_s=compile_s, run_s=time.perf_counter() - t0, jax=jax.__version__)))
 """
+
+
+CRAZYFLOW_VENV = ".venv-crazyflow"  # where `make crazyflow-env` puts crazyflow and the jax it pins
+
+
+def crazyflow_python() -> str | None:
+    """The interpreter that has crazyflow: ``$UAVJAX_CRAZYFLOW_PYTHON``, this one, or ``./.venv-crazyflow``'s.
+
+    crazyflow pins a jax release other than uavjax's, so it usually lives in its own environment
+    (``make crazyflow-env``). None when there is none.
+    """
+    if os.environ.get("UAVJAX_CRAZYFLOW_PYTHON"):
+        return os.environ["UAVJAX_CRAZYFLOW_PYTHON"]
+    if importlib.util.find_spec("crazyflow") is not None:
+        return sys.executable
+    own = os.path.join(os.getcwd(), CRAZYFLOW_VENV, "bin", "python")
+    return own if os.path.exists(own) else None
 
 
 def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
     """crazyflow's batched sim (attitude control, 500 Hz) on the same device, or None if not installed.
 
-    Runs in a child process: crazyflow needs ``SCIPY_ARRAY_API=1`` set before SciPy is
-    first imported, which uavjax has already done here.
+    Runs in a child process of :func:`crazyflow_python`'s interpreter (and so its jax), with
+    ``SCIPY_ARRAY_API=1``, which crazyflow needs set before SciPy is first imported.
     """
-    if importlib.util.find_spec("crazyflow") is None:
+    python = crazyflow_python()
+    if python is None:
         return None
     env = dict(os.environ, SCIPY_ARRAY_API="1")
     res = subprocess.run(
-        [sys.executable, "-c", _CRAZYFLOW_CHILD, str(n_worlds), str(n_steps)],
+        [python, "-c", _CRAZYFLOW_CHILD, str(n_worlds), str(n_steps)],
         env=env,
         capture_output=True,
         text=True,
@@ -269,6 +288,8 @@ def bench_crazyflow(n_worlds: int, n_steps: int) -> dict | None:
         compile_s=t["compile_s"],
         run_s=t["run_s"],
         device=_device(),
+        python=python,
+        jax=t["jax"],
     )
 
 
@@ -283,7 +304,7 @@ def run(
 ) -> list[dict]:
     rows = []
     for w in world_counts:
-        closed = None
+        closed = analytic = None
         for stage in stages:
             if stage == "vision":
                 for row in bench_vision(w):
@@ -299,7 +320,7 @@ def run(
             elif stage == "closed_loop_nocontact":
                 row = bench_closed_loop(w, n_steps, contacts=False)
             elif stage == "closed_loop_analytic":
-                row = bench_closed_loop(w, n_steps, physics="analytic", stage=stage)
+                row = analytic = bench_closed_loop(w, n_steps, physics="analytic", stage=stage)
             elif stage == "closed_loop_landed":
                 row = bench_closed_loop(w, n_steps, n_landed=max(1, w // 8), stage=stage)
             elif stage == "crazyflow":
@@ -309,6 +330,8 @@ def run(
                     continue
                 if closed is not None:
                     row["ratio_uavjax_over_crazyflow"] = closed["world_steps_per_s"] / row["world_steps_per_s"]
+                if analytic is not None:
+                    row["ratio_analytic_over_crazyflow"] = analytic["world_steps_per_s"] / row["world_steps_per_s"]
             else:
                 raise ValueError(f"unknown bench stage {stage!r}")
             rows.append(row)
