@@ -29,6 +29,12 @@ process then runs chunks ``k`` with ``k % process_count == process_index`` on
 its own local devices (the chunks are independent; no collective crosses
 hosts), a barrier waits for all, and process 0 assembles the results,
 summary, plots and recording. ``--resume`` works the same way.
+
+Several processes on one machine: ``uavjax sweep FILE --out DIR --workers N``
+starts N - 1 peers of the same command (``run_sweep(shard=(i, N))``,
+independent processes without ``jax.distributed``, so each compiles for its
+own device 0 and the compile cache serves them), flies chunks
+``k % N == 0`` itself, waits for the peers to exit and assembles.
 """
 
 from __future__ import annotations
@@ -217,7 +223,7 @@ def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") ->
 
 
 def timing_path(out_dir: Path, k: int) -> Path:
-    """A chunk's timing row, written beside it by a process other than 0 of a multi-process run."""
+    """A chunk's timing row, written beside it in a multi-process run (process 0 gathers them)."""
     return chunk_path(out_dir, k).with_suffix(".json")
 
 
@@ -236,7 +242,8 @@ def _rates(chunks: list[dict], n_proc: int, flown_s: float) -> dict[str, float |
 
     One process: worlds over the summed chunk wall times. Several processes fly at once, so the
     rate is the worlds over ``flown_s`` (the wall time from the first chunk to the barrier), and the
-    rate without compiles adds up each process's own steady rate (chunks after its first).
+    rate without compiles adds up each process's own steady rate (chunks after its first). A resumed
+    multi-process run counts the earlier run's chunks over this run's ``flown_s``: an overestimate.
     """
     run_s = sum(c["wall_s"] for c in chunks)
     n_worlds = sum(c["worlds"] for c in chunks)
