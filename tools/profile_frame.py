@@ -56,20 +56,13 @@ def _source_lines(hlo: str):
     return where
 
 
-def main(n_frames: int = 8, top: int = 30) -> None:
-    cam = camera.CameraConfig()
-    args = bench.vision_poses(cam, n_frames)
-    gs = network.split_model(network.load_model())
-
-    def one(a):
-        image = camera.render(cam, a[0], a[1], a[2], jnp.zeros(3), a[3])[0]
-        return network.classify_tiles(gs, image)
-
-    fn = jax.jit(lambda *a: jax.lax.map(one, a))
-    fn(*args).block_until_ready()  # compile
+def thunk_table(fn, args, n_units: int, top: int, unit: str) -> None:
+    """Print the ``top`` XLA thunks of one traced call of the jitted ``fn(*args)`` (after a warm-up call),
+    in ms per ``unit`` (``n_units`` of them in the call), with output shape and source lines."""
+    jax.block_until_ready(fn(*args))  # compile, warm
     with tempfile.TemporaryDirectory() as tmp:
         with jax.profiler.trace(tmp):
-            fn(*args).block_until_ready()
+            jax.block_until_ready(fn(*args))
         trace = next(Path(tmp).rglob("*.trace.json.gz"))
         events = json.load(gzip.open(trace))["traceEvents"]
     hlo = fn.lower(*args).compile().as_text()
@@ -79,14 +72,27 @@ def main(n_frames: int = 8, top: int = 30) -> None:
         m = re.match(r"\s*(?:ROOT )?%(\S+) = (\S+) .*stack_frame_id=(\d+)", line)
         if m:
             shape_and_frame[m[1]] = (m[2][:36], int(m[3]))
-    total = collections.Counter()
+    total, count = collections.Counter(), collections.Counter()
     for e in events:
         if e.get("ph") == "X" and not e["name"].startswith(("ThunkExecutor", "$", "Slinky", "Pjit")):
             total[e["name"]] += e["dur"]
-    print(f"{n_frames} frames; ms per frame, thunk, output, source")
+            count[e["name"]] += 1
+    print(f"{n_units} {unit}s; ms per {unit}, thunk, calls, output, source ({len(events)} trace events)")
     for name, us in total.most_common(top):
         shape, fid = shape_and_frame.get(name, ("?", -1))
-        print(f"{us / 1000 / n_frames:7.2f}  {name[:30]:30s} {shape:36s} {where(fid)}")
+        print(f"{us / 1000 / n_units:9.3f}  {name[:30]:30s} {count[name]:8d} {shape:36s} {where(fid)}")
+
+
+def main(n_frames: int = 8, top: int = 30) -> None:
+    cam = camera.CameraConfig()
+    args = bench.vision_poses(cam, n_frames)
+    gs = network.split_model(network.load_model())
+
+    def one(a):
+        image = camera.render(cam, a[0], a[1], a[2], jnp.zeros(3), a[3])[0]
+        return network.classify_tiles(gs, image)
+
+    thunk_table(jax.jit(lambda *a: jax.lax.map(one, a)), args, n_frames, top, "frame")
 
 
 if __name__ == "__main__":

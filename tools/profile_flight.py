@@ -1,0 +1,49 @@
+"""Where a mission flight's time goes: a per-thunk profile of one flight of a chunk of a sweep.
+
+    python tools/profile_flight.py [SWEEP] [WORLDS] [TOP] [FLIGHT] [--set KEY=VALUE ...]
+
+Flies the first ``WORLDS`` (default 4) worlds of ``SWEEP`` (default ``-``: the built-in default sweep)
+as one chunk, as the sweep runner does, keeping the arguments of each flight (``loop.Flight``), then
+flies flight ``FLIGHT`` (0, the default: the inspection; 1: the fault visits) again under
+``jax.profiler`` and prints the ``TOP`` (default 40) XLA thunks by time per world, with their call
+counts, output shapes and source lines (``profile_frame.thunk_table``). A ``while`` / ``cond``
+thunk's time includes the thunks inside it. A whole flight makes millions of trace events: keep it
+short, e.g. ``--set sim.max_time_s=20``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+from profile_frame import thunk_table
+
+from uavjax.experiments import runner, sweepfile
+from uavjax.mission import pipeline
+from uavjax.sim import loop
+
+
+def main(argv: list[str]) -> None:
+    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
+    pos = [a for i, a in enumerate(argv) if a != "--set" and (i == 0 or argv[i - 1] != "--set")]
+    path = None if not pos or pos[0] == "-" else pos[0]
+    n_worlds, top, which = (int(pos[i]) if len(pos) > i else d for i, d in ((1, 4), (2, 40), (3, 0)))
+    plan, _ = runner.size_plan(sweepfile.load_sweep(path, [sweepfile.parse_override(t) for t in sets]))
+    calls = []
+    fly = loop.Flight.__call__
+
+    def keep(self, params, worlds, wps, state):
+        calls.append((self, params, worlds, wps, state))
+        return fly(self, params, worlds, wps, state)
+
+    loop.Flight.__call__ = keep
+    mission = pipeline.Mission(plan.cfg)
+    worlds = np.arange(n_worlds)
+    runner.run_chunk(plan, worlds, n_worlds, runner._local_devices(), sweepfile._setting_params(plan), mission.run)
+    flight, params, wl, wps, state = calls[which]
+    wps, state = loop._like_batch((wps, state), wps.mask)
+    thunk_table(flight._fn, (wl.mx, params, wps, state), n_worlds, top, "world")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
