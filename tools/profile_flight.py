@@ -2,7 +2,7 @@
 
     python tools/profile_flight.py [SWEEP] [WORLDS] [TOP] [FLIGHT] [--set KEY=VALUE ...]
 
-Flies the first ``WORLDS`` (default 4) worlds of ``SWEEP`` (default ``-``: the built-in default sweep)
+Flies the first ``WORLDS`` (default 4, at most the sweep's) worlds of ``SWEEP`` (default ``-``: the built-in default sweep)
 as one chunk, as the sweep runner does, keeping the arguments of each flight (``loop.Flight``), then
 flies flight ``FLIGHT`` (0, the default: the inspection; 1: the fault visits) again under
 ``jax.profiler`` and prints the ``TOP`` (default 40) XLA thunks by time per world, with their call
@@ -29,6 +29,9 @@ def main(argv: list[str]) -> None:
     path = None if not pos or pos[0] == "-" else pos[0]
     n_worlds, top, which = (int(pos[i]) if len(pos) > i else d for i, d in ((1, 4), (2, 40), (3, 0)))
     plan, _ = runner.size_plan(sweepfile.load_sweep(path, [sweepfile.parse_override(t) for t in sets]))
+    if n_worlds > plan.n_worlds:
+        print(f"{plan.source} has {plan.n_worlds} worlds: profiling those")
+        n_worlds = plan.n_worlds
     calls = []
     fly = loop.Flight.__call__
 
