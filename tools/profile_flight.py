@@ -2,9 +2,9 @@
 
     python tools/profile_flight.py [SWEEP] [WORLDS] [TOP] [FLIGHT] [--set KEY=VALUE ...]
 
-Flies the first ``WORLDS`` (default 4, at most the sweep's) worlds of ``SWEEP`` (default ``-``: the built-in default sweep)
-as one chunk, as the sweep runner does, keeping the arguments of each flight (``loop.Flight``), then
-flies flight ``FLIGHT`` (0, the default: the inspection; 1: the fault visits) again under
+Flies the first ``WORLDS`` (default 4, at most the sweep's) worlds of ``SWEEP`` (default ``-``: the
+built-in default sweep) as one chunk, as the sweep runner does, keeping the arguments of each
+flight (``loop.Flight``), then flies flight ``FLIGHT`` (0, the default: the inspection; 1: the fault visits) again under
 ``jax.profiler`` and prints the ``TOP`` (default 40) XLA thunks by time per world, with their call
 counts, output shapes and source lines (``profile_frame.thunk_table``). A ``while`` / ``cond``
 thunk's time includes the thunks inside it. A whole flight makes millions of trace events: keep it
