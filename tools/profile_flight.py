@@ -7,8 +7,9 @@ built-in default sweep) as one chunk, as the sweep runner does, keeping the argu
 flight (``loop.Flight``), then flies flight ``FLIGHT`` (0, the default: the inspection; 1: the fault visits) again under
 ``jax.profiler`` and prints the ``TOP`` (default 40) XLA thunks by time per world, with their call
 counts, output shapes and source lines (``profile_frame.thunk_table``). A ``while`` / ``cond``
-thunk's time includes the thunks inside it. A whole flight makes millions of trace events: keep it
-short, e.g. ``--set sim.max_time_s=20``.
+thunk's time includes the thunks inside it. The profiler keeps ~1 M trace events (about the first
+300 physics steps of a 4-world batch), and a 20 s flight's trace ran out of this machine's 24 GiB:
+keep the flight short, e.g. ``--set sim.max_time_s=6``.
 """
 
 from __future__ import annotations
