@@ -163,9 +163,9 @@ def register_cli(subparsers) -> None:
         type=int,
         default=1,
         metavar="N",
-        help="fly the chunks in N processes on this machine, alternate chunks (a mission process keeps ~1.4 "
-        "cores busy: on a 2-core CPU, 2 workers gave 1.2-1.35x; on a GPU, keep 1). The progress bar counts "
-        "this process's chunks; the others log to OUT/workers/",
+        help="fly the chunks in N processes on this machine, alternate chunks (one mission process already "
+        "keeps more than one core busy, so N workers gain less than N times: docs/PERFORMANCE.md; on a GPU, "
+        "keep 1). The progress bar counts this process's chunks; the others log to OUT/workers/",
     )
     p.add_argument("--shard", default=None, help=argparse.SUPPRESS)  # I,N: a --workers peer (set by it)
     p.add_argument(
