@@ -58,6 +58,13 @@ ROTOR_YAW_SIGN = (1.0, 1.0, -1.0, -1.0)  # torque about +z per newton of thrust 
 FLOOR_GEOM = 0
 FIRST_BOX_GEOM = 1
 
+# The constraint solver's line-search steps (MuJoCo's default is 50). MJX runs them as a scan of
+# exactly this many steps, and under vmap every world pays all of them while any world is in
+# contact. This model's contacts (one sphere on a plane or a box) converge within 10 steps at rest,
+# take-off and against a wall, and within 40 at a hard touchdown, where stopping at 10 moves the
+# trajectory by under 1e-6 m; tests/unit/sim/test_loop.py checks both against MuJoCo's C mj_step.
+LS_ITERATIONS = 10
+
 
 def world_xml(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool = True) -> str:
     """MJCF of one world with the maximum geom counts (sizes set per world later)."""
@@ -83,7 +90,8 @@ def world_xml(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool = T
     flag = "" if contacts else '<flag contact="disable"/>'
     body_mass = MASS_KG - 4 * MOTOR_MASS_KG
     return f"""<mujoco model="uavjax_world">
-  <option timestep="{dt_s}" gravity="0 0 -{GRAVITY_MPS2}" integrator="Euler">{flag}</option>
+  <option timestep="{dt_s}" gravity="0 0 -{GRAVITY_MPS2}" integrator="Euler"\
+ ls_iterations="{LS_ITERATIONS}">{flag}</option>
   <asset>
     <material name="wall" rgba="0.7 0.7 0.68 1"/>
     <material name="obst" rgba="0.4 0.3 0.2 1"/>

@@ -106,6 +106,84 @@ def test_mjx_matches_mujoco_c_mj_step():
     np.testing.assert_allclose(qs[:, 3:], ref[:, 3:], atol=1e-4)  # quaternion
 
 
+def _contact_scenarios(n_steps: int):
+    """Initial (x m, z m, vx m/s) and rotor commands (n_steps, 4) N for four contact cases."""
+    t = np.arange(n_steps) * 0.002
+    hover = airframe.MASS_KG * GRAVITY_MPS2 / 4
+    r = airframe.COLLISION_RADIUS_M
+    rest = np.zeros((n_steps, 4))
+    takeoff = np.repeat(np.clip(t / 1.0, 0.0, 1.15)[:, None] * hover, 4, 1)  # thrust ramp off the floor
+    touchdown = np.full((n_steps, 4), 0.7 * hover)  # sinks 0.3 m onto the floor, motors cut half way
+    touchdown[n_steps // 2 :] = 0.0
+    touchdown[:, 0] *= 1.05  # a yaw and roll torque, so it lands tilted and the contact has friction
+    wall = np.full((n_steps, 4), hover)  # hovers into the wall at 1.5 m/s
+    inits = np.array([[0.0, r, 0.0], [0.0, r, 0.0], [0.0, r + 0.3, 0.0], [0.3, 2.0, 1.5]])
+    return inits, np.stack([rest, takeoff, touchdown, wall]).astype(np.float32)
+
+
+def test_line_search_iterations_match_the_default_and_mujoco_c_in_contact():
+    """The shipped ``ls_iterations`` against MuJoCo's default (50) and C ``mj_step`` in contact.
+
+    Four 2 s cases: resting on the floor with motors off, a thrust ramp off the floor, a tilted
+    touchdown, and a hover into a wall (a building box whose face is at x = 1 m; it is compiled in
+    place because C's mid-phase keeps the compile-time bounds of static geoms). MJX with the
+    shipped value stays within 1e-5 m of MJX at 50 steps (float32 rounding: a touchdown's line
+    search needs up to ~40 steps, stopping earlier moved it < 1e-6 m), and no farther from C
+    (float64) than MJX at 50 steps is, plus the same 1e-5 m.
+    """
+    n = 1000
+    wall = 'name="bldg0" type="box" pos="1.5 0 2" size="0.5 3 2"'
+    xml = airframe.world_xml(0, 0, 0.002).replace('name="bldg0" type="box" pos="0 0 -1000" size="0.01 0.01 0.01"', wall)
+    m = mujoco.MjModel.from_xml_string(xml)
+    assert m.opt.ls_iterations == airframe.LS_ITERATIONS < 50
+    inits, cmds = _contact_scenarios(n)
+
+    def c_flight(init, cmd):
+        d = mujoco.MjData(m)
+        d.qpos[0], d.qpos[2], d.qvel[0] = init
+        out = []
+        for c in cmd:
+            d.ctrl[:] = c
+            mujoco.mj_step(m, d)
+            out.append(d.qpos.copy())
+        return np.array(out)
+
+    m_default = mujoco.MjModel.from_xml_string(xml)
+    m_default.opt.ls_iterations = 50
+    ref = np.stack([c_flight(i, c) for i, c in zip(inits, cmds, strict=True)])
+    m.opt.ls_iterations = 50
+    ref_default = np.stack([c_flight(i, c) for i, c in zip(inits, cmds, strict=True)])
+    m.opt.ls_iterations = airframe.LS_ITERATIONS
+    np.testing.assert_allclose(ref, ref_default, atol=1e-6)  # C itself: the same at both settings
+
+    def mjx_flights(model):
+        mx = mjx.put_model(model)
+
+        def one(init, cmd):
+            d = mjx.make_data(mx)
+            d = d.replace(qpos=d.qpos.at[0].set(init[0]).at[2].set(init[1]), qvel=d.qvel.at[0].set(init[2]))
+
+            def step(d, c):
+                d = mjx.step(mx, d.replace(ctrl=c))
+                return d, d.qpos
+
+            return jax.lax.scan(step, d, cmd)[1]
+
+        return np.asarray(jax.jit(jax.vmap(one))(jnp.asarray(inits, jnp.float32), jnp.asarray(cmds)))
+
+    shipped, default = mjx_flights(m), mjx_flights(m_default)
+    r = airframe.COLLISION_RADIUS_M
+    assert np.abs(ref[0, :, 2] - r).max() < 1e-3  # rests on the floor
+    assert ref[1, -1, 2] > r + 0.5  # lifted off
+    assert abs(ref[2, -1, 2] - r) < 1e-3 and ref[2, :, 2].min() < r  # landed, pressed into the floor
+    assert abs(ref[3, :, 0].max() - (1.0 - r)) < 0.02 and ref[3, -1, 0] < 0.5  # stopped by the wall
+    np.testing.assert_allclose(shipped, default, atol=1e-5)
+    err_shipped = np.abs(shipped - ref).max(axis=(1, 2))
+    err_default = np.abs(default - ref).max(axis=(1, 2))
+    assert np.all(err_shipped <= err_default + 1e-5), (err_shipped, err_default)
+    assert np.all(err_default < 0.02), err_default  # m and quaternion units; the take-off's lift-off time
+
+
 # The two batched flights below share one config (the scene's sampling ranges are static, part of
 # the program's signature), so whichever runs second finds the 4-world rollout in the compile cache.
 FLIGHT = {"sim": {"max_time_s": 24.0}, "scene": {"length_m": [8.0, 20.0], "width_m": [8.0, 20.0]}}
