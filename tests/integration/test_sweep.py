@@ -342,9 +342,17 @@ def test_tiny_sweep_outputs(tiny):
     assert any(k.endswith("/building") for k in counts) and any(k.endswith("/drone/true") for k in counts)
 
 
-def test_resume_after_kill_gives_the_same_table(tiny):
-    f, ref, table = tiny
-    out = ref.parent / "killed"
+def test_resume_after_kill_gives_the_same_table(tmp_path):
+    """A run killed after its first chunk, resumed: only the unfinished chunk flies again, and the
+    table equals the uninterrupted run's. The missions are stand-ins (tests/fake_mission.py), since
+    resuming is the runner's bookkeeping; the real mission's chunks are the tiny sweep's."""
+    import fake_mission
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY_SWEEP)
+    kw = dict(chunk=2, progress=False, recording=False, make_plots=False)
+    table = runner.run_sweep(f, tmp_path / "ref", fn=fake_mission.run_batch, **kw)
+    out = tmp_path / "killed"
 
     class Killed(Exception):
         pass
@@ -353,28 +361,27 @@ def test_resume_after_kill_gives_the_same_table(tiny):
         raise Killed(k)
 
     with pytest.raises(Killed):
-        runner.run_sweep(f, out, chunk=2, progress=False, on_chunk=kill, recording=False)
+        runner.run_sweep(f, out, fn=fake_mission.run_batch, on_chunk=kill, **kw)
     assert runner.chunk_path(out, 0).exists() and not runner.chunk_path(out, 1).exists()
     assert not (out / "results.parquet").exists()
 
-    from uavjax.mission import pipeline
-
     ran = []
-    mission = pipeline.Mission(sweepfile.load_sweep(f).cfg)
 
     def counting(params, scenes, keys):
         ran.append(1)
-        return mission.run(params, scenes, keys)
+        return fake_mission.run_batch(params, scenes, keys)
 
-    flown = runner.run_sweep(f, out, resume=True, progress=False, fn=counting, fly_only=True)
+    kw.pop("chunk")
+    flown = runner.run_sweep(f, out, resume=True, fn=counting, fly_only=True, **kw)
     assert flown is None and len(ran) == 1  # only the unfinished chunk ran again
     assert runner.chunk_path(out, 1).exists() and not (out / "results.parquet").exists()
     assert runner.read_manifest(out)["status"] == "flown"
-    resumed = runner.run_sweep(f, out, resume=True, progress=False, fn=counting, recording=False)
+    resumed = runner.run_sweep(f, out, resume=True, fn=counting, **kw)
     assert len(ran) == 1  # every chunk was finished: the tables come from the files
     pd.testing.assert_frame_equal(resumed, table)
+    assert table["recall"].nunique() == 4  # the stand-in tells the worlds apart
     with pytest.raises(ConfigError, match="--chunk 4"):
-        runner.run_sweep(f, out, resume=True, chunk=4, progress=False, recording=False)
+        runner.run_sweep(f, out, resume=True, chunk=4, fn=counting, **kw)
 
 
 def test_four_host_devices_give_the_same_table(tiny):

@@ -85,6 +85,8 @@ def _train_from_args(args) -> dict:
         real_dir=args.real,
         real_frac=args.real_frac,
         real_cache=args.real_cache,
+        mined=args.mined,
+        mined_frac=args.mined_frac,
     )
 
 
@@ -162,8 +164,35 @@ def _cmd_rule(args) -> int:
     return 1 if missing else 0
 
 
+def _cmd_mine(args) -> int:
+    from uavjax.experiments import mining
+    from uavjax.experiments.sweepfile import load_sweep
+
+    plan = load_sweep(args.sweep)
+    if plan.cfg.mission.classifier != "cnn":
+        kind = plan.cfg.mission.classifier
+        print(f"uavjax cnn mine: error: the sweep's classifier is {kind!r}, not 'cnn'", file=sys.stderr)
+        return 2
+    model = load_model(args.weights)
+    worlds = np.arange(plan.n_worlds if args.worlds is None else min(args.worlds, plan.n_worlds))
+    mined = mining.mine_tiles(
+        plan,
+        worlds,
+        min(args.chunk, len(worlds)),
+        model,
+        min_prob=args.min_prob,
+        seed=args.seed,
+        progress=not args.no_progress,
+        flights=args.flights,
+    )
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(args.out, **mined, min_prob=args.min_prob, sweep=str(args.sweep))
+    print(json.dumps(dict(out=str(args.out), min_prob=args.min_prob, **mining.counts(mined))))
+    return 0
+
+
 def register_cli(subparsers) -> argparse.ArgumentParser:
-    """Add the ``cnn`` command (``train``, ``eval``, ``rule``) to an argparse subparsers object."""
+    """Add the ``cnn`` command (``train``, ``eval``, ``rule``, ``mine``) to an argparse subparsers object."""
     p = subparsers.add_parser("cnn", help="train / evaluate the crack classifier")
     sp = p.add_subparsers(dest="cnn_command", required=True)
     t = sp.add_parser("train", help="train on tiles rendered on the fly; writes one .npz of weights")
@@ -214,6 +243,13 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     )
     t.add_argument("--real-frac", type=_fraction, default=0.5, help="share of each batch from --real (default 0.5)")
     t.add_argument("--real-cache", default=None, help="npz file to keep / reuse the tiles cut from --real")
+    t.add_argument(
+        "--mined",
+        default=None,
+        metavar="NPZ",
+        help="mix in tiles of the mission's own captures (`uavjax cnn mine`): its false alarms as hard negatives",
+    )
+    t.add_argument("--mined-frac", type=_fraction, default=0.25, help="share of each batch from --mined (default 0.25)")
     t.add_argument("--json", action="store_true", help="print the result as one line of JSON")
     t.set_defaults(func=_cmd_train)
     e = sp.add_parser(
@@ -270,6 +306,26 @@ def register_cli(subparsers) -> argparse.ArgumentParser:
     r.add_argument("--write", action="store_true", help="store each chosen rule in its weights' metadata")
     r.add_argument("--no-progress", action="store_true")
     r.set_defaults(func=_cmd_rule)
+    mn = sp.add_parser(
+        "mine",
+        help="tiles of the mission's own captures for training, its false alarms as hard negatives",
+        description="Fly the inspections of a sweep's worlds (its seed apart from the rule's training worlds and "
+        "the evaluation's: sweeps/mine_training.toml), render every capture again, and keep its crack tiles, "
+        "its clean tiles the weights score at >= --min-prob (hard negatives) and as many other clean tiles; "
+        "writes an npz for `uavjax cnn train --mined`.",
+    )
+    mn.add_argument("sweep", help="sweep file of the mining worlds")
+    mn.add_argument("--out", required=True, help="npz file to write")
+    mn.add_argument("--weights", default=None, help=f"weights whose false alarms are mined (default {DEFAULT_WEIGHTS})")
+    mn.add_argument("--worlds", type=_positive_int, default=None, help="fly only the first N worlds")
+    mn.add_argument("--chunk", type=_positive_int, default=16, help="worlds per flown batch (default 16)")
+    mn.add_argument(
+        "--min-prob", type=_fraction, default=0.5, help="clean tiles at this probability are hard negatives"
+    )
+    mn.add_argument("--seed", type=int, default=0, help="seed of the other clean tiles' draw")
+    mn.add_argument("--flights", default=None, help="pickle to keep / reuse the flown inspections (same sweep)")
+    mn.add_argument("--no-progress", action="store_true")
+    mn.set_defaults(func=_cmd_mine)
     return p
 
 

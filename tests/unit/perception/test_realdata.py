@@ -108,6 +108,16 @@ def test_train_cli_mixes_real_photographs_and_writes_the_validation_threshold(tm
     assert 0.0 <= v["threshold"] <= 1.0 and v["at_threshold"]["threshold"] == v["threshold"]
     assert v["n_tiles"] == v["at_0_5"]["n_crack"] + v["at_0_5"]["n_clean"] > 0
     assert cache.exists()
-    assert main.main(args[:-5] + ["--real-cache", str(cache), "--out", str(tmp_path / "w2.npz"), "--json"]) == 0
+    # Again from the cache, with tiles mined from mission captures (`cnn mine`'s file) as a third share.
+    mined = tmp_path / "mined.npz"
+    rng = np.random.default_rng(2)
+    lab = np.array([1, 0, 0, 1, 0, 0], np.int8)
+    tiles = rng.integers(0, 256, (6, 32, 32), dtype=np.uint8)
+    np.savez(mined, tiles=tiles, label=lab, hard=lab == 0, prob=np.ones(6, np.float32), world=np.zeros(6, np.int32))
+    more = ["--mined", str(mined), "--mined-frac", "0.25"]
+    assert main.main(args[:-5] + ["--real-cache", str(cache), "--out", str(tmp_path / "w2.npz"), *more, "--json"]) == 0
     again = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert again["real_train"] == res["real_train"]
+    assert res["batch_mix"] == dict(rendered=4, real=4, mined=0)
+    assert again["batch_mix"] == dict(rendered=3, real=3, mined=2)  # 8 tiles: 2 mined, half the rest real
+    assert again["mined"]["tiles"] == 6 and again["mined"]["crack"] == 2 and again["mined"]["hard"] == 4

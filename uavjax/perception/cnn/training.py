@@ -96,6 +96,8 @@ def train(
     real_dir: str | Path | None = None,
     real_frac: float = 0.5,
     real_cache: str | Path | None = None,
+    mined: str | Path | None = None,
+    mined_frac: float = 0.25,
 ) -> dict:
     """Train the CNN on tiles rendered on the fly; save the weights; return the test metrics.
 
@@ -121,6 +123,11 @@ def train(
     augmentation), the rest rendered. After training the photographs' validation split gives the
     threshold of best balanced accuracy, written into the weights' metadata (``val_real``) with the
     validation metrics at 0.5 and at that threshold. ``real_cache``: an npz keeping the cut tiles.
+
+    ``mined`` (an npz of ``uavjax cnn mine``: tiles of the mission's own captures, with its false
+    alarms as hard negatives, :mod:`uavjax.experiments.mining`) gives ``mined_frac`` of every batch,
+    with the rendered tiles' augmentation; the rest is split between rendered tiles and photographs
+    as ``real_frac`` says.
     """
     from tqdm import tqdm
 
@@ -171,16 +178,32 @@ def train(
         real_train, real_val = _real_tiles(real_dir, tile_px, seed, real_cache, progress)
         n_real = max(1, round(batch * real_frac))
     real = None if real_train is None else (jnp.asarray(real_train.tiles), jnp.asarray(real_train.label))
+    mine = None
+    n_mined = 0
+    if mined is not None:
+        if not 0.0 < mined_frac < 1.0:
+            raise ValueError(f"mined_frac must be in (0, 1), got {mined_frac}")
+        with np.load(mined) as z:
+            if z["tiles"].shape[-1] != tile_px:
+                raise ValueError(f"mined tiles {mined} are {z['tiles'].shape[-1]} px, not {tile_px}")
+            m_lab = z["label"]
+            mine_counts = dict(tiles=int(len(m_lab)), crack=int((m_lab == 1).sum()), hard=int(z["hard"].sum()))
+            mine = (jnp.asarray(z["tiles"], jnp.float32) / 255.0, jnp.asarray(z["label"], jnp.int32))
+        if not len(mine[1]):
+            raise ValueError(f"mined tiles {mined} hold no tile")
+        n_mined = max(1, round(batch * mined_frac))
+        n_real = 0 if real is None else max(1, round((batch - n_mined) * real_frac))
 
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
     opt_state = opt.init(params)
 
-    n_rendered = batch - n_real
+    n_rendered = batch - n_real - n_mined
 
     def one_step(carry, k, data):
         params, opt_state = carry
         k, k_real = jax.random.split(k) if real is not None else (k, None)
+        k, k_mine = jax.random.split(k) if mine is not None else (k, None)
         if n_rendered == 0:
             x, lab = jnp.zeros((0, tile_px, tile_px)), jnp.zeros((0,), jnp.int32)
         elif data is None:
@@ -196,6 +219,11 @@ def train(
             xr = augment_photos(k2, real[0][idx])
             x = jnp.concatenate([x, xr])
             lab = jnp.concatenate([lab.astype(jnp.int32), real[1][idx].astype(jnp.int32)])
+        if mine is not None:
+            k1, k2 = jax.random.split(k_mine)
+            idx = jax.random.randint(k1, (n_mined,), 0, mine[1].shape[0])
+            x = jnp.concatenate([x, augment_tiles(k2, mine[0][idx])])
+            lab = jnp.concatenate([lab.astype(jnp.int32), mine[1][idx]])
         (loss, (logits, w, y)), grads = jax.value_and_grad(_loss, has_aux=True)(params, graphdef, x, lab)
         updates, opt_state = opt.update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
@@ -294,6 +322,8 @@ def train(
         real_frac=real_frac if real is not None else 0.0,
         real_train=real_train.counts() if real_train is not None else None,
         val_real=val_real,
+        mined=dict(mine_counts, frac=mined_frac, file=str(mined)) if mine is not None else None,
+        batch_mix=dict(rendered=n_rendered, real=n_real, mined=n_mined),
     )
     if out is not None:
         save_model(model, out, meta)
