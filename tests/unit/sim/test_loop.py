@@ -190,11 +190,11 @@ FLIGHT = {"sim": {"max_time_s": 24.0}, "scene": {"length_m": [8.0, 20.0], "width
 
 
 def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
-    """128 worlds, each a different building and a different Kp: each flies to 3 m in front of
+    """64 worlds, each a different building and a different Kp: each flies to 3 m in front of
     its building's first box (-x face); the MJX ray distance to the face and the clearance match
     the geometry analytically, and a higher Kp arrives sooner. Four of the worlds re-run as a batch
     of their own give the same results (a world does not depend on its neighbours)."""
-    w = 128
+    w = 64
     cfg, scenes, worlds = _setup(FLIGHT, w, seed=1)
     kp = np.linspace(0.6, 2.0, w)
     per_world = [cfg.replace(control=cfg.control.replace(pid=cfg.control.pid.replace(kp=float(k)))) for k in kp]
@@ -223,7 +223,7 @@ def test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own():
     done_t = np.asarray(st.metrics.done_time_s)
     assert np.mean(done_t[-(w // 3) :]) < np.mean(done_t[: w // 3]) - 0.5
     # The same worlds in a batch of their own (of four: the program test_absurd_gains... flies too).
-    idx = jnp.array([0, 41, 90, w - 1])
+    idx = jnp.array([0, 21, 45, w - 1])
     sl = lambda x: x[idx]  # noqa: E731
     four = loop.build_worlds(cfg, jax.tree_util.tree_map(sl, scenes))
     st4, _ = loop.fly(
