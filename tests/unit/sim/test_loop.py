@@ -148,13 +148,13 @@ def test_line_search_iterations_match_the_default_and_mujoco_c_in_contact():
             out.append(d.qpos.copy())
         return np.array(out)
 
-    m_default = mujoco.MjModel.from_xml_string(xml)
-    m_default.opt.ls_iterations = 50
-    ref = np.stack([c_flight(i, c) for i, c in zip(inits, cmds, strict=True)])
+    ref = np.stack([c_flight(i, c) for i, c in zip(inits, cmds, strict=True)])  # C at the shipped value
     m.opt.ls_iterations = 50
     ref_default = np.stack([c_flight(i, c) for i, c in zip(inits, cmds, strict=True)])
     m.opt.ls_iterations = airframe.LS_ITERATIONS
     np.testing.assert_allclose(ref, ref_default, atol=1e-6)  # C itself: the same at both settings
+    m_default = mujoco.MjModel.from_xml_string(xml)
+    m_default.opt.ls_iterations = 50
 
     def mjx_flights(model):
         mx = mjx.put_model(model)
