@@ -68,7 +68,15 @@ def mine_tiles(
     chunks = fly_inspections(plan, worlds, chunk, progress=progress, cache=flights)
     renderer = imagelog.Renderer(plan.cfg, model)
     rng = np.random.default_rng(seed)
-    keep: dict[str, list[np.ndarray]] = {k: [] for k in ("tiles", "label", "prob", "hard", "world")}
+    t = renderer.tile_px
+    # Each list starts with an empty array of its dtype, so a set without captures concatenates too.
+    keep = dict(
+        tiles=[np.zeros((0, t, t), np.uint8)],
+        label=[np.zeros(0, np.int8)],
+        prob=[np.zeros(0, np.float32)],
+        hard=[np.zeros(0, bool)],
+        world=[np.zeros(0, np.int32)],
+    )
     n_worlds = sum(len(c["worlds"]) for c in chunks)
     bar = tqdm(total=n_worlds, desc="mine captures", unit=" worlds", disable=not progress)
     for c in chunks:
@@ -77,7 +85,7 @@ def mine_tiles(
             bar.update(1)
             if len(fr["slots"]) == 0:
                 continue
-            tiles, label = frame_tiles(fr["image"], fr["crack_cov"], renderer.tile_px)
+            tiles, label = frame_tiles(fr["image"], fr["crack_cov"], t)
             prob = np.asarray(fr["probs"], np.float32).reshape(-1)
             sel, hard = select_tiles(label, prob, min_prob, rng)
             keep["tiles"].append(imagelog.to_png_u8(tiles[sel]))
@@ -86,10 +94,7 @@ def mine_tiles(
             keep["hard"].append(hard[sel])
             keep["world"].append(np.full(int(sel.sum()), world, np.int32))
     bar.close()
-    t = renderer.tile_px
-    empty = dict(tiles=np.zeros((0, t, t), np.uint8), label=np.zeros(0, np.int8), prob=np.zeros(0, np.float32))
-    empty.update(hard=np.zeros(0, bool), world=np.zeros(0, np.int32))
-    return {k: np.concatenate(v) if v else empty[k] for k, v in keep.items()}
+    return {k: np.concatenate(v) for k, v in keep.items()}
 
 
 def counts(mined: dict[str, np.ndarray]) -> dict[str, int]:

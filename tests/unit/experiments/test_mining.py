@@ -20,8 +20,9 @@ def test_frame_tiles_follow_the_classifiers_grid_and_the_training_labels():
     assert label[crack] == 1 and label[nh * nw + 1] == -1
     assert (np.delete(label, [crack, nh * nw + 1]) == 0).all()
     # The classifier's probabilities come in the same order.
-    probs = np.asarray(network.classify_tiles(network.load_model(None), image[0])).reshape(-1)
-    ref = np.asarray(network.predict_tiles(network.load_model(None), tiles[: nh * nw]))
+    model = network.load_model(None)
+    probs = np.asarray(network.classify_tiles(model, image[0])).reshape(-1)
+    ref = np.asarray(network.predict_tiles(model, tiles[: nh * nw]))
     np.testing.assert_allclose(probs, ref, atol=1e-5)
 
 

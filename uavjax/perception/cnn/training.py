@@ -170,14 +170,6 @@ def train(
         lab = np.asarray(label_from_coverage(cov_sum, cov_peak))  # labels follow the current rule
         data = (jnp.asarray(tiles[lab >= 0]), jnp.asarray(lab[lab >= 0]))
 
-    real_train = real_val = None
-    n_real = 0
-    if real_dir is not None:
-        if not 0.0 < real_frac <= 1.0:
-            raise ValueError(f"real_frac must be in (0, 1], got {real_frac}")
-        real_train, real_val = _real_tiles(real_dir, tile_px, seed, real_cache, progress)
-        n_real = max(1, round(batch * real_frac))
-    real = None if real_train is None else (jnp.asarray(real_train.tiles), jnp.asarray(real_train.label))
     mine = None
     n_mined = 0
     if mined is not None:
@@ -192,7 +184,15 @@ def train(
         if not len(mine[1]):
             raise ValueError(f"mined tiles {mined} hold no tile")
         n_mined = max(1, round(batch * mined_frac))
-        n_real = 0 if real is None else max(1, round((batch - n_mined) * real_frac))
+
+    real_train = real_val = None
+    n_real = 0
+    if real_dir is not None:
+        if not 0.0 < real_frac <= 1.0:
+            raise ValueError(f"real_frac must be in (0, 1], got {real_frac}")
+        real_train, real_val = _real_tiles(real_dir, tile_px, seed, real_cache, progress)
+        n_real = max(1, round((batch - n_mined) * real_frac))  # real_frac of what --mined leaves
+    real = None if real_train is None else (jnp.asarray(real_train.tiles), jnp.asarray(real_train.label))
 
     graphdef, params = nnx.split(model, nnx.Param)
     opt = optax.inject_hyperparams(optax.adamw)(learning_rate=lr, weight_decay=1e-4)
