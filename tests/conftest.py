@@ -32,7 +32,7 @@ HEAVY = (
     "test_avoid.py::test_closed_loop_pole_on_the_route",
     "test_loop.py::test_batched_worlds_differ_as_expected_and_match_a_batch_of_their_own",
     "test_avoid.py::test_closed_loop_movers_crossing_the_route",
-    "test_tight_building.py",
+    "test_sized_flight.py",
     "test_tune.py",
     "test_sweep.py",
 )
