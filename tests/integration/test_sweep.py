@@ -271,11 +271,13 @@ def test_auto_chunk_size_divides_the_work_evenly():
 
 
 # --------------------------------------------------------------------------------------------------
-# The runner with the real mission (tiny worlds: small buildings, a short horizon)
+# The runner with the real mission (tiny worlds: small buildings, a short horizon, the analytic body;
+# the built-in default, MJX, goes through the runner in test_default_closed_loop.py)
 
 TINY_SWEEP = """
 [sim]
 max_time_s = 6.0
+physics = "analytic"
 
 [scene]
 length_m = [8.0, 9.0]
