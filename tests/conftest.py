@@ -22,7 +22,7 @@ def _drop_compiled_programs():
 
 
 # The longest tests on the 2-core CI (minutes each: a mission or closed-loop compile and flight),
-# longest first. With `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (make test) each entry
+# longest first. With `pytest -n 3 --dist loadgroup --no-loadscope-reorder` (make test) each entry
 # is one unit of work and they start first; every other test goes with its file, which keeps each
 # module-scoped fixture in one worker (test_notebooks' one_mission stays late: it reuses the
 # program test_sweep's tiny runs leave in the persistent cache).
