@@ -19,9 +19,9 @@ from uavjax.world.scene import SHAPES, sample_scenes
 N_WORLDS = int(__import__("os").environ.get("UAVJAX_TEST_WORLDS", "32"))
 N_EMPTY = 8
 SMALL = {
-    # The analytic body: this module checks the mission around the physics, and 32 worlds of it fly
-    # in ~0.4x MJX's time with the same metrics to ~0.01 s of mission time (MJX flies the built-in
-    # default in test_default_closed_loop.py).
+    # The analytic body: this module checks the mission around the physics, and its 32 worlds fly
+    # in ~0.4x MJX's time with the same counts, recall and coverage, mission time within 0.06 s
+    # (MJX flies the built-in default in test_default_closed_loop.py).
     "sim": {"max_time_s": 240.0, "physics": "analytic"},
     # The default sweep's buildings (uavjax/default_sweep.toml).
     "scene": {"length_m": [8.0, 12.0], "width_m": [8.0, 12.0], "height_m": [4.0, 6.0], "n_cracks": 2},
