@@ -1,8 +1,8 @@
 """One flight whose fixed buffers are all too small, sized by :mod:`uavjax.mission.sizing`: a U block
-whose 4-m court the stand-off buffer bridges (its court is flown into), 8 capture slots for ~60
-captures, and six cracks for 2 fault slots (the slots grow after the inspection, every fault is
-reported and visited). Nothing is dropped and nothing is counted as left out. One world, one
-compiled mission: the claims share the flight."""
+whose 4-m court the stand-off buffer bridges (its court is flown into), 8 capture slots for the
+inspection's ~60 captures, and six cracks for 2 fault slots (the slots grow after the inspection,
+every fault is reported and visited). Nothing is dropped and nothing is counted as left out. One
+world, one compiled mission: the claims share the flight."""
 
 import jax
 import jax.numpy as jnp
@@ -28,7 +28,7 @@ TIGHT_U = {
         "n_cracks": 6,
     },
     "camera": {"width_px": 128, "height_px": 96},
-    # 8 capture slots: far fewer than the ~60 captures of the flight (the sizing raises them).
+    # 8 capture slots: far fewer than the inspection's ~60 captures (the sizing raises them).
     "mission": {"classifier": "truth_mask", "nav_source": "truth", "max_captures": 8, "coverage_max_gsd_m": 0.08},
     # 2 fault slots: fewer than the clusters the true crack mask gives for six cracks.
     "route": {"max_faults": 2},
