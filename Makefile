@@ -23,8 +23,7 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	# Three workers on two cores: XLA:CPU compiles a mission on about one core for minutes and a worker often waits
-	# (subprocesses, a notebook kernel, files), so a third keeps both cores busy (182 % of a core in a fresh-clone
-	# run, against 156 % with two workers on the suite before its last cuts). tests/conftest.py says which tests start first.
+	# (subprocesses, a notebook kernel, files), so a third keeps both cores busy. tests/conftest.py says which tests start first.
 	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 3 --dist loadgroup --no-loadscope-reorder -m "not slow"
 
 # The statistical checks over hundreds of worlds (avoidance laws against poles and movers): ~20 min on 2 cores.
