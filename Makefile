@@ -22,11 +22,12 @@ lint: $(STAMP)
 	$(BIN)/lint-imports
 
 test: $(STAMP) lint
-	# Three workers on two cores: XLA:CPU compiles a mission on about one core for minutes and a worker often waits
-	# (subprocesses, a notebook kernel, files), so a third keeps both cores busy. tests/conftest.py says which tests start first.
-	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 3 --dist loadgroup --no-loadscope-reorder -m "not slow"
+	# Two workers on two cores: three were as fast on a developer's 2-core machine, but CI's took 1.4x
+	# longer with three than with two. tests/conftest.py says which tests start first.
+	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder -m "not slow"
 
-# The statistical checks over hundreds of worlds (avoidance laws against poles and movers): ~20 min on 2 cores.
+# The statistical checks over hundreds of worlds (avoidance laws against poles and movers) and the real
+# mission program sharded over four host devices: ~12 min on 2 cores.
 test-slow: $(STAMP)
 	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 -m slow
 

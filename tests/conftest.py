@@ -22,10 +22,9 @@ def _drop_compiled_programs():
 
 
 # The longest tests on the 2-core CI (minutes each: a mission or closed-loop compile and flight),
-# longest first. With `pytest -n 3 --dist loadgroup --no-loadscope-reorder` (make test) each entry
-# is one unit of work and they start first; every other test goes with its file, which keeps each
-# module-scoped fixture in one worker (test_notebooks' one_mission stays late: it reuses the
-# program test_sweep's tiny runs leave in the persistent cache).
+# longest first. With `pytest -n 2 --dist loadgroup --no-loadscope-reorder` (make test) each entry
+# is one unit of work and they start first; every other test goes with its file (or with the
+# entry AFTER names), which keeps each module-scoped fixture in one worker.
 HEAVY = (
     "test_default_closed_loop.py",
     "test_mission.py",
@@ -38,9 +37,18 @@ HEAVY = (
 )
 
 
+# Tests that run in another entry's worker, after it: the notebook's mission is test_sweep's tiny
+# sweep, whose programs that worker has just left in the persistent compile cache.
+AFTER = {"test_notebooks.py::test_one_mission_runs": "test_sweep.py"}
+
+
+def _test_name(item) -> str:
+    return f"{item.path.name}::{getattr(item, 'originalname', item.name)}"
+
+
 def xdist_group(item) -> str:
-    test = f"{item.path.name}::{getattr(item, 'originalname', item.name)}"
-    return test if test in HEAVY else item.path.name
+    test = _test_name(item)
+    return AFTER.get(test) or (test if test in HEAVY else item.path.name)
 
 
 def pytest_collection_modifyitems(config, items):
@@ -48,5 +56,5 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         group = xdist_group(item)
         item.add_marker(pytest.mark.xdist_group(group))
-        rank[item.nodeid] = HEAVY.index(group) if group in HEAVY else len(HEAVY)
+        rank[item.nodeid] = (HEAVY.index(group) if group in HEAVY else len(HEAVY), _test_name(item) in AFTER)
     items.sort(key=lambda it: rank[it.nodeid])

@@ -386,6 +386,35 @@ def test_resume_after_kill_gives_the_same_table(tmp_path):
         runner.run_sweep(f, out, resume=True, chunk=4, fn=counting, **kw)
 
 
+def test_four_host_devices_shard_each_chunk(tmp_path):
+    """Each chunk is sharded over the local devices along the world axis, and a chunk that does not
+    divide among them is rounded up to a multiple of their count: four host devices give the
+    one-device table. The missions are stand-ins (tests/fake_mission.py) that check their inputs'
+    sharding; test_four_host_devices_give_the_same_table (``make test-slow``) flies the real program."""
+    import fake_mission
+
+    f = tmp_path / "tiny.toml"
+    f.write_text(TINY_SWEEP)
+    kw = dict(progress=False, recording=False, make_plots=False)
+    ref = runner.run_sweep(f, tmp_path / "one", chunk=4, fn=fake_mission.run_batch, **kw)
+    out = tmp_path / "dev4"
+    code = (
+        f"import sys, jax; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
+        "from uavjax.experiments import runner; assert len(jax.devices()) == 4, jax.devices();"
+        "sharded = lambda tree: {x.sharding.num_devices for x in jax.tree_util.tree_leaves(tree)} == {4};"
+        "fn = lambda p, s, k: (sharded((p, s, k)) or sys.exit('unsharded input'), fake_mission.run_batch(p, s, k))[1];"
+        f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=3, fn=fn, progress=False, recording=False, make_plots=False)"
+    )
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    m = runner.read_manifest(out)
+    assert len(m["devices"]) == 4 and m["chunk_size"] == 4 and m["n_chunks"] == 1
+    pd.testing.assert_frame_equal(results.read_table(out), ref)
+    assert ref["recall"].nunique() == 4  # the stand-in tells the worlds apart
+
+
+@pytest.mark.slow
 def test_four_host_devices_give_the_same_table(tiny):
     f, ref, table = tiny
     out = ref.parent / "dev4"
