@@ -27,7 +27,7 @@ test: $(STAMP) lint
 	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder -m "not slow"
 
 # The statistical checks over hundreds of worlds (avoidance laws against poles and movers) and the real
-# mission program sharded over four host devices: ~12 min on 2 cores.
+# mission program sharded over four host devices (their times: README, "Figures").
 test-slow: $(STAMP)
 	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 -m slow
 
