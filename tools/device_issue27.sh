@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The GPU rows of docs/PERFORMANCE.md in device calls of at most 10 min (from the repo root, with .whl carried):
-#   bash tools/device_issue27.sh loop      the flight-loop stages at 65,536 worlds (~5 min with the install)
+#   bash tools/device_issue27.sh loop      the flight-loop stages at 65,536 worlds
 #   bash tools/device_issue27.sh missions  whole missions: MISSION_WORLDS (default 4,096) default worlds, then 512
 #                                          on the analytic body
 # JSON lines to $OUT/bench.jsonl; every run stops by a common deadline (DEADLINE_S, default 570 s after
