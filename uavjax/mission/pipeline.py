@@ -164,9 +164,11 @@ def _distances(cfg, tile_px: int, scenes, faults):
 
 
 def _timed(name: str, fn, *args):
-    """``fn(*args)``; with ``UAVJAX_TIMING=1`` waits for the result and logs its wall time."""
+    """``fn(*args)``; with ``UAVJAX_TIMING=1`` waits for the result and logs its wall time (its
+    compile included, the work still queued for its inputs excluded)."""
     if os.environ.get("UAVJAX_TIMING") != "1":
         return fn(*args)
+    jax.block_until_ready(args)
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     log.info("[uavjax timing] %s: %.1f s", name, time.perf_counter() - t0)
