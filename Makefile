@@ -22,8 +22,8 @@ lint: $(STAMP)
 	$(BIN)/lint-imports
 
 test: $(STAMP) lint
-	# Two workers on two cores: three were as fast on a developer's 2-core machine, but CI's took 1.4x
-	# longer with three than with two. tests/conftest.py says which tests start first.
+	# Two workers on two cores: three were as fast on a developer's 2-core machine, but CI's machine took
+	# 1.4x that machine's time with three, against 0.9-1.0x with two. tests/conftest.py says which tests start first.
 	JAX_COMPILATION_CACHE_DIR=$(CURDIR)/.jax_cache $(BIN)/python -m pytest -q -ra --durations=15 -n 2 --dist loadgroup --no-loadscope-reorder -m "not slow"
 
 # The statistical checks over hundreds of worlds (avoidance laws against poles and movers) and the real

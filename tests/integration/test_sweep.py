@@ -398,13 +398,20 @@ def test_four_host_devices_shard_each_chunk(tmp_path):
     kw = dict(progress=False, recording=False, make_plots=False)
     ref = runner.run_sweep(f, tmp_path / "one", chunk=4, fn=fake_mission.run_batch, **kw)
     out = tmp_path / "dev4"
-    code = (
-        f"import sys, jax; sys.path.insert(0, {str(ROOT / 'tests')!r}); import fake_mission;"
-        "from uavjax.experiments import runner; assert len(jax.devices()) == 4, jax.devices();"
-        "sharded = lambda tree: {x.sharding.num_devices for x in jax.tree_util.tree_leaves(tree)} == {4};"
-        "fn = lambda p, s, k: (sharded((p, s, k)) or sys.exit('unsharded input'), fake_mission.run_batch(p, s, k))[1];"
-        f"runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=3, fn=fn, progress=False, recording=False, make_plots=False)"
-    )
+    code = f"""
+import sys, jax
+sys.path.insert(0, {str(ROOT / "tests")!r})
+import fake_mission
+from uavjax.experiments import runner
+assert len(jax.devices()) == 4, jax.devices()
+
+def fn(params, scenes, keys):
+    if {{x.sharding.num_devices for x in jax.tree_util.tree_leaves((params, scenes, keys))}} != {{4}}:
+        sys.exit("an input of the mission is not sharded over the 4 devices")
+    return fake_mission.run_batch(params, scenes, keys)
+
+runner.run_sweep({str(f)!r}, {str(out)!r}, chunk=3, fn=fn, progress=False, recording=False, make_plots=False)
+"""
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
