@@ -20,9 +20,11 @@ def test_stage_timer_waits_for_its_inputs_first(monkeypatch, caplog):
     t0 = time.perf_counter()
     jax.block_until_ready(slow(x))
     producer_s = time.perf_counter() - t0
+    stage = jax.jit(lambda a: a + 1.0)
+    jax.block_until_ready(stage(x))  # compiled: the stage itself takes microseconds
     queued = slow(x)  # dispatched, not waited for
     with caplog.at_level(logging.INFO, logger=pipeline.log.name):
-        out = pipeline._timed("stage", lambda a, meta: a[0] + 1.0, (queued, "not an array"), None)
+        out = pipeline._timed("stage", lambda a, meta: stage(a[0]), (queued, "not an array"), None)
     np.testing.assert_allclose(np.asarray(out), np.asarray(queued) + 1.0)
     logged = [r.getMessage() for r in caplog.records if "[uavjax timing] stage:" in r.getMessage()]
     assert len(logged) == 1
