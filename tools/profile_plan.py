@@ -1,0 +1,77 @@
+"""Time the mission's plan stage and its three parts over growing batches, compile apart from run.
+
+    python tools/profile_plan.py [SWEEP] [N,N,...] [--backend cpu|gpu]
+
+SWEEP (``-``: the default) is ``sweeps/default_512_wall_projection.toml`` by default, its
+``sweep.buildings`` set to the largest N. Prints one JSON line per (part, N): compile and run seconds. The parts are
+``Mission._plan``'s: the inspection routes (``planning.plan_inspection``), the obstacles placed
+around them (``obstacles.place_obstacles``) and the movers (``obstacles.place_movers``).
+"""
+
+import json
+import sys
+import time
+
+import jax
+import numpy as np
+
+from uavjax.experiments import sweepfile
+from uavjax.guidance import planning
+from uavjax.mission import pipeline
+from uavjax.mission.hooks import camera_angles
+from uavjax.world import obstacles
+
+
+def _timed(fn, *args):
+    """(compile s, run s) of ``jax.jit(fn)(*args)``: the best of 3 runs, or the one run if it took > 2 s."""
+    t0 = time.perf_counter()
+    compiled = jax.jit(fn).lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    best = float("inf")
+    for _ in range(3):
+        t0 = time.perf_counter()
+        jax.block_until_ready(compiled(*args))
+        best = min(best, time.perf_counter() - t0)
+        if best > 2.0:
+            break
+    return t_compile, best
+
+
+def main(argv):
+    backend = "cpu" if "--backend" in argv and argv[argv.index("--backend") + 1] == "cpu" else None
+    argv = [a for i, a in enumerate(argv) if a != "--backend" and (i == 0 or argv[i - 1] != "--backend")]
+    path = argv[0] if argv and argv[0] != "-" else "sweeps/default_512_wall_projection.toml"
+    sizes = [int(n) for n in (argv[1] if len(argv) > 1 else "512,1024,2048,4096").split(",")]
+    plan = sweepfile.load_sweep(path, [("sweep.buildings", max(sizes))])
+    mission = pipeline.Mission(plan.cfg)
+    device = jax.devices(backend)[0] if backend else jax.devices()[0]
+    print(json.dumps({"device": str(device), "sweep": path}), flush=True)
+    for n in sizes:
+        params, scenes, keys = sweepfile.world_inputs(plan, np.arange(n))
+        params, scenes, keys = jax.device_put((mission.resolve(params), scenes, keys), device)
+        _, vfov, pitch = camera_angles(params)
+
+        def routes_fn(s, p, v, pi):
+            return jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(s, p, v, pi)
+
+        def obs_fn(k, s, r, p):
+            k = jax.vmap(lambda k: jax.random.fold_in(k, 7))(k)
+            return jax.vmap(lambda k, s, r, p: obstacles.place_obstacles(k, s, r, p.obstacles))(k, s, r, p)
+
+        def mov_fn(k, s, r, p):
+            k = jax.vmap(lambda k: jax.random.fold_in(k, 8))(k)
+            return jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k, s, r, p)
+
+        rows = {}
+        rows["routes"] = _timed(routes_fn, scenes, params, vfov, pitch)
+        routes = jax.jit(routes_fn)(scenes, params, vfov, pitch)
+        rows["obstacles"] = _timed(obs_fn, keys, scenes, routes, params)
+        placed = jax.jit(obs_fn)(keys, scenes, routes, params)
+        rows["movers"] = _timed(mov_fn, keys, placed, routes, params)
+        rows["plan"] = _timed(lambda *a: pipeline._plan(plan.cfg, mission.tile_px, *a), params, scenes, keys)
+        for part, (tc, tr) in rows.items():
+            print(json.dumps({"part": part, "worlds": n, "compile_s": round(tc, 3), "run_s": round(tr, 4)}), flush=True)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
