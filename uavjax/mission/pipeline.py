@@ -175,6 +175,18 @@ def _timed(name: str, fn, *args):
     return out
 
 
+def _on_host(fn, *args):
+    """``fn(*args)`` on the host's CPU, its outputs put back where ``args``' first batched leaf lies.
+
+    For the plan stage on an accelerator: XLA:GPU's compile of the route planner grows with the batch
+    (an H200: 15 s at 512 worlds, 73 s at 4,096, for a run of 2-11 ms), while the host compiles it
+    in ~2 s whatever the batch and plans 4,096 worlds in ~1.5 s (docs/PERFORMANCE.md).
+    """
+    like = next(x for x in jax.tree_util.tree_leaves(args) if getattr(x, "ndim", 0) > 0)
+    out = fn(*jax.device_put(args, jax.devices("cpu")[0]))
+    return jax.device_put(out, getattr(like, "sharding", None))
+
+
 class Mission:
     """The mission for one static config, its stages and flight loop compiled once and reused.
 
@@ -198,6 +210,8 @@ class Mission:
         cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
         stage = lambda fn, c=cfg: jax.jit(partial(fn, c, self.tile_px))  # noqa: E731
         self._plan, self._prepare, self._localise = stage(_plan), stage(_prepare), stage(_localise)
+        if jax.default_backend() != "cpu":
+            self._plan = partial(_on_host, self._plan)
         self._localise_other = stage(_localise, cfg_other)
         self._plan_visits, self._refine = stage(_plan_visits), stage(_refine)
         self._evaluate, self._distances = stage(_evaluate), stage(_distances)

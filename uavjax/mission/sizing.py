@@ -153,7 +153,11 @@ def _needs(params, scenes, *, max_time_s, n_slow, capture_mode, n_faults):
 
 
 def world_needs(cfg, params, scenes: Scene) -> Needs:
-    """What each of a batch of worlds needs (``params``, ``scenes`` batched ``(W, ...)``); host arrays."""
+    """What each of a batch of worlds needs (``params``, ``scenes`` batched ``(W, ...)``); host arrays.
+
+    Computed on the host's CPU: route planning compiles for minutes on a GPU at large batches (the
+    plan stage's note in :mod:`uavjax.mission.pipeline`), and the answer goes to the host anyway."""
+    params, scenes = jax.device_put((params, scenes), jax.devices("cpu")[0])
     out = _needs(
         params,
         scenes,
