@@ -1,11 +1,13 @@
 """Time the mission's plan stage and its three parts over growing batches, compile apart from run.
 
-    python tools/profile_plan.py [SWEEP] [N,N,...] [--backend cpu|gpu]
+    python tools/profile_plan.py [SWEEP] [N,N,...] [--backend cpu|gpu] [--evaluate | --only-evaluate]
 
 SWEEP (``-``: the default) is ``sweeps/default_512_wall_projection.toml`` by default, its
 ``sweep.buildings`` set to the largest N. Prints one JSON line per (part, N): compile and run seconds. The parts are
 ``Mission._plan``'s: the inspection routes (``planning.plan_inspection``), the obstacles placed
-around them (``obstacles.place_obstacles``) and the movers (``obstacles.place_movers``).
+around them (``obstacles.place_obstacles``) and the movers (``obstacles.place_movers``); with
+``--evaluate`` also the evaluation stage (``pipeline._evaluate``: coverage, fault-to-crack distances)
+on empty capture buffers (``--only-evaluate``: that stage alone, the routes planned on the host).
 """
 
 import json
@@ -13,12 +15,14 @@ import sys
 import time
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from uavjax.experiments import sweepfile
 from uavjax.guidance import planning
 from uavjax.mission import pipeline
-from uavjax.mission.hooks import camera_angles
+from uavjax.mission.hooks import camera_angles, tile_centers
+from uavjax.mission.types import empty_captures
 from uavjax.world import obstacles
 
 
@@ -38,6 +42,9 @@ def _timed(fn, *args):
 
 
 def main(argv):
+    only_evaluate = "--only-evaluate" in argv
+    evaluate = only_evaluate or "--evaluate" in argv
+    argv = [a for a in argv if a not in ("--evaluate", "--only-evaluate")]
     backend = "cpu" if "--backend" in argv and argv[argv.index("--backend") + 1] == "cpu" else None
     argv = [a for i, a in enumerate(argv) if a != "--backend" and (i == 0 or argv[i - 1] != "--backend")]
     path = argv[0] if argv and argv[0] != "-" else "sweeps/default_512_wall_projection.toml"
@@ -63,12 +70,24 @@ def main(argv):
             return jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k, s, r, p)
 
         rows = {}
-        rows["routes"] = _timed(routes_fn, scenes, params, vfov, pitch)
-        routes = jax.jit(routes_fn)(scenes, params, vfov, pitch)
-        rows["obstacles"] = _timed(obs_fn, keys, scenes, routes, params)
-        placed = jax.jit(obs_fn)(keys, scenes, routes, params)
-        rows["movers"] = _timed(mov_fn, keys, placed, routes, params)
-        rows["plan"] = _timed(lambda *a: pipeline._plan(plan.cfg, mission.tile_px, *a), params, scenes, keys)
+        if only_evaluate:  # the routes from the host, as the mission plans them on an accelerator
+            routes, placed, _ = pipeline._on_host(mission._plan, params, scenes, keys)
+        else:
+            rows["routes"] = _timed(routes_fn, scenes, params, vfov, pitch)
+            routes = jax.jit(routes_fn)(scenes, params, vfov, pitch)
+            rows["obstacles"] = _timed(obs_fn, keys, scenes, routes, params)
+            placed = jax.jit(obs_fn)(keys, scenes, routes, params)
+            rows["movers"] = _timed(mov_fn, keys, placed, routes, params)
+            rows["plan"] = _timed(lambda *a: pipeline._plan(plan.cfg, mission.tile_px, *a), params, scenes, keys)
+        if evaluate:
+            # The evaluation stage on empty capture buffers and zero faults: its compile is the
+            # question (the run then covers nothing, so its time is a lower bound).
+            cfg = plan.cfg
+            _, nt = tile_centers(cfg, mission.tile_px)
+            caps = jax.vmap(lambda s, r: empty_captures(cfg.mission.max_captures, nt, s, r, False))(placed, routes)
+            faults = jnp.zeros((n, cfg.route.max_faults, 3))
+            ev = lambda *a: pipeline._evaluate(cfg, mission.tile_px, *a)  # noqa: E731
+            rows["evaluate"] = _timed(ev, params, placed, caps, faults, faults)
         for part, (tc, tr) in rows.items():
             print(json.dumps({"part": part, "worlds": n, "compile_s": round(tc, 3), "run_s": round(tr, 4)}), flush=True)
 
