@@ -180,10 +180,11 @@ def _on_host(fn, *args):
 
     For the plan stage on an accelerator: XLA:GPU's compile of the route planner grows with the batch
     (an H200: 15 s at 512 worlds, 73 s at 4,096, for a run of 2-11 ms), while the host compiles it
-    in ~2 s whatever the batch and plans 4,096 worlds in ~1.5 s (docs/PERFORMANCE.md).
+    in ~2 s whatever the batch and plans 4,096 worlds in ~1.5 s (docs/PERFORMANCE.md). This
+    process's own CPU: under ``jax.distributed``, ``jax.devices()`` lists every process's devices.
     """
     like = next(x for x in jax.tree_util.tree_leaves(args) if getattr(x, "ndim", 0) > 0)
-    out = fn(*jax.device_put(args, jax.devices("cpu")[0]))
+    out = fn(*jax.device_put(args, jax.local_devices(backend="cpu")[0]))
     return jax.device_put(out, getattr(like, "sharding", None))
 
 

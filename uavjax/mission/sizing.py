@@ -157,7 +157,7 @@ def world_needs(cfg, params, scenes: Scene) -> Needs:
 
     Computed on the host's CPU: route planning compiles for minutes on a GPU at large batches (the
     plan stage's note in :mod:`uavjax.mission.pipeline`), and the answer goes to the host anyway."""
-    params, scenes = jax.device_put((params, scenes), jax.devices("cpu")[0])
+    params, scenes = jax.device_put((params, scenes), jax.local_devices(backend="cpu")[0])
     out = _needs(
         params,
         scenes,
