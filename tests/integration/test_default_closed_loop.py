@@ -1,10 +1,9 @@
 """The shipped default in closed loop: the built-in default's configuration (flying on the aided
-estimate, the CNN classifying every capture, fault visits) through ``uavjax sweep``, on two of its
-buildings (4 worlds: 2 buildings x its 2 gains), with bounds derived from the filter, the camera and
-the airframe, then ``uavjax report`` over the outputs."""
+estimate, the CNN classifying every capture, fault visits) through ``uavjax sweep`` exactly as
+``make run`` flies it (its building under its 2 gains: 2 worlds), with bounds derived from the
+filter, the camera and the airframe, then ``uavjax report`` over the outputs."""
 
 import math
-import re
 
 import numpy as np
 import pandas as pd
@@ -26,22 +25,17 @@ def default_run(tmp_path_factory):
         network.load_model(None)
     except FileNotFoundError as e:
         pytest.skip(f"the default sweep uses the CNN: {e}")
-    tmp = tmp_path_factory.mktemp("default")
-    text = sweepfile.BUILTIN.read_text()
-    text, n = re.subn(r"(?m)^buildings = 1$", "buildings = 2", text)
-    assert n == 1, "the built-in default's [sweep] buildings line moved"
-    path = tmp / "default_2_buildings.toml"
-    path.write_text(text)
-    out = tmp / "out"
-    assert main.main(["sweep", str(path), "--out", str(out), "--no-progress", "--save-images"]) == 0
-    plan = sweepfile.load_sweep(path)
+    out = tmp_path_factory.mktemp("default") / "out"
+    # The built-in default itself (no sweep file), as `make run` flies it.
+    assert main.main(["sweep", "--out", str(out), "--no-progress", "--save-images"]) == 0
+    plan = sweepfile.load_sweep(None)
     assert plan.cfg.mission.nav_source == "estimate" and plan.cfg.mission.classifier == "cnn"
     return plan, out, results.read_table(out)
 
 
 def test_every_world_flies_the_whole_mission_safely(default_run):
     plan, _, t = default_run
-    assert len(t) == plan.n_worlds == 4
+    assert len(t) == plan.n_worlds == 2
     assert t["finished"].all() and not t["diverged"].any()
     assert (t["collisions"] == 0).all()
     # The avoidance law's safety stop keeps every return beyond stop_m (the hull is inside it).
@@ -119,7 +113,7 @@ def test_outputs_summary_pairs_and_report(default_run):
     s = pd.read_csv(out / "summary.csv")
     assert set(s["control.pid.kp"]) == {0.5, 1.0}
     row = s[(s["setting"] == 1) & (s["metric"] == "mission_time_s")].iloc[0]
-    assert row["ref_setting"] == 0 and row["diff_n"] == 2 and row["n_buildings"] == 2
+    assert row["ref_setting"] == 0 and row["diff_n"] == 1 and row["n_buildings"] == 1
     d = table[table.setting == 1]["mission_time_s"].to_numpy() - table[table.setting == 0]["mission_time_s"].to_numpy()
     assert row["diff_mean"] == pytest.approx(d.mean(), rel=1e-6)
     pooled = s[(s["setting"] == 0) & (s["metric"] == "crack_err_m")].iloc[0]
