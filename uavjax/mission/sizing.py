@@ -155,7 +155,7 @@ def _needs(params, scenes, *, max_time_s, n_slow, capture_mode, n_faults):
 def world_needs(cfg, params, scenes: Scene) -> Needs:
     """What each of a batch of worlds needs (``params``, ``scenes`` batched ``(W, ...)``); host arrays.
 
-    Computed on the host's CPU: route planning compiles for minutes on a GPU at large batches (the
+    Computed on the host's CPU: route planning compiled for 73 s on a GPU at 4,096 worlds (the
     plan stage's note in :mod:`uavjax.mission.pipeline`), and the answer goes to the host anyway."""
     params, scenes = jax.device_put((params, scenes), jax.local_devices(backend="cpu")[0])
     out = _needs(
