@@ -4,8 +4,8 @@
 
 SWEEP (``-``: the default) is ``sweeps/default_512_wall_projection.toml`` by default, its
 ``sweep.buildings`` set to the largest N. Prints one JSON line per (part, N): compile and run seconds. The parts are
-``Mission._plan``'s: the inspection routes (``planning.plan_inspection``), the obstacles placed
-around them (``obstacles.place_obstacles``) and the movers (``obstacles.place_movers``); with
+``Mission._plan``'s: the inspection routes (``pipeline._routes``), the obstacles placed around them
+(``pipeline._place_obstacles``) and the movers (``pipeline._place_movers``); with
 ``--evaluate`` also the evaluation stage (``pipeline._evaluate``: coverage, fault-to-crack distances)
 on empty capture buffers (``--only-evaluate``: that stage alone, the routes planned on the host).
 """
@@ -19,11 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from uavjax.experiments import sweepfile
-from uavjax.guidance import planning
 from uavjax.mission import pipeline
-from uavjax.mission.hooks import camera_angles, tile_centers
+from uavjax.mission.hooks import tile_centers
 from uavjax.mission.types import empty_captures
-from uavjax.world import obstacles
 
 
 def _timed(fn, *args):
@@ -56,28 +54,15 @@ def main(argv):
     for n in sizes:
         params, scenes, keys = sweepfile.world_inputs(plan, np.arange(n))
         params, scenes, keys = jax.device_put((mission.resolve(params), scenes, keys), device)
-        _, vfov, pitch = camera_angles(params)
-
-        def routes_fn(s, p, v, pi):
-            return jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(s, p, v, pi)
-
-        def obs_fn(k, s, r, p):
-            k = jax.vmap(lambda k: jax.random.fold_in(k, 7))(k)
-            return jax.vmap(lambda k, s, r, p: obstacles.place_obstacles(k, s, r, p.obstacles))(k, s, r, p)
-
-        def mov_fn(k, s, r, p):
-            k = jax.vmap(lambda k: jax.random.fold_in(k, 8))(k)
-            return jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k, s, r, p)
-
         rows = {}
         if only_evaluate:  # the routes from the host, as the mission plans them on an accelerator
             routes, placed, _ = pipeline._on_host(mission._plan, params, scenes, keys)
         else:
-            rows["routes"] = _timed(routes_fn, scenes, params, vfov, pitch)
-            routes = jax.jit(routes_fn)(scenes, params, vfov, pitch)
-            rows["obstacles"] = _timed(obs_fn, keys, scenes, routes, params)
-            placed = jax.jit(obs_fn)(keys, scenes, routes, params)
-            rows["movers"] = _timed(mov_fn, keys, placed, routes, params)
+            rows["routes"] = _timed(pipeline._routes, params, scenes)
+            routes = jax.jit(pipeline._routes)(params, scenes)
+            rows["obstacles"] = _timed(pipeline._place_obstacles, params, scenes, keys, routes)
+            placed = jax.jit(pipeline._place_obstacles)(params, scenes, keys, routes)
+            rows["movers"] = _timed(pipeline._place_movers, params, placed, keys, routes)
             rows["plan"] = _timed(lambda *a: pipeline._plan(plan.cfg, mission.tile_px, *a), params, scenes, keys)
         if evaluate:
             # The evaluation stage on empty capture buffers and zero faults: its compile is the

@@ -50,15 +50,29 @@ from uavjax.world.scene import Scene
 log = logging.getLogger(__name__)
 
 
+def _routes(params, scenes: Scene):
+    """The batch's inspection routes."""
+    _, vfov, pitch = camera_angles(params)
+    return jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch)
+
+
+def _place_obstacles(params, scenes: Scene, keys, routes):
+    """The scenes with their poles and ledges placed around the routes."""
+    k_obs = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
+    return jax.vmap(lambda k, s, r, p: obstacles.place_obstacles(k, s, r, p.obstacles))(k_obs, scenes, routes, params)
+
+
+def _place_movers(params, scenes: Scene, keys, routes):
+    """The movers crossing the routes of the placed scenes."""
+    k_mov = jax.vmap(lambda k: jax.random.fold_in(k, 8))(keys)
+    return jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k_mov, scenes, routes, params)
+
+
 def _plan(cfg, tile_px: int, params, scenes: Scene, keys):
     """Inspection routes, then obstacles placed around them (poles, ledges, movers)."""
-    _, vfov, pitch = camera_angles(params)
-    routes = jax.vmap(lambda s, p, v, pi: planning.plan_inspection(s, p.route, v, pi))(scenes, params, vfov, pitch)
-    k_obs = jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys)
-    k_mov = jax.vmap(lambda k: jax.random.fold_in(k, 8))(keys)
-    scenes = jax.vmap(lambda k, s, r, p: obstacles.place_obstacles(k, s, r, p.obstacles))(k_obs, scenes, routes, params)
-    movers = jax.vmap(lambda k, s, r, p: obstacles.place_movers(k, s, r, p.obstacles))(k_mov, scenes, routes, params)
-    return routes, scenes, movers
+    routes = _routes(params, scenes)
+    scenes = _place_obstacles(params, scenes, keys, routes)
+    return routes, scenes, _place_movers(params, scenes, keys, routes)
 
 
 def _prepare(cfg, tile_px: int, params, scenes: Scene, keys, routes, movers, mx_single):
