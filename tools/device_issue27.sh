@@ -3,6 +3,9 @@
 #   bash tools/device_issue27.sh loop      the flight-loop stages at 65,536 worlds
 #   bash tools/device_issue27.sh missions  whole missions: MISSION_WORLDS (default 4,096) default worlds, then 512
 #                                          on the analytic body
+#   bash tools/device_issue27.sh plan      the plan stage's parts, compile apart from run, at 512 and 4,096
+#                                          worlds on the GPU and on the host's CPU backend (tools/profile_plan.py)
+#   bash tools/device_issue27.sh evaluate  the same for the evaluation stage, on the GPU
 # JSON lines to $OUT/bench.jsonl; every run stops by a common deadline (DEADLINE_S, default 570 s after
 # the start), so a slow row leaves the ones before it.
 set -uo pipefail
@@ -26,5 +29,11 @@ case "${1:-loop}" in
     sed "s/^buildings = 512\$/buildings = $n/" sweeps/default_512_wall_projection.toml > /tmp/default_$n.toml
     run --stages sweep --sweep /tmp/default_$n.toml --worlds "$n"
     run --stages sweep --sweep sweeps/default_512_analytic.toml --worlds 512 ;;
-  *) echo "usage: $0 loop|missions" >&2; exit 2 ;;
+  plan)
+    for backend in gpu cpu; do
+      timeout 240 python3 tools/profile_plan.py - 512,4096 --backend "$backend" 2>&1 | grep -v -i warp | tee -a "${OUT:-/tmp}/plan.jsonl"
+    done ;;
+  evaluate)
+    timeout 250 python3 tools/profile_plan.py - 512,4096 --only-evaluate 2>&1 | grep -v -i warp | tee -a "${OUT:-/tmp}/plan.jsonl" ;;
+  *) echo "usage: $0 loop|missions|plan|evaluate" >&2; exit 2 ;;
 esac

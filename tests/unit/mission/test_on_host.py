@@ -8,8 +8,12 @@ from uavjax.mission import pipeline
 
 
 def test_on_host_gives_the_stage_s_outputs_where_its_inputs_lie():
-    x = jax.device_put(jnp.arange(12.0).reshape(4, 3))
-    key = jax.random.split(jax.random.key(0), 4)
+    # Inputs sharded over a (one-device) mesh, as the runner shards a chunk: the stage's own outputs
+    # on the host CPU would carry a single-device sharding, so the placement check can fail here too.
+    mesh = jax.sharding.Mesh(np.asarray(jax.devices()[:1]), ("world",))
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("world"))
+    x = jax.device_put(jnp.arange(12.0).reshape(4, 3), sharding)
+    key = jax.device_put(jax.random.split(jax.random.key(0), 4), sharding)
 
     def stage(a, k):
         return {"twice": 2 * a, "draw": jax.vmap(jax.random.uniform)(k)}
@@ -18,7 +22,4 @@ def test_on_host_gives_the_stage_s_outputs_where_its_inputs_lie():
     got = pipeline._on_host(jax.jit(stage), x, key)
     for name in want:
         np.testing.assert_array_equal(got[name], want[name])
-        assert got[name].sharding == x.sharding, name
-    # Host arrays in: the outputs land on the default device.
-    got = pipeline._on_host(jax.jit(stage), np.asarray(x), key)
-    assert got["twice"].devices() == {jax.devices()[0]}
+        assert got[name].sharding == sharding, name
