@@ -6,6 +6,9 @@ The camera renders at the TRUE pose; each capture is stored with the pose the dr
 
 from __future__ import annotations
 
+import functools
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 
@@ -287,9 +290,20 @@ def detect_due(detect, args, due, n_tiles: int, bucket: int = 0):
 
 
 def load_classifier(cfg) -> network.CrackCNN | None:
-    """The CNN ``cfg.mission`` asks for (None for the ``truth_mask`` classifier)."""
+    """The CNN ``cfg.mission`` asks for (None for the ``truth_mask`` classifier), shared by the callers
+    of one process (the mission, the recording's renderer, the manifest): read-only, loaded once per file
+    version (building the model costs ~1 s on a 2-core CPU)."""
     mc = cfg.mission
-    return network.load_model(mc.weights or None) if mc.classifier == "cnn" else None
+    if mc.classifier != "cnn":
+        return None
+    path = Path(mc.weights) if mc.weights else network.DEFAULT_WEIGHTS
+    st = path.stat() if path.exists() else None
+    return _load_model(str(path.resolve()), st and (st.st_mtime_ns, st.st_size))
+
+
+@functools.lru_cache(maxsize=4)
+def _load_model(path: str, version) -> network.CrackCNN:
+    return network.load_model(path)
 
 
 def detection_rule(model: network.CrackCNN | None) -> tuple[float, float, float]:

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uavjax.core import rotation
+from uavjax.core import programs, rotation
 from uavjax.guidance import avoid, planning, visits
 from uavjax.mission import coverage, sizing
 from uavjax.mission.hooks import (
@@ -41,6 +41,7 @@ from uavjax.mission.hooks import (
 from uavjax.mission.metrics import metrics_table
 from uavjax.mission.types import Captures, MissionOutput, empty_captures
 from uavjax.perception import localise
+from uavjax.perception.cnn import network
 from uavjax.sensing import lidar
 from uavjax.sim import loop
 from uavjax.sim.types import SimState, Worlds
@@ -223,7 +224,10 @@ class Mission:
         self.hooks = make_hooks(cfg, self.model)
         self.other_method = localise.other_method(cfg.localise.method)
         cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
-        stage = lambda fn, c=cfg: jax.jit(partial(fn, c, self.tile_px))  # noqa: E731
+        # What every stage's trace closes over besides its config (see uavjax.core.programs).
+        weights = "none" if self.model is None else programs.array_digest(network.split_model(self.model)[1])
+        self._program_key = f"tile_px={self.tile_px}|weights={weights}"
+        stage = lambda fn, c=cfg: self._program(fn, c)  # noqa: E731
         self._plan, self._prepare, self._localise = stage(_plan), stage(_prepare), stage(_localise)
         if jax.default_backend() != "cpu":
             self._plan = partial(_on_host, self._plan)
@@ -242,9 +246,13 @@ class Mission:
         if key not in self._slot_stages:
             c = self.cfg.replace(route=self.cfg.route.replace(max_faults=n_faults, max_waypoints=n_waypoints))
             c_other = c.replace(localise=c.localise.replace(method=self.other_method))
-            stage = lambda fn, cc: jax.jit(partial(fn, cc, self.tile_px))  # noqa: E731
+            stage = self._program
             self._slot_stages[key] = (stage(_localise, c), stage(_localise, c_other), stage(_plan_visits, c))
         return self._slot_stages[key]
+
+    def _program(self, fn, cfg) -> programs.Program:
+        """Stage ``fn(cfg, tile_px, ...)`` as a jitted program whose trace persists between runs."""
+        return programs.Program(partial(fn, cfg, self.tile_px), f"{cfg!r}|{self._program_key}", fn.__name__)
 
     def _faults(self, params, scenes: Scene, caps: Captures):
         """``(n_faults, localise's outputs)``: the inspection's faults, with slots for every qualifying
@@ -270,7 +278,8 @@ class Mission:
 
     def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
         if self._flight is None:
-            self._flight = loop.Flight(self.cfg, worlds, self.hooks, detail=self.detail)
+            key = f"{self.cfg!r}|{self._program_key}"
+            self._flight = loop.Flight(self.cfg, worlds, self.hooks, detail=self.detail, program_key=key)
         return self._flight(params, worlds, to_waypoints(route), state)
 
     def flown_scenes(self, params, scenes: Scene, keys: jax.Array) -> Scene:

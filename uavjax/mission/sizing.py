@@ -33,6 +33,7 @@ mode "distance") is a per-world counter in the results (``fault_overflow``,
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from functools import partial
@@ -42,6 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from uavjax.core import programs
 from uavjax.core.config import ConfigError
 from uavjax.core.geometry import wall_frames
 from uavjax.guidance import planning
@@ -145,11 +147,16 @@ def _one_world(p, scene: Scene, vfov, pitch, *, max_time_s: float, n_slow: int, 
     )
 
 
-@partial(jax.jit, static_argnames=("max_time_s", "n_slow", "capture_mode", "n_faults"))
-def _needs(params, scenes, *, max_time_s, n_slow, capture_mode, n_faults):
-    _, vfov, pitch = camera_angles(params)
-    one = partial(_one_world, max_time_s=max_time_s, n_slow=n_slow, capture_mode=capture_mode, n_faults=n_faults)
-    return jax.vmap(one)(params, scenes, vfov, pitch)
+@functools.cache
+def _needs(max_time_s: float, n_slow: int, capture_mode: str, n_faults: int) -> programs.Program:
+    """The batched sizing program of these static settings: ``(params, scenes) -> Needs``."""
+
+    def needs(params, scenes):
+        _, vfov, pitch = camera_angles(params)
+        one = partial(_one_world, max_time_s=max_time_s, n_slow=n_slow, capture_mode=capture_mode, n_faults=n_faults)
+        return jax.vmap(one)(params, scenes, vfov, pitch)
+
+    return programs.Program(needs, repr((max_time_s, n_slow, capture_mode, n_faults)), "needs")
 
 
 def world_needs(cfg, params, scenes: Scene) -> Needs:
@@ -158,14 +165,8 @@ def world_needs(cfg, params, scenes: Scene) -> Needs:
     Computed on the host's CPU: route planning compiled for 73 s on a GPU at 4,096 worlds (the
     plan stage's note in :mod:`uavjax.mission.pipeline`), and the answer goes to the host anyway."""
     params, scenes = jax.device_put((params, scenes), jax.local_devices(backend="cpu")[0])
-    out = _needs(
-        params,
-        scenes,
-        max_time_s=float(cfg.sim.max_time_s),
-        n_slow=int(cfg.sim.n_slow),
-        capture_mode=cfg.route.capture_mode,
-        n_faults=int(cfg.route.max_faults),
-    )
+    needs = _needs(float(cfg.sim.max_time_s), int(cfg.sim.n_slow), cfg.route.capture_mode, int(cfg.route.max_faults))
+    out = needs(params, scenes)
     return jax.tree_util.tree_map(np.asarray, jax.device_get(out))
 
 

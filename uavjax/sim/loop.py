@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from uavjax.core import geometry, rotation
+from uavjax.core import geometry, programs, rotation
 from uavjax.core.phases import LAND
 from uavjax.sim.types import Hooks, Metrics, Nav, SimConfig, SimState, Trajectory, Waypoints, Worlds
 from uavjax.vehicle import airframe, control, rigid
@@ -481,10 +481,18 @@ class Flight:
     chunk of a sweep share the compiled program.
     """
 
-    def __init__(self, cfg, worlds: Worlds, hooks: Hooks | None = None, detail: bool = False):
+    def __init__(
+        self, cfg, worlds: Worlds, hooks: Hooks | None = None, detail: bool = False, program_key: str | None = None
+    ):
+        """``program_key``: what ``hooks`` close over besides ``cfg`` (e.g. the weights' digest); with
+        it the rollout's trace persists between runs (:class:`uavjax.core.programs.Program`)."""
         hooks = Hooks() if hooks is None else hooks
         rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, mx_axes=worlds.in_axes, detail=detail)
-        self._fn = jax.jit(rollout)
+        if program_key is None:
+            self._fn = jax.jit(rollout)
+        else:
+            key = f"{program_key}|ids={worlds.ids}|axes={worlds.in_axes!r}|detail={detail}"
+            self._fn = programs.Program(rollout, key, "rollout")
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
@@ -494,7 +502,8 @@ class Flight:
     @property
     def n_compiled(self) -> int:
         """Programs compiled so far (one per distinct input signature)."""
-        return self._fn._cache_size()
+        fn = self._fn
+        return fn.n_compiled if isinstance(fn, programs.Program) else fn._cache_size()
 
 
 def fly(cfg, params, worlds: Worlds, wps: Waypoints, state: SimState, hooks: Hooks | None = None):

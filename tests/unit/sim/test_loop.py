@@ -31,14 +31,19 @@ def _hover_wps(home, offset, hover_s=60.0):
     return Waypoints.from_list(pts, hover_s=jnp.array([0.0, hover_s]))
 
 
+# The hover and step-response tests fly one program (same config, one world, two waypoints).
+STEP_FLIGHT = {"sim": {"max_time_s": 20.0, "record_hz": 10.0}}
+
+
 def test_hover_holds_altitude_within_2cm():
-    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 19.0}}, 1)
+    cfg, scenes, worlds = _setup(STEP_FLIGHT, 1)
     home = scenes.home_w
-    wps = jax.vmap(lambda h: Waypoints.from_list(h[None] + jnp.array([[0.0, 0.0, 3.0]]), hover_s=[100.0]))(home)
+    up = jnp.array([0.0, 0.0, 3.0])
+    wps = jax.vmap(lambda h: Waypoints.from_list(jnp.stack([h + up, h + up]), hover_s=jnp.array([4.0, 100.0])))(home)
     st, tr = loop.fly(cfg, broadcast(cfg, 1), worlds, wps, loop.initial_states(worlds, home))
     t, z = np.asarray(tr.t_s[0]), np.asarray(tr.pos_w[0, :, 2] - home[0, 2])
     hold = (t > 7.9) & (t < 18.1) & np.asarray(tr.valid[0])  # after the climb has settled
-    assert hold.sum() >= 50  # 10 s at 5 Hz
+    assert hold.sum() >= 100  # 10 s at 10 Hz
     assert np.max(np.abs(z[hold] - 3.0)) < 0.02
 
 
@@ -54,7 +59,7 @@ def test_step_response_paper_gains():
     at 1.5 m/s.  From there the slowest pole (0.81 1/s) brings 4 m to 0.1 m in
     ln(40)/0.81 = 4.6 s; with the integrators' slow tail a settling bound of 10 s.
     """
-    cfg, scenes, worlds = _setup({"sim": {"max_time_s": 20.0, "record_hz": 10.0}}, 1)
+    cfg, scenes, worlds = _setup(STEP_FLIGHT, 1)
     home = scenes.home_w
     start = jnp.array([0.0, 0.0, 3.0])
     step = jnp.array([5.0, 5.0, 5.0])
