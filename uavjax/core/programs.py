@@ -12,7 +12,8 @@ A stored program is found by a digest of everything its trace depended on: the c
 (the static config and whatever else the function closes over), the input tree with its static
 data, shapes, dtypes and device, every file of this package (sources, shipped weights), and the versions
 of jax, jaxlib, mujoco and flax. Calls whose inputs span several devices or processes, and
-functions jax cannot export, run as a plain ``jax.jit``.
+functions jax cannot export, run as a plain ``jax.jit``. Nothing prunes the directory (each edit of
+the package makes new entries, a few MB for the built-in default): delete it to reclaim the space.
 """
 
 from __future__ import annotations
@@ -171,10 +172,13 @@ class Program:
             log.warning("program %s: not exportable (%s); traced as a plain jit", self._name, e)
             self._failed = True
             return None
-        root.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=root, prefix=".tmp-")
-        with os.fdopen(fd, "wb") as f:
-            f.write(blob)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+        try:
+            root.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(dir=root, prefix=".tmp-")
+            with os.fdopen(fd, "wb") as f:
+                f.write(blob)
+            os.chmod(tmp, 0o644)
+            os.replace(tmp, path)  # atomic: a concurrent reader sees the whole file or none
+        except OSError as e:  # a read-only or full cache: this process still runs the export
+            log.warning("program %s: not stored (%s)", self._name, e)
         return jax.jit(exported.call), out_trees[-1]
