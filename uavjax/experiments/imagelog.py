@@ -32,7 +32,6 @@ import numpy as np
 from uavjax.core import programs
 from uavjax.mission import hooks
 from uavjax.mission.types import Captures, MissionOutput
-from uavjax.perception.cnn import network
 
 CSV_NAME = "captures.csv"
 RENDER_BATCH = 8  # captures rendered per call: every world's captures reuse one compiled program
@@ -70,8 +69,7 @@ class Renderer:
             keys = jax.random.wrap_key_data(key_data)
             return jax.lax.map(lambda a: see(params, scene, *a), (pos_w, quat, vel_w, keys))
 
-        weights = "none" if model is None else programs.array_digest(network.split_model(model)[1])
-        self._frames = programs.Program(frames, f"{cfg!r}|weights={weights}", "frames")
+        self._frames = programs.Program(frames, f"{cfg!r}|weights={hooks.classifier_digest(model)}", "frames")
 
     def resolve(self, params_w):
         """``params_w`` with the weights' detection rule in place of the localise sentinels."""

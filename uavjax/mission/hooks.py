@@ -12,6 +12,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from uavjax.core import programs
 from uavjax.estimation import estimator
 from uavjax.estimation.inertial import IDX_POS
 from uavjax.guidance import avoid, planning
@@ -304,6 +305,11 @@ def load_classifier(cfg) -> network.CrackCNN | None:
 @functools.lru_cache(maxsize=4)
 def _load_model(path: str, version) -> network.CrackCNN:
     return network.load_model(path)
+
+
+def classifier_digest(model: network.CrackCNN | None) -> str:
+    """The weights' digest, for the key of a program that closes over them ("none" without a CNN)."""
+    return "none" if model is None else programs.array_digest(network.split_model(model)[1])
 
 
 def detection_rule(model: network.CrackCNN | None) -> tuple[float, float, float]:

@@ -30,6 +30,7 @@ from uavjax.guidance import avoid, planning, visits
 from uavjax.mission import coverage, sizing
 from uavjax.mission.hooks import (
     camera_angles,
+    classifier_digest,
     init_estimator,
     load_classifier,
     make_hooks,
@@ -41,7 +42,6 @@ from uavjax.mission.hooks import (
 from uavjax.mission.metrics import metrics_table
 from uavjax.mission.types import Captures, MissionOutput, empty_captures
 from uavjax.perception import localise
-from uavjax.perception.cnn import network
 from uavjax.sensing import lidar
 from uavjax.sim import loop
 from uavjax.sim.types import SimState, Worlds
@@ -225,8 +225,7 @@ class Mission:
         self.other_method = localise.other_method(cfg.localise.method)
         cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
         # What every stage's trace closes over besides its config (see uavjax.core.programs).
-        weights = "none" if self.model is None else programs.array_digest(network.split_model(self.model)[1])
-        self._program_key = f"tile_px={self.tile_px}|weights={weights}"
+        self._program_key = f"tile_px={self.tile_px}|weights={classifier_digest(self.model)}"
         stage = lambda fn, c=cfg: self._program(fn, c)  # noqa: E731
         self._plan, self._prepare, self._localise = stage(_plan), stage(_prepare), stage(_localise)
         if jax.default_backend() != "cpu":
