@@ -10,19 +10,15 @@ Prints one JSON line.
 import json
 import time
 
-import jax
 import numpy as np
 
-from uavjax.cli.main import compile_cache_dir
+from uavjax.cli.main import enable_compile_cache
 from uavjax.experiments import runner, sweepfile
 from uavjax.mission import pipeline
 
 
 def main():
-    cache = compile_cache_dir()
-    if cache is not None:
-        jax.config.update("jax_compilation_cache_dir", str(cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    enable_compile_cache()
     plan, _ = runner.size_plan(sweepfile.load_sweep(None))
     devices, sp = runner._local_devices(), sweepfile._setting_params(plan)
     mission = pipeline.Mission(plan.cfg)

@@ -36,12 +36,19 @@ def compile_cache_dir() -> Path | None:
     return base / "uavjax" / "jax"
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+def enable_compile_cache() -> Path | None:
+    """Point jax's persistent compilation cache (and so the stored program traces) at
+    :func:`compile_cache_dir`; returns it (None: off)."""
     cache = compile_cache_dir()
     if cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return cache
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    enable_compile_cache()
     # UAVJAX_TIMING=1: the mission's stage wall times (logged by uavjax.mission.pipeline) on stderr.
     if os.environ.get("UAVJAX_TIMING") == "1":
         log = logging.getLogger("uavjax")  # uavjax's own records only, not jax's

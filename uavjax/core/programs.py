@@ -11,7 +11,7 @@ program, so they give the same bits.
 A stored program is found by a digest of everything its trace depended on: the caller's ``key``
 (the static config and whatever else the function closes over), the input tree with its static
 data, shapes, dtypes and device, every file of this package (sources, shipped weights), and the versions
-of jax, jaxlib, mujoco and flax. Calls whose inputs span several devices or processes, and
+of jax, jaxlib, mujoco, mujoco-mjx, flax and numpy. Calls whose inputs span several devices or processes, and
 functions jax cannot export, run as a plain ``jax.jit``. Nothing prunes the directory (each edit of
 the package makes new entries, a few MB for the built-in default): delete it to reclaim the space.
 """

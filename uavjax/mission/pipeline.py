@@ -225,8 +225,8 @@ class Mission:
         self.other_method = localise.other_method(cfg.localise.method)
         cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
         # What every stage's trace closes over besides its config (see uavjax.core.programs).
-        self._program_key = f"tile_px={self.tile_px}|weights={classifier_digest(self.model)}"
-        stage = lambda fn, c=cfg: self._program(fn, c)  # noqa: E731
+        self._closure_key = f"tile_px={self.tile_px}|weights={classifier_digest(self.model)}"
+        stage = self._program
         self._plan, self._prepare, self._localise = stage(_plan), stage(_prepare), stage(_localise)
         if jax.default_backend() != "cpu":
             self._plan = partial(_on_host, self._plan)
@@ -249,9 +249,15 @@ class Mission:
             self._slot_stages[key] = (stage(_localise, c), stage(_localise, c_other), stage(_plan_visits, c))
         return self._slot_stages[key]
 
-    def _program(self, fn, cfg) -> programs.Program:
-        """Stage ``fn(cfg, tile_px, ...)`` as a jitted program whose trace persists between runs."""
-        return programs.Program(partial(fn, cfg, self.tile_px), f"{cfg!r}|{self._program_key}", fn.__name__)
+    def _program_key(self, cfg) -> str:
+        """A program key (:class:`uavjax.core.programs.Program`): ``cfg`` and what the stages close over."""
+        return f"{cfg!r}|{self._closure_key}"
+
+    def _program(self, fn, cfg=None) -> programs.Program:
+        """Stage ``fn(cfg, tile_px, ...)`` (``cfg``: the mission's by default) as a jitted program whose
+        trace persists between runs."""
+        cfg = self.cfg if cfg is None else cfg
+        return programs.Program(partial(fn, cfg, self.tile_px), self._program_key(cfg), fn.__name__)
 
     def _faults(self, params, scenes: Scene, caps: Captures):
         """``(n_faults, localise's outputs)``: the inspection's faults, with slots for every qualifying
@@ -277,7 +283,7 @@ class Mission:
 
     def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
         if self._flight is None:
-            key = f"{self.cfg!r}|{self._program_key}"
+            key = self._program_key(self.cfg)
             self._flight = loop.Flight(self.cfg, worlds, self.hooks, detail=self.detail, program_key=key)
         return self._flight(params, worlds, to_waypoints(route), state)
 

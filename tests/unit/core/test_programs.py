@@ -121,7 +121,19 @@ def test_a_function_jax_cannot_export_runs_as_a_jit(store, caplog):
     np.testing.assert_array_equal(prog(np.ones(3, np.float32)), 2 * np.ones(3))
 
 
-def test_code_digest_covers_the_package_sources():
+def test_code_digest_covers_the_package_sources(tmp_path, monkeypatch):
     assert programs.code_digest() == programs.code_digest()
     assert len(programs.code_digest()) == 64
     assert programs.array_digest({"w": np.ones(2)}) != programs.array_digest({"w": np.zeros(2)})
+    # Any file of the package, sources and data alike, enters the digest.
+    (tmp_path / "mod.py").write_text("x = 1\n")
+    (tmp_path / "weights.npz").write_bytes(b"a")
+    monkeypatch.setattr(programs, "_PACKAGE_ROOT", tmp_path)
+    digests = []
+    for path, text in ((None, None), ("mod.py", b"x = 2\n"), ("weights.npz", b"b")):
+        if path:
+            (tmp_path / path).write_bytes(text)
+        programs.code_digest.cache_clear()
+        digests.append(programs.code_digest())
+    programs.code_digest.cache_clear()
+    assert len(set(digests)) == 3
