@@ -303,7 +303,7 @@ def facade_map_for_world(path: str | Path, cfg, params, out, w: int, title: str 
         float(np.asarray(params.mission.coverage_grid_m)[w]),
         float(np.asarray(params.mission.coverage_max_gsd_m)[w]),
         np.asarray(faults[w]),
-        np.asarray(out.fault_mask[w]),
+        np.asarray((out.fault_mask_revisit if refined else out.fault_mask)[w]),
     )
     if title is None:
         title = (

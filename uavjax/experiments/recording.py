@@ -14,7 +14,7 @@ Entity layout of one world under ``/<name>`` (``name`` e.g. ``worst_w17``)::
     /<name>/captures_revisit  Points3D    fault re-imaging capture points (static)
     /<name>/cracks/true       Points3D    true crack centres (static)
     /<name>/cracks/found      Points3D    reported fault positions (static)
-    /<name>/cracks/refined    Points3D    faults refined by the revisit (static)
+    /<name>/cracks/refined    Points3D    faults reported after the revisit: refined, unconfirmed ones left out (static)
     /<name>/faults/matches    LineStrips3D each reported fault to its matched true crack, labelled (m)
     /<name>/series/<metric>   Scalars     position error, speed, height, phase, clearance over time
     /<name>/info              TextDocument the world's metrics and swept values (static)
@@ -94,6 +94,7 @@ _FIELDS = {
     "fault_pos_w": ("faults", None),
     "fault_mask": ("fault_mask", None),
     "refined_pos_w": ("faults_refined", None),
+    "refined_mask": ("fault_mask_revisit", None),
     "dist_fc": ("dist_fc", None),
     "dist_fc_refined": ("dist_fc_refined", None),
 }
@@ -297,7 +298,7 @@ def log_world(
     faults = _masked(arrays.get("fault_pos_w"), arrays.get("fault_mask"))
     if faults is not None:
         static("cracks/found", rr.Points3D(faults, colors=[255, 0, 255], radii=0.12))
-    refined = _masked(arrays.get("refined_pos_w"), arrays.get("fault_mask"))
+    refined = _masked(arrays.get("refined_pos_w"), arrays.get("refined_mask"))
     if refined is not None:
         static("cracks/refined", rr.Points3D(refined, colors=[0, 200, 255], radii=0.12))
     _log_matches(rec, root, arrays, ctx, static)
@@ -464,12 +465,13 @@ def _log_matches(rec, root: str, arrays, ctx, static) -> None:
     """A line from every reported fault (refined, if the visits flew) to its matched true crack, labelled."""
     import rerun as rr
 
-    refined = "refined_pos_w" in arrays and "dist_fc_refined" in arrays
+    refined = "refined_pos_w" in arrays and "dist_fc_refined" in arrays and "refined_mask" in arrays
     faults = arrays.get("refined_pos_w" if refined else "fault_pos_w")
     dist = arrays.get("dist_fc_refined" if refined else "dist_fc")
-    if faults is None or dist is None or "crack_center_w" not in arrays or ctx is None:
+    mask = arrays.get("refined_mask" if refined else "fault_mask")
+    if faults is None or dist is None or mask is None or "crack_center_w" not in arrays or ctx is None:
         return
-    f, c, d = match_pairs(dist, arrays["fault_mask"], arrays["crack_mask"], ctx["gate_m"])
+    f, c, d = match_pairs(dist, mask, arrays["crack_mask"], ctx["gate_m"])
     if len(f) == 0:
         return
     strips = [np.stack([faults[i], arrays["crack_center_w"][j]]).astype(np.float32) for i, j in zip(f, c, strict=True)]

@@ -29,7 +29,7 @@ def metrics_table(cfg, params, out: MissionOutput) -> dict[str, np.ndarray]:
     cols: dict[str, np.ndarray] = {}
     before = localise.match_metrics(_np(out.dist_fc), fmask, cmask, gate)
     after = (
-        localise.match_metrics(_np(out.dist_fc_refined), fmask, cmask, gate)
+        localise.match_metrics(_np(out.dist_fc_refined), _np(out.fault_mask_revisit), cmask, gate)
         if out.dist_fc_refined is not None
         else before
     )

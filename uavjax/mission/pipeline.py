@@ -140,7 +140,9 @@ def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fwei
             p.localise, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
         owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
-        return localise.refine(p.localise, f, fm, fw, pts, w, owner)
+        refined, votes = localise.refine(p.localise, f, fm, fw, pts, w, owner)
+        revisited = jnp.any((c.fault[None, :] == jnp.arange(f.shape[0])[:, None]) & c.mask[None, :], axis=1)
+        return refined, votes, revisited, localise.confirmed(p.localise.confirm_votes, fm, revisited, votes)
 
     return jax.vmap(one)(params, scenes, c2, faults, fmask, fweight)
 
@@ -315,8 +317,17 @@ class Mission:
                 log.info("route.max_waypoints: %d -> %d for the fault visits", nwp, grown)
                 visit_routes, s2_0 = self._stages(nf, grown)[2](params, scenes, faults, fmask, s1)
             s2, tr2 = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
-            refined = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
-            visit = dict(visits=visit_routes, traj2=tr2, state2=s2, caps2=s2.aux, faults_refined=refined)
+            refined, votes2, revisited, fmask2 = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
+            visit = dict(
+                visits=visit_routes,
+                traj2=tr2,
+                state2=s2,
+                caps2=s2.aux,
+                faults_refined=refined,
+                fault_revisit_votes=votes2,
+                fault_revisited=revisited,
+                fault_mask_revisit=fmask2,
+            )
             final = s2
         cov, unreach, cov_reach, cov_over, cov_wall, d0, d1 = _timed(
             "evaluate", self._evaluate, params, scenes, c1, faults, refined

@@ -145,3 +145,6 @@ class MissionOutput:
     caps2: Captures | None = None  # re-imaging captures at the faults
     faults_refined: jax.Array | None = None  # (W, F, 3) m, faults after pooling the revisit detections
     dist_fc_refined: jax.Array | None = None  # (W, F, C) m, their fault-to-crack distances
+    fault_revisit_votes: jax.Array | None = None  # (W, F) int32 revisit detections near each fault
+    fault_revisited: jax.Array | None = None  # (W, F) bool, a revisit capture viewed the fault
+    fault_mask_revisit: jax.Array | None = None  # (W, F) bool, the faults reported after the revisit

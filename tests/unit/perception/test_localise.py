@@ -56,10 +56,28 @@ def test_refine_pools_revisit_with_inspection():
     pts = jnp.array([[0.6, 0.0, 0.0], [0.0, 3.0, 0.0], [5.5, 0.0, 0.0], [0.1, 0.0, 0.0]])
     w = jnp.array([2.0, 1.0, 1.0, 1.0])
     owner = jnp.array([0, 0, 0, 2])
-    out = np.asarray(localise.refine(cfg, faults, fmask, fweight, pts, w, owner))
+    out, votes = localise.refine(cfg, faults, fmask, fweight, pts, w, owner)
+    out = np.asarray(out)
     np.testing.assert_allclose(out[0], [(2 * 0.0 + 2 * 0.6) / 4, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(out[1], [5.0, 0.0, 0.0])
     np.testing.assert_allclose(out[2], [0.0, 0.0, 0.0])
+    # Near revisit detections per fault: the far point and the other fault's points do not count.
+    np.testing.assert_array_equal(np.asarray(votes), [1, 0, 1])
+
+
+def test_confirmed_drops_revisited_faults_without_close_up_detections():
+    fmask = np.array([True, True, True, False])
+    revisited = np.array([True, True, False, True])
+    votes = np.array([2, 0, 0, 5])
+    # Off (0 votes needed): the inspection's faults as they were.
+    np.testing.assert_array_equal(np.asarray(localise.confirmed(0.0, fmask, revisited, votes)), fmask)
+    # One vote needed: the revisited fault without one goes, the one not viewed stays, masked stays masked.
+    np.testing.assert_array_equal(
+        np.asarray(localise.confirmed(1.0, fmask, revisited, votes)), [True, False, True, False]
+    )
+    np.testing.assert_array_equal(
+        np.asarray(localise.confirmed(3.0, fmask, revisited, votes)), [False, False, True, False]
+    )
 
 
 @pytest.mark.parametrize("m", localise.METHODS)
