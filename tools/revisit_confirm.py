@@ -1,15 +1,16 @@
-"""Choose ``localise.confirm_votes``: fault-list figures after the revisit for each confirmation rule.
+"""Choose ``localise.confirm_votes`` / ``confirm_threshold``: fault-list figures after the revisit per rule.
 
     python tools/revisit_confirm.py SWEEP --worlds 64 --chunk 16 [--set k=v ...] [--save runs.npz]
     python tools/revisit_confirm.py --load runs.npz     # score stored flights again
 
 Flies the sweep's first ``--worlds`` worlds through the whole mission (both flights) once, keeps each
-fault's revisit evidence (``MissionOutput.fault_revisited``, ``fault_revisit_votes``) and scores the
-reported faults for ``confirm_votes`` = 0 (every fault stays: the rule before), 1, 2, ... on the
-same flights: false alarms per world and recall after the revisit (mean and standard error over the
-worlds; recall over the worlds with a crack), beside the inspection's own figures. Confirmation only
-filters the faults after both flights, so one run scores every rule. Prints a markdown table and
-one JSON line per rule.
+fault's revisit evidence (whether a re-imaging capture viewed it, and the crack probabilities of the
+``TOP_K`` likeliest of its close-up tiles within ``localise.refine_radius_m``) and scores the reported
+faults for every ``confirm_threshold`` x ``confirm_votes`` of the grid (votes 0: every fault stays,
+the rule before) on the same flights: false alarms per world and recall after the revisit (mean and
+standard error over the worlds; recall over the worlds with a crack), beside the inspection's own
+figures. Confirmation only filters the faults after both flights, so one run scores every rule.
+Prints a markdown table and one JSON line per rule.
 """
 
 from __future__ import annotations
@@ -17,14 +18,34 @@ from __future__ import annotations
 import argparse
 import json
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from uavjax.cli.main import enable_compile_cache
 from uavjax.experiments import runner, sweepfile
-from uavjax.mission import pipeline
+from uavjax.mission import hooks, pipeline
 from uavjax.perception import localise
 
-KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited", "fault_revisit_votes")
+KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited")
+TOP_K = 16  # close-up tiles kept per fault: votes above this are not scored
+THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97)
+
+
+def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults):
+    """``(W, F, TOP_K)`` crack probabilities of each fault's close-up tiles within ``refine_radius_m``
+    (its own re-imaging captures, tiles on a wall), likeliest first, -1 past the last."""
+    centers, _ = hooks.tile_centers(cfg, tile_px)
+
+    def one(p, scene, c, f):
+        lc = p.localise.replace(threshold=jnp.asarray(-1.0))  # every tile on a wall, weight = probability
+        pts, w = localise.detection_points(lc, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers)
+        owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
+        own = owner[None, :] == jnp.arange(f.shape[0])[:, None]
+        near = own & (w[None] > 0) & (jnp.linalg.norm(pts[None] - f[:, None], axis=-1) <= lc.refine_radius_m)
+        return jax.lax.top_k(jnp.where(near, w[None], -1.0), TOP_K)[0]
+
+    return jax.jit(jax.vmap(one))(params, scenes, caps2, faults)
 
 
 def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray]:
@@ -39,6 +60,10 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
         worlds = np.arange(start, min(start + chunk, n_worlds))
         _, tr, scenes = runner.fly_worlds(plan, worlds, chunk, devices, True, mission.run_with_traces, sp)
         part = {k: np.asarray(getattr(tr, k)) for k in KEEP}
+        params = mission.resolve(sweepfile.world_inputs(plan, worlds, sp)[0])
+        part["near_probs"] = np.asarray(
+            near_tile_probs(plan.cfg, mission.tile_px, params, tr.scenes, tr.caps2, tr.faults)
+        )
         part["crack_mask"] = np.asarray(scenes.crack_mask)
         part["gate_m"] = np.broadcast_to(np.asarray(plan.cfg.localise.gate_m, float), (len(worlds),)).copy()
         parts.append(part)
@@ -52,13 +77,16 @@ def _mean_se(x: np.ndarray) -> tuple[float, float]:
 
 
 def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
-    """One row per rule: the inspection's faults, then ``confirm_votes`` = 0 .. ``max_votes`` after the revisit."""
+    """One row per rule: the inspection's faults, the revisit without confirmation, then every
+    ``confirm_threshold`` x ``confirm_votes`` = 1 .. ``max_votes``."""
     rows = []
     m = localise.match_metrics(ev["dist_fc"], ev["fault_mask"], ev["crack_mask"], ev["gate_m"])
-    rules = [("inspection", None)] + [(f"revisit, confirm_votes={k}", k) for k in range(max_votes + 1)]
-    for name, k in rules:
+    rules = [("inspection", None, None), ("revisit, no confirmation", None, 0)]
+    rules += [(f"revisit, {k} tile(s) > {t}", t, k) for t in THRESHOLDS for k in range(1, max_votes + 1)]
+    for name, t, k in rules:
         if k is not None:
-            mask = localise.confirmed(k, ev["fault_mask"], ev["fault_revisited"], ev["fault_revisit_votes"])
+            votes = np.sum(ev["near_probs"] > (t if t is not None else 2.0), axis=-1)
+            mask = localise.confirmed(k, ev["fault_mask"], ev["fault_revisited"], votes)
             m = localise.match_metrics(ev["dist_fc_refined"], np.asarray(mask), ev["crack_mask"], ev["gate_m"])
         fa, fa_se = _mean_se(m["false_alarms"].astype(float))
         rec, rec_se = _mean_se(m["recall"])
@@ -66,6 +94,7 @@ def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
         rows.append(
             dict(
                 rule=name,
+                confirm_threshold=t,
                 confirm_votes=k,
                 worlds=len(m["false_alarms"]),
                 false_alarms_per_world=fa,
@@ -85,7 +114,7 @@ def main(argv=None):
     ap.add_argument("--worlds", type=int, default=64)
     ap.add_argument("--chunk", type=int, default=16)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--max-votes", type=int, default=4)
+    ap.add_argument("--max-votes", type=int, default=3)
     ap.add_argument("--save", help="store the flights' fault evidence (.npz)")
     ap.add_argument("--load", help="score stored evidence instead of flying")
     a = ap.parse_args(argv)

@@ -95,6 +95,15 @@ def _single_device(leaves) -> jax.Device | None:
     return next(iter(devices)) if len(devices) == 1 else None
 
 
+def lowering_platform(device) -> str:
+    """The platform name ``jax.export`` lowers for on ``device``: a CUDA or ROCm device says ``"gpu"``
+    (``Device.platform``), which export refuses at call time ("exported for 'gpu' but used on 'cuda'")."""
+    if device.platform != "gpu":
+        return device.platform
+    default = export.default_export_platform()
+    return default if default in ("cuda", "rocm") else "cuda"
+
+
 class Program:
     """``jax.jit(fn)`` whose per-signature trace is exported to disk and reused by later processes.
 
@@ -124,7 +133,7 @@ class Program:
         # Host values and arrays on ``device`` make the same program: the signature names the device once.
         sig = (in_tree, (str(device), *(_leaf_signature(x) for x in leaves)))
         if sig not in self._calls:
-            loaded = self._load_or_export(root, sig, in_tree, leaves, device.platform)
+            loaded = self._load_or_export(root, sig, in_tree, leaves, lowering_platform(device))
             if loaded is None:
                 return self._jit(*args)
             self._calls[sig] = loaded

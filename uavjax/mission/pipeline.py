@@ -140,9 +140,16 @@ def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fwei
             p.localise, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
         owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
-        refined, votes = localise.refine(p.localise, f, fm, fw, pts, w, owner)
+        refined = localise.refine(p.localise, f, fm, fw, pts, w, owner)
+        # Confirmation counts the close-up tiles over its own threshold (default: the detection one).
+        lc = p.localise
+        thr = jnp.where(lc.confirm_threshold < 0, lc.threshold, lc.confirm_threshold)
+        pts_c, w_c = localise.detection_points(
+            lc.replace(threshold=thr), p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
+        )
+        votes = localise.near_votes(f, pts_c, w_c, owner, lc.refine_radius_m)
         revisited = jnp.any((c.fault[None, :] == jnp.arange(f.shape[0])[:, None]) & c.mask[None, :], axis=1)
-        return refined, votes, revisited, localise.confirmed(p.localise.confirm_votes, fm, revisited, votes)
+        return refined, votes, revisited, localise.confirmed(lc.confirm_votes, fm, revisited, votes)
 
     return jax.vmap(one)(params, scenes, c2, faults, fmask, fweight)
 

@@ -52,7 +52,10 @@ class LocaliseConfig:
     confirm_votes: float = param(
         0.0,
         lo=0.0,
-        doc="revisit detections within refine_radius_m a revisited fault needs to stay reported (0: all stay)",
+        doc="revisit tiles within refine_radius_m a revisited fault needs to stay reported (0: all stay)",
+    )
+    confirm_threshold: float = param(
+        -1.0, lo=-1.0, hi=1.0, doc="tile crack probability a confirming revisit tile needs; < 0: the threshold"
     )
 
 
@@ -178,22 +181,30 @@ def refine(cfg: LocaliseConfig, faults_w, fault_mask, fault_weight, points_w, we
     moves to the weighted mean of all its detections, inspection and revisit alike;
     otherwise it stays. (Moving to the revisit points alone made the error worse:
     their poses come from one hover, so their estimate errors do not average out.)
-
-    Returns ``(faults_w (F, 3), near_votes (F,))``: the refined faults and how many revisit
-    detections each has within ``refine_radius_m`` (what :func:`confirmed` counts).
     """
     r = cfg.refine_radius_m
 
     def row(args):  # one fault's own near points: (P,) at a time, not a faults x points x 3 array
         i, fault = args
         wm = jnp.where((owner == i) & (jnp.linalg.norm(points_w - fault, axis=-1) <= r), weight, 0.0)
-        return jnp.sum(wm), jnp.sum(wm[:, None] * points_w, 0), jnp.sum(wm > 0)
+        return jnp.sum(wm), jnp.sum(wm[:, None] * points_w, 0)
 
-    tot, near_sum, votes = jax.lax.map(row, (jnp.arange(faults_w.shape[0]), faults_w), batch_size=8)
+    tot, near_sum = jax.lax.map(row, (jnp.arange(faults_w.shape[0]), faults_w), batch_size=8)
     w0 = jnp.where(fault_mask, fault_weight, 0.0)
     pooled = w0[:, None] * faults_w + near_sum
     new = pooled / jnp.maximum(w0 + tot, 1e-12)[:, None]
-    return jnp.where(((tot > 0) & fault_mask)[:, None], new, faults_w), votes.astype(jnp.int32)
+    return jnp.where(((tot > 0) & fault_mask)[:, None], new, faults_w)
+
+
+def near_votes(faults_w, points_w, weight, owner, radius_m):
+    """Revisit detections ``(F,)`` int32 near each fault: points of its own re-imaging captures
+    (``owner``, as :func:`refine`) with weight > 0 within ``radius_m`` of it."""
+
+    def row(args):
+        i, fault = args
+        return jnp.sum((owner == i) & (weight > 0) & (jnp.linalg.norm(points_w - fault, axis=-1) <= radius_m))
+
+    return jax.lax.map(row, (jnp.arange(faults_w.shape[0]), faults_w), batch_size=8).astype(jnp.int32)
 
 
 def confirmed(confirm_votes, fault_mask, revisited, near_votes):

@@ -137,3 +137,14 @@ def test_code_digest_covers_the_package_sources(tmp_path, monkeypatch):
         digests.append(programs.code_digest())
     programs.code_digest.cache_clear()
     assert len(set(digests)) == 3
+
+
+def test_gpu_devices_export_for_their_lowering_platform():
+    """A CUDA device's ``platform`` is "gpu", which an export for it must not name (its call then fails)."""
+    cpu = jax.devices("cpu")[0]
+    assert programs.lowering_platform(cpu) == "cpu"
+
+    class FakeGpu:
+        platform = "gpu"
+
+    assert programs.lowering_platform(FakeGpu()) in ("cuda", "rocm")

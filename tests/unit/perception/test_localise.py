@@ -56,13 +56,13 @@ def test_refine_pools_revisit_with_inspection():
     pts = jnp.array([[0.6, 0.0, 0.0], [0.0, 3.0, 0.0], [5.5, 0.0, 0.0], [0.1, 0.0, 0.0]])
     w = jnp.array([2.0, 1.0, 1.0, 1.0])
     owner = jnp.array([0, 0, 0, 2])
-    out, votes = localise.refine(cfg, faults, fmask, fweight, pts, w, owner)
-    out = np.asarray(out)
+    out = np.asarray(localise.refine(cfg, faults, fmask, fweight, pts, w, owner))
     np.testing.assert_allclose(out[0], [(2 * 0.0 + 2 * 0.6) / 4, 0.0, 0.0], atol=1e-6)
     np.testing.assert_allclose(out[1], [5.0, 0.0, 0.0])
     np.testing.assert_allclose(out[2], [0.0, 0.0, 0.0])
-    # Near revisit detections per fault: the far point and the other fault's points do not count.
-    np.testing.assert_array_equal(np.asarray(votes), [1, 0, 1])
+    # Near revisit detections per fault: the far point, the other fault's points and zero weights do not count.
+    votes = localise.near_votes(faults, pts, w.at[3].set(0.0), owner, cfg.refine_radius_m)
+    np.testing.assert_array_equal(np.asarray(votes), [1, 0, 0])
 
 
 def test_confirmed_drops_revisited_faults_without_close_up_detections():
