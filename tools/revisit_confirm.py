@@ -10,7 +10,7 @@ faults for every ``confirm_threshold`` x ``confirm_votes`` of the grid (votes 0:
 the rule before) on the same flights: false alarms per world and recall after the revisit (mean and
 standard error over the worlds; recall over the worlds with a crack), beside the inspection's own
 figures. Confirmation only filters the faults after both flights, so one run scores every rule.
-Prints a markdown table and one JSON line per rule.
+Prints a markdown table and one JSON line per rule, then the close-up evidence of true and false faults.
 """
 
 from __future__ import annotations
@@ -68,7 +68,19 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
         part["gate_m"] = np.broadcast_to(np.asarray(plan.cfg.localise.gate_m, float), (len(worlds),)).copy()
         parts.append(part)
         print(f"worlds {worlds[0]}-{worlds[-1]} flown", flush=True)
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return {k: _concat_padded([p[k] for p in parts], PAD[k]) for k in parts[0]}
+
+
+# Chunks are sized on their own worlds, so their fault-slot axis (1) can differ: pad it with empty slots.
+PAD = dict(dist_fc=np.inf, dist_fc_refined=np.inf, fault_mask=False, fault_revisited=False, near_probs=-1.0)
+PAD.update(crack_mask=False, gate_m=0.0)
+
+
+def _concat_padded(parts: list[np.ndarray], fill) -> np.ndarray:
+    """Concatenate along worlds, padding every other axis to the largest part's size with ``fill``."""
+    shape = np.max([p.shape for p in parts], axis=0)
+    pads = [[(0, 0)] + [(0, n - m) for n, m in zip(shape[1:], p.shape[1:], strict=True)] for p in parts]
+    return np.concatenate([np.pad(p, w, constant_values=fill) for p, w in zip(parts, pads, strict=True)])
 
 
 def _mean_se(x: np.ndarray) -> tuple[float, float]:
@@ -108,6 +120,39 @@ def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
     return rows
 
 
+def evidence_summary(ev: dict[str, np.ndarray]) -> list[dict]:
+    """The close-up evidence of the revisited faults, split into true faults (matched to a crack after
+    the revisit) and false ones: how many had any close-up tile near them, and the quartiles of their
+    likeliest tile's probability (why a rule keeps or drops them)."""
+    mask, revisited = ev["fault_mask"], ev["fault_revisited"]
+    true = np.zeros(mask.shape, bool)
+    for i in range(len(true)):
+        fi, _, _ = localise.match_pairs(ev["dist_fc_refined"][i], mask[i], ev["crack_mask"][i], ev["gate_m"][i])
+        true[i, fi] = True
+    seen = mask & revisited
+    n_tiles = np.sum(ev["near_probs"] >= 0, axis=-1)
+    top = ev["near_probs"][..., 0]
+    rows = []
+    for name, kind in (("true faults", true), ("false faults", ~true)):
+        sel = seen & kind
+        t, n = top[sel], n_tiles[sel]
+        with_tiles = t[n > 0]
+        q = np.percentile(with_tiles, [25, 50, 75]) if len(with_tiles) else np.full(3, np.nan)
+        rows.append(
+            dict(
+                faults=name,
+                revisited=int(sel.sum()),
+                unrevisited=int((mask & ~revisited & kind).sum()),
+                with_close_up_tiles=int((n > 0).sum()),
+                close_up_tiles_median=float(np.median(n)) if len(n) else float("nan"),
+                top_prob_q25=float(q[0]),
+                top_prob_median=float(q[1]),
+                top_prob_q75=float(q[2]),
+            )
+        )
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("sweep", nargs="?", help="sweep file (default: the built-in default)")
@@ -135,6 +180,17 @@ def main(argv=None):
         )
     for r in rows:
         print(json.dumps(r))
+    print(
+        "| faults | revisited | not revisited | with close-up tiles | close-up tiles (median) "
+        "| likeliest tile's probability: q25 / median / q75 |"
+    )
+    print("|---|---|---|---|---|---|")
+    for r in evidence_summary(ev):
+        print(
+            f"| {r['faults']} | {r['revisited']} | {r['unrevisited']} | {r['with_close_up_tiles']} | "
+            f"{r['close_up_tiles_median']:.0f} | {r['top_prob_q25']:.3f} / {r['top_prob_median']:.3f} / "
+            f"{r['top_prob_q75']:.3f} |"
+        )
 
 
 if __name__ == "__main__":
