@@ -29,7 +29,7 @@ from uavjax.perception import localise
 
 KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited")
 TOP_K = 16  # close-up tiles kept per fault: votes above this are not scored
-THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97)
+THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999)
 
 
 def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults):
