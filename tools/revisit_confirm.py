@@ -5,7 +5,8 @@
 
 Flies the sweep's first ``--worlds`` worlds through the whole mission (both flights) once, keeps each
 fault's revisit evidence (whether a re-imaging capture viewed it, and the crack probabilities of the
-``TOP_K`` likeliest of its close-up tiles within ``localise.refine_radius_m``) and scores the reported
+``TOP_K`` likeliest of its close-up tiles within ``localise.refine_radius_m``, and of all its close-up
+tiles on a wall: ``confirm_radius_m`` = ``VIEW_RADIUS_M``) and scores the reported
 faults for every ``confirm_threshold`` x ``confirm_votes`` of the grid (votes 0: every fault stays,
 the rule before) on the same flights: false alarms per world and recall after the revisit (mean and
 standard error over the worlds; recall over the worlds with a crack), beside the inspection's own
@@ -30,10 +31,12 @@ from uavjax.perception import localise
 KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited")
 TOP_K = 16  # close-up tiles kept per fault: votes above this are not scored
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999)
+VIEW_RADIUS_M = 1e3  # a confirm_radius_m that takes every close-up tile on a wall
 
 
-def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults):
-    """``(W, F, TOP_K)`` crack probabilities of each fault's close-up tiles within ``refine_radius_m``
+def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults, radius_m=None):
+    """``(W, F, TOP_K)`` crack probabilities of each fault's close-up tiles within ``radius_m``
+    (default ``refine_radius_m``)
     (its own re-imaging captures, tiles on a wall), likeliest first, -1 past the last."""
     centers, _ = hooks.tile_centers(cfg, tile_px)
 
@@ -42,7 +45,8 @@ def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults):
         pts, w = localise.detection_points(lc, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers)
         owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
         own = owner[None, :] == jnp.arange(f.shape[0])[:, None]
-        near = own & (w[None] > 0) & (jnp.linalg.norm(pts[None] - f[:, None], axis=-1) <= lc.refine_radius_m)
+        r = lc.refine_radius_m if radius_m is None else radius_m
+        near = own & (w[None] > 0) & (jnp.linalg.norm(pts[None] - f[:, None], axis=-1) <= r)
         return jax.lax.top_k(jnp.where(near, w[None], -1.0), TOP_K)[0]
 
     return jax.jit(jax.vmap(one))(params, scenes, caps2, faults)
@@ -61,9 +65,9 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
         _, tr, scenes = runner.fly_worlds(plan, worlds, chunk, devices, True, mission.run_with_traces, sp)
         part = {k: np.asarray(getattr(tr, k)) for k in KEEP}
         params = mission.resolve(sweepfile.world_inputs(plan, worlds, sp)[0])
-        part["near_probs"] = np.asarray(
-            near_tile_probs(plan.cfg, mission.tile_px, params, tr.scenes, tr.caps2, tr.faults)
-        )
+        for key, r in (("near_probs", None), ("view_probs", VIEW_RADIUS_M)):
+            probs = near_tile_probs(plan.cfg, mission.tile_px, params, tr.scenes, tr.caps2, tr.faults, r)
+            part[key] = np.asarray(probs)
         part["crack_mask"] = np.asarray(scenes.crack_mask)
         part["gate_m"] = np.broadcast_to(np.asarray(plan.cfg.localise.gate_m, float), (len(worlds),)).copy()
         parts.append(part)
@@ -73,6 +77,7 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
 
 # Chunks are sized on their own worlds, so their fault-slot axis (1) can differ: pad it with empty slots.
 PAD = dict(dist_fc=np.inf, dist_fc_refined=np.inf, fault_mask=False, fault_revisited=False, near_probs=-1.0)
+PAD.update(view_probs=-1.0)
 PAD.update(crack_mask=False, gate_m=0.0)
 
 
@@ -90,14 +95,18 @@ def _mean_se(x: np.ndarray) -> tuple[float, float]:
 
 def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
     """One row per rule: the inspection's faults, the revisit without confirmation, then every
-    ``confirm_threshold`` x ``confirm_votes`` = 1 .. ``max_votes``."""
+    ``confirm_threshold`` x ``confirm_votes`` = 1 .. ``max_votes``, counting the close-up tiles within
+    ``refine_radius_m`` ("near") and, where stored, every close-up tile on a wall ("view")."""
     rows = []
     m = localise.match_metrics(ev["dist_fc"], ev["fault_mask"], ev["crack_mask"], ev["gate_m"])
-    rules = [("inspection", None, None), ("revisit, no confirmation", None, 0)]
-    rules += [(f"revisit, {k} tile(s) > {t}", t, k) for t in THRESHOLDS for k in range(1, max_votes + 1)]
-    for name, t, k in rules:
-        if k is not None:
-            votes = np.sum(ev["near_probs"] > (t if t is not None else 2.0), axis=-1)
+    rules = [("inspection", None, None, None), ("revisit, no confirmation", None, 0, "near_probs")]
+    for scope, key in (("near", "near_probs"), ("view", "view_probs")):
+        if key in ev:
+            ks = range(1, max_votes + 1)
+            rules += [(f"revisit, {k} tile(s) > {t}, {scope}", t, k, key) for t in THRESHOLDS for k in ks]
+    for name, t, k, key in rules:
+        if key is not None:
+            votes = np.sum(ev[key] > (t if t is not None else 2.0), axis=-1)
             mask = localise.confirmed(k, ev["fault_mask"], ev["fault_revisited"], votes)
             m = localise.match_metrics(ev["dist_fc_refined"], np.asarray(mask), ev["crack_mask"], ev["gate_m"])
         fa, fa_se = _mean_se(m["false_alarms"].astype(float))
@@ -108,6 +117,7 @@ def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
                 rule=name,
                 confirm_threshold=t,
                 confirm_votes=k,
+                confirm_radius_m=VIEW_RADIUS_M if key == "view_probs" else None,
                 worlds=len(m["false_alarms"]),
                 false_alarms_per_world=fa,
                 false_alarms_se=fa_se,

@@ -147,7 +147,7 @@ def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fwei
         pts_c, w_c = localise.detection_points(
             lc.replace(threshold=thr), p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
-        votes = localise.near_votes(f, pts_c, w_c, owner, lc.refine_radius_m)
+        votes = localise.near_votes(f, pts_c, w_c, owner, localise.confirm_radius(lc))
         revisited = jnp.any((c.fault[None, :] == jnp.arange(f.shape[0])[:, None]) & c.mask[None, :], axis=1)
         return refined, votes, revisited, localise.confirmed(lc.confirm_votes, fm, revisited, votes)
 

@@ -52,10 +52,15 @@ class LocaliseConfig:
     confirm_votes: float = param(
         0.0,
         lo=0.0,
-        doc="revisit tiles within refine_radius_m a revisited fault needs to stay reported (0: all stay)",
+        doc="revisit tiles within confirm_radius_m a revisited fault needs to stay reported (0: all stay)",
     )
     confirm_threshold: float = param(
         -1.0, lo=-1.0, hi=1.0, doc="tile crack probability a confirming revisit tile needs; < 0: the threshold"
+    )
+    # The close-up's pose estimate can be off by more than refine_radius_m (its detections then land
+    # away from the fault), so confirmation may look wider than refinement does.
+    confirm_radius_m: float = param(
+        -1.0, lo=-1.0, doc="revisit tiles this close to a fault confirm it, m; < 0: refine_radius_m"
     )
 
 
@@ -205,6 +210,12 @@ def near_votes(faults_w, points_w, weight, owner, radius_m):
         return jnp.sum((owner == i) & (weight > 0) & (jnp.linalg.norm(points_w - fault, axis=-1) <= radius_m))
 
     return jax.lax.map(row, (jnp.arange(faults_w.shape[0]), faults_w), batch_size=8).astype(jnp.int32)
+
+
+def confirm_radius(cfg: LocaliseConfig):
+    """The radius (m) within which revisit tiles confirm a fault: ``confirm_radius_m``, or
+    ``refine_radius_m`` where that is < 0 (scalars or per-world arrays)."""
+    return jnp.where(jnp.asarray(cfg.confirm_radius_m) < 0, cfg.refine_radius_m, cfg.confirm_radius_m)
 
 
 def confirmed(confirm_votes, fault_mask, revisited, near_votes):

@@ -80,6 +80,18 @@ def test_confirmed_drops_revisited_faults_without_close_up_detections():
     )
 
 
+def test_confirm_radius_defaults_to_the_refine_radius():
+    cfg = localise.LocaliseConfig(refine_radius_m=1.0)
+    assert float(localise.confirm_radius(cfg)) == 1.0
+    assert float(localise.confirm_radius(cfg.replace(confirm_radius_m=50.0))) == 50.0
+    # A wider radius counts a revisit tile that the refine radius leaves out.
+    faults = jnp.array([[0.0, 0.0, 0.0]])
+    pts, w, owner = jnp.array([[3.0, 0.0, 0.0]]), jnp.array([0.99]), jnp.array([0])
+    per_world = cfg.replace(confirm_radius_m=jnp.array([-1.0, 5.0]))
+    got = [int(localise.near_votes(faults, pts, w, owner, r)[0]) for r in localise.confirm_radius(per_world)]
+    assert got == [0, 1]
+
+
 @pytest.mark.parametrize("m", localise.METHODS)
 def test_other_method(m):
     o = localise.other_method(m)
