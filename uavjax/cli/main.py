@@ -42,7 +42,9 @@ def enable_compile_cache() -> Path | None:
     cache = compile_cache_dir()
     if cache is not None:
         jax.config.update("jax_compilation_cache_dir", str(cache))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+        # Every program, however small: a warm run otherwise recompiles ~150 small ones (eager ops,
+        # helpers jitted outside the stages), seconds in all on a 2-core CPU.
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return cache
 
 

@@ -105,7 +105,9 @@ def load_model(path: str | Path | None = None) -> CrackCNN:
     with np.load(path) as z:
         data = {k: z[k] for k in z.files}
     meta = json.loads(bytes(data.pop("__meta__")).decode())
-    model = CrackCNN(meta["tile_px"], tuple(meta["widths"]), meta["hidden"], rngs=nnx.Rngs(0))
+    # Built abstractly: a random init would compile one truncated-normal program per weight shape
+    # (~3 s of a warm run on a 2-core CPU) only to be overwritten.
+    model = nnx.eval_shape(lambda: CrackCNN(meta["tile_px"], tuple(meta["widths"]), meta["hidden"], rngs=nnx.Rngs(0)))
     flat = nnx.to_flat_state(nnx.state(model, nnx.Param))
     for key, var in flat:
         name = "/".join(str(k) for k in key)
@@ -114,6 +116,8 @@ def load_model(path: str | Path | None = None) -> CrackCNN:
         if data[name].shape != _var_value(var).shape:
             raise ValueError(f"{path}: {name!r} has shape {data[name].shape}, expected {_var_value(var).shape}")
         var.set_value(jnp.asarray(data[name]))
+    if any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(nnx.state(model))):
+        raise ValueError(f"{path}: the model has state that the weights file does not hold")
     model.meta_json = json.dumps(meta)
     return model
 
