@@ -96,7 +96,7 @@ def test_facade_map_data_and_png(tmp_path):
     _check_png(facademap.write_facade_map(tmp_path / "maps" / "world0.png", fm))
 
 
-def test_facade_map_for_world(tmp_path):
+def test_facade_map_for_world(tmp_path, monkeypatch):
     """From a batched mission output on the host (only the fields the map reads), world 1 of 2."""
     scn, pos, yaw, faults, fault_mask = _world()
     cfg = settings.Config()
@@ -114,8 +114,15 @@ def test_facade_map_for_world(tmp_path):
         faults=stack(faults, faults),
         fault_mask=stack(fault_mask, fault_mask),
         faults_refined=stack(faults, faults + [0.0, 0.0, 0.5]),
+        # After the revisit world 0 no longer reports its first fault (confirmation dropped it).
+        fault_mask_revisit=stack(fault_mask & (np.arange(len(fault_mask)) != 0), fault_mask),
     )
+    drawn = []
+    draw = facademap.facade_map
+    monkeypatch.setattr(facademap, "facade_map", lambda *a: drawn.append(np.asarray(a[-1])) or draw(*a))
     path = facademap.facade_map_for_world(tmp_path / "w1.png", cfg, params, out, 0)
     _check_png(path)
+    # The refined faults are drawn with the after-revisit mask.
+    np.testing.assert_array_equal(drawn[0], out.fault_mask_revisit[0])
     path = facademap.facade_map_for_world(tmp_path / "w1.png", cfg, params, out, 1)  # no captures: all grey
     _check_png(path, min_h=150)
