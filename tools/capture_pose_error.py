@@ -22,18 +22,24 @@ from uavjax.experiments import runner, sweepfile
 from uavjax.mission import pipeline
 
 
-def capture_errors(caps) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``(err_w (W, N, 3) m, t_s (W, N), mask (W, N))`` of a flight's capture buffers."""
+def world_captures(caps) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Each world's used capture slots of a flight, in time order: ``(t_s (N,), err_w (N, 3) m)``
+    (estimate minus truth)."""
     mask = np.asarray(caps.mask, bool)
     err = np.asarray(caps.est_pos_w) - np.asarray(caps.true_pos_w)
-    return err, np.asarray(caps.t_s), mask
+    t_s = np.asarray(caps.t_s)
+    out = []
+    for i in range(len(mask)):
+        order = np.argsort(t_s[i][mask[i]])
+        out.append((t_s[i][mask[i]][order], err[i][mask[i]][order]))
+    return out
 
 
-def summary(err: np.ndarray, mask: np.ndarray) -> dict:
-    """Horizontal error statistics (m) over the used capture slots."""
-    h = np.linalg.norm(err[..., :2], axis=-1)
-    used = h[mask]
-    per_world = [float(np.median(h[i, mask[i]])) if mask[i].any() else None for i in range(len(h))]
+def summary(worlds: list[tuple[np.ndarray, np.ndarray]]) -> dict:
+    """Horizontal error statistics (m) over every world's captures, and each world's median."""
+    h = [np.linalg.norm(e[:, :2], axis=-1) for _, e in worlds]
+    per_world = [float(np.median(x)) if x.size else None for x in h]
+    used = np.concatenate(h)
     if used.size == 0:
         return dict(captures=0, per_world_median_m=per_world)
     return dict(
@@ -62,26 +68,18 @@ def main(argv=None):
     for start in range(0, a.worlds, a.chunk):
         worlds = np.arange(start, min(start + a.chunk, a.worlds))
         _, tr, _ = runner.fly_worlds(plan, worlds, a.chunk, devices, True, mission.run_with_traces, sp)
-        flights["inspection"].append(capture_errors(tr.caps1))
+        flights["inspection"] += world_captures(tr.caps1)
         if tr.caps2 is not None:
-            flights["visits"].append(capture_errors(tr.caps2))
-    for name, parts in flights.items():
-        if not parts:
+            flights["visits"] += world_captures(tr.caps2)
+    for name, worlds in flights.items():
+        if not worlds:
             continue
-        # Chunks can hold different capture-slot counts: score each chunk's slots, then join the worlds.
-        err = [p[0] for p in parts]
-        mask = [p[2] for p in parts]
-        n = max(m.shape[1] for m in mask)
-        err = np.concatenate([np.pad(e, ((0, 0), (0, n - e.shape[1]), (0, 0))) for e in err])
-        t_s = np.concatenate([np.pad(p[1], ((0, 0), (0, n - p[1].shape[1]))) for p in parts])
-        mask = np.concatenate([np.pad(m, ((0, 0), (0, n - m.shape[1]))) for m in mask])
-        print(json.dumps(dict(flight=name, **summary(err, mask))))
-        if a.world is not None and a.world < len(mask):
-            m = mask[a.world]
-            order = np.argsort(t_s[a.world][m])
+        print(json.dumps(dict(flight=name, **summary(worlds))))
+        if a.world is not None and a.world < len(worlds):
+            t_s, err = worlds[a.world]
             rows = [
                 dict(t_s=round(float(t), 1), err_x_m=round(float(e[0]), 3), err_y_m=round(float(e[1]), 3))
-                for t, e in zip(t_s[a.world][m][order], err[a.world][m][order], strict=True)
+                for t, e in zip(t_s, err, strict=True)
             ]
             print(json.dumps(dict(flight=name, world=a.world, captures=rows)))
 

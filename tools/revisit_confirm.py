@@ -32,12 +32,15 @@ KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited")
 TOP_K = 16  # close-up tiles kept per fault: votes above this are not scored
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999)
 VIEW_RADIUS_M = 1e3  # a confirm_radius_m that takes every close-up tile on a wall
+# Chunks are sized on their own worlds, so their fault-slot axis (1) can differ: padded with empty slots.
+PAD = dict(dist_fc=np.inf, dist_fc_refined=np.inf, fault_mask=False, fault_revisited=False)
+PAD.update(near_probs=-1.0, view_probs=-1.0, crack_mask=False, gate_m=0.0)
 
 
 def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults, radius_m=None):
-    """``(W, F, TOP_K)`` crack probabilities of each fault's close-up tiles within ``radius_m``
-    (default ``refine_radius_m``)
-    (its own re-imaging captures, tiles on a wall), likeliest first, -1 past the last."""
+    """``(W, F, TOP_K)`` crack probabilities of each fault's close-up tiles (its own re-imaging
+    captures, tiles on a wall) within ``radius_m`` (default ``refine_radius_m``), likeliest first, -1
+    past the last."""
     centers, _ = hooks.tile_centers(cfg, tile_px)
 
     def one(p, scene, c, f):
@@ -75,12 +78,6 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
     return {k: _concat_padded([p[k] for p in parts], PAD[k]) for k in parts[0]}
 
 
-# Chunks are sized on their own worlds, so their fault-slot axis (1) can differ: pad it with empty slots.
-PAD = dict(dist_fc=np.inf, dist_fc_refined=np.inf, fault_mask=False, fault_revisited=False, near_probs=-1.0)
-PAD.update(view_probs=-1.0)
-PAD.update(crack_mask=False, gate_m=0.0)
-
-
 def _concat_padded(parts: list[np.ndarray], fill) -> np.ndarray:
     """Concatenate along worlds, padding every other axis to the largest part's size with ``fill``."""
     shape = np.max([p.shape for p in parts], axis=0)
@@ -99,16 +96,18 @@ def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
     ``refine_radius_m`` ("near") and, where stored, every close-up tile on a wall ("view")."""
     rows = []
     m = localise.match_metrics(ev["dist_fc"], ev["fault_mask"], ev["crack_mask"], ev["gate_m"])
-    rules = [("inspection", None, None, None), ("revisit, no confirmation", None, 0, "near_probs")]
+    rules = [("inspection", None, None, None), ("revisit, no confirmation", None, 0, None)]
     for scope, key in (("near", "near_probs"), ("view", "view_probs")):
         if key in ev:
             ks = range(1, max_votes + 1)
             rules += [(f"revisit, {k} tile(s) > {t}, {scope}", t, k, key) for t in THRESHOLDS for k in ks]
     for name, t, k, key in rules:
-        if key is not None:
-            votes = np.sum(ev[key] > (t if t is not None else 2.0), axis=-1)
-            mask = localise.confirmed(k, ev["fault_mask"], ev["fault_revisited"], votes)
-            m = localise.match_metrics(ev["dist_fc_refined"], np.asarray(mask), ev["crack_mask"], ev["gate_m"])
+        if k is not None:  # after the revisit: the refined faults, those without confirmation left out
+            mask = ev["fault_mask"]
+            if key is not None:
+                votes = np.sum(ev[key] > t, axis=-1)
+                mask = np.asarray(localise.confirmed(k, mask, ev["fault_revisited"], votes))
+            m = localise.match_metrics(ev["dist_fc_refined"], mask, ev["crack_mask"], ev["gate_m"])
         fa, fa_se = _mean_se(m["false_alarms"].astype(float))
         rec, rec_se = _mean_se(m["recall"])
         med = float(np.nanmedian(np.where(np.isfinite(m["loc_err_median_m"]), m["loc_err_median_m"], np.nan)))

@@ -136,18 +136,18 @@ def _refine(cfg, tile_px: int, params, scenes, c2: Captures, faults, fmask, fwei
     centers, _ = tile_centers(cfg, tile_px)
 
     def one(p, scene, c, f, fm, fw):
-        pts, w = localise.detection_points(
-            p.localise, p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
-        )
-        owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
-        refined = localise.refine(p.localise, f, fm, fw, pts, w, owner)
-        # Confirmation counts the close-up tiles over its own threshold (default: the detection one).
         lc = p.localise
-        thr = jnp.where(lc.confirm_threshold < 0, lc.threshold, lc.confirm_threshold)
-        pts_c, w_c = localise.detection_points(
-            lc.replace(threshold=thr), p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
+        # Every tile's point once (threshold -1: weight = its probability where it has a point); the
+        # refinement and the confirmation then keep the tiles over their own thresholds.
+        pts, w_all = localise.detection_points(
+            lc.replace(threshold=jnp.asarray(-1.0)), p.camera, scene, c.probs, c.est_pos_w, c.est_quat, c.mask, centers
         )
-        votes = localise.near_votes(f, pts_c, w_c, owner, localise.confirm_radius(lc))
+        over = lambda thr: jnp.where(w_all > thr, w_all, 0.0)  # noqa: E731
+        owner = jnp.repeat(jnp.where(c.mask, c.fault, -1), c.probs.shape[1])
+        refined = localise.refine(lc, f, fm, fw, pts, over(lc.threshold), owner)
+        # Confirmation counts the close-up tiles over its own threshold (default: the detection one).
+        thr = jnp.where(lc.confirm_threshold < 0, lc.threshold, lc.confirm_threshold)
+        votes = localise.near_votes(f, pts, over(thr), owner, localise.confirm_radius(lc))
         revisited = jnp.any((c.fault[None, :] == jnp.arange(f.shape[0])[:, None]) & c.mask[None, :], axis=1)
         return refined, votes, revisited, localise.confirmed(lc.confirm_votes, fm, revisited, votes)
 
