@@ -165,7 +165,9 @@ def test_recording_and_image_log_show_what_the_drone_saw_and_believed(default_ru
         assert len(rows) == len(list(log_dir.glob("*.png"))) == n_caps
         assert (rows["prob_repro_err"] < 1e-4).all(), rows["prob_repro_err"].max()
 
-    # Re-render two captures of the last world from the CSV alone.
+    # Re-render two captures of the last world from the CSV alone: the flight kept these frames (the
+    # default is small enough), so this is also the check that a kept frame, its crack coverage and
+    # its tile probabilities are what rendering the pose again gives.
     params, scenes, keys = runner.world_inputs(plan, np.array([w]))
     flown = jax.device_get(pipeline.Mission(cfg).flown_scenes(params, scenes, keys))
     renderer = imagelog.Renderer(cfg)
@@ -173,6 +175,9 @@ def test_recording_and_image_log_show_what_the_drone_saw_and_believed(default_ru
     for _, r in rows.iloc[[0, -1]].iterrows():
         pose = [np.float32(r[f"true_{a}"]) for a in ("x", "y", "z", "qw", "qx", "qy", "qz")]
         vel = [np.float32(r[f"true_v{a}"]) for a in "xyz"]
-        img = renderer.render_pose(p_w, s_w, pose[:3], pose[3:], vel, imagelog.parse_key(r["noise_key"]))
+        img, cov, probs = renderer.see_pose(p_w, s_w, pose[:3], pose[3:], vel, imagelog.parse_key(r["noise_key"]))
         png = cv2.imread(str(log_dir / r["image"]), cv2.IMREAD_UNCHANGED)
         np.testing.assert_array_equal(imagelog.to_png_u8(img), png)
+        assert float(probs.max()) == pytest.approx(r["crack_prob"], abs=1e-4)
+        assert float(cov.mean()) == pytest.approx(r["crack_frac"], rel=1e-4, abs=1e-9)
+        assert int(cov.max() > 0) == r["crack_in_view"]

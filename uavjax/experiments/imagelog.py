@@ -1,10 +1,11 @@
 """The paper's image log: every capture's frame, the pose it was taken at, and what the CNN said.
 
 The flight keeps each capture's tile probabilities, TRUE pose and velocity, believed pose and
-sensor-noise key, not its pixels (a frame per capture per world would dwarf the batch). For
-the few worlds a user looks at, :meth:`Renderer.frames` renders the frames again from those
-(the renderer is a pure function of scene, pose, velocity and key) and classifies them again;
-``prob_repro_err`` says how closely that reproduces the probabilities of the flight.
+sensor-noise key, and its pixels only where asked (``Mission(frames=True)``: a frame per capture
+per world would dwarf a large batch). For the few worlds a user looks at, :meth:`Renderer.frames`
+takes the kept frames, or renders them again from the poses (the renderer is a pure function of
+scene, pose, velocity and key) and classifies them again; ``prob_repro_err`` says how closely that
+reproduces the probabilities of the flight (0 for kept frames: nothing was re-done).
 
 :func:`write_image_log` writes one PNG per capture and ``captures.csv``:
 
@@ -86,24 +87,44 @@ class Renderer:
         ]
         return tuple(np.concatenate([np.asarray(o[j]) for o in outs])[:n] for j in range(3))
 
-    def render_pose(self, params_w, scene_w, pos_w, quat_wxyz, vel_w, key_data) -> np.ndarray:
-        """One frame ``(H, W)`` float32 at a TRUE pose (3,), (4,), velocity (3,) and noise key data (a CSV row's)."""
+    def see_pose(self, params_w, scene_w, pos_w, quat_wxyz, vel_w, key_data):
+        """One capture at a TRUE pose (3,), (4,), velocity (3,) and noise key data (a CSV row's):
+        ``(image (H, W) float32, crack_cov (H, W), probs (T,))``."""
         one = lambda a, dt: np.asarray([a], dt)  # noqa: E731
         args = (one(pos_w, np.float32), one(quat_wxyz, np.float32), one(vel_w, np.float32), one(key_data, np.uint32))
-        return self._render(params_w, scene_w, *args)[0][0]
+        return tuple(x[0] for x in self._render(params_w, scene_w, *args))
+
+    def render_pose(self, params_w, scene_w, pos_w, quat_wxyz, vel_w, key_data) -> np.ndarray:
+        """One frame ``(H, W)`` float32 at a TRUE pose (:meth:`see_pose`'s image)."""
+        return self.see_pose(params_w, scene_w, pos_w, quat_wxyz, vel_w, key_data)[0]
 
     def frames(self, params_w, caps_w: Captures) -> dict[str, np.ndarray]:
         """Frames of one world's used capture slots (host arrays of that world, as :func:`world_of` gives).
 
         Returns ``slots (N,)`` (buffer indices), ``image (N, H, W)`` float32 in [0, 1],
-        ``crack_cov (N, H, W)``, ``probs (N, T)`` re-classified, ``probs_flight (N, T)``.
+        ``crack_cov (N, H, W)``, ``probs (N, T)`` re-classified, ``probs_flight (N, T)``; and
+        ``crack_frac (N,)``, the crack's area fraction of each frame.
+        A buffer that kept its frames (:attr:`Captures.image_u8`) gives them as the flight saw them
+        (``image`` its 8-bit pixels, ``crack_cov`` the covered pixels as 0 / 1, ``probs`` the flight's)
+        without rendering.
         """
         slots = np.nonzero(np.asarray(caps_w.mask))[0]
+        if caps_w.image_u8 is not None:
+            probs = np.asarray(caps_w.probs)[slots]
+            return dict(
+                slots=slots,
+                image=np.asarray(caps_w.image_u8)[slots],
+                crack_cov=np.asarray(caps_w.crack_px)[slots].astype(np.float32),
+                probs=probs,
+                probs_flight=probs,
+                crack_frac=np.asarray(caps_w.crack_frac)[slots],
+            )
         if len(slots) == 0:
             h, wd = self.cfg.camera.height_px, self.cfg.camera.width_px
             t = np.asarray(caps_w.probs).shape[-1]
             e = np.zeros((0, h, wd), np.float32)
-            return dict(slots=slots, image=e, crack_cov=e, probs=np.zeros((0, t)), probs_flight=np.zeros((0, t)))
+            p = np.zeros((0, t))
+            return dict(slots=slots, image=e, crack_cov=e, probs=p, probs_flight=p, crack_frac=np.zeros(0))
         take = lambda a: np.asarray(a)[slots]  # noqa: E731
         img, cov, probs = self._render(
             params_w,
@@ -113,11 +134,17 @@ class Renderer:
             take(caps_w.true_vel_w),
             take(caps_w.render_key),
         )
-        return dict(slots=slots, image=img, crack_cov=cov, probs=probs, probs_flight=np.asarray(caps_w.probs)[slots])
+        probs_flight = np.asarray(caps_w.probs)[slots]
+        crack_frac = np.mean(cov, axis=(1, 2))
+        return dict(
+            slots=slots, image=img, crack_cov=cov, probs=probs, probs_flight=probs_flight, crack_frac=crack_frac
+        )
 
 
 def to_png_u8(image: np.ndarray) -> np.ndarray:
-    """A [0, 1] grey frame as 8-bit pixels (what the PNG holds)."""
+    """A [0, 1] grey frame as 8-bit pixels (what the PNG holds); 8-bit pixels (a kept frame) as they are."""
+    if np.asarray(image).dtype == np.uint8:
+        return np.asarray(image)
     return np.clip(np.rint(np.asarray(image, np.float32) * 255.0), 0, 255).astype(np.uint8)
 
 
@@ -150,7 +177,7 @@ def capture_rows(cfg, params_w, out: MissionOutput, w: int, renderer: Renderer) 
                 crack_prob=f"{float(probs.max()):.6f}",
                 crack_verdict=int(probs.max() > thr),
                 tiles_over=int(np.sum(probs > thr)),
-                crack_frac=f"{float(cov.mean()):.6g}",
+                crack_frac=f"{float(fr['crack_frac'][j]):.6g}",
                 crack_in_view=int(cov.max() > 0),
                 prob_repro_err=f"{float(np.max(np.abs(probs - fr['probs_flight'][j]))):.3g}",
             )

@@ -536,7 +536,9 @@ def run_sweep(
     keep_traces = recording and plan.n_worlds <= RECORD_REUSE_MAX and (fn is None) == (traces_fn is None)
     own_mission = fn is None and traces_fn is None
     if own_mission:
-        mission = pipeline.Mission(plan.cfg, detail=keep_traces)
+        # Fewer still keep their frames too, so the recording renders nothing again.
+        frames = keep_traces and plan.n_worlds * pipeline.frame_bytes(plan.cfg) <= FRAMES_REUSE_MAX_BYTES
+        mission = pipeline.Mission(plan.cfg, detail=keep_traces, frames=frames)
         fn, traces_fn = mission.run, mission.run_with_traces
     sp = _setting_params(plan)
     mine = [k for k in range(n_chunks) if k % n_proc == pid]
@@ -640,6 +642,8 @@ def _concat(trees: list):
 
 
 RECORD_REUSE_MAX = 64  # sweeps up to this size keep every world's traces for the recording
+# ... and their frames too where all of them fit in this (the built-in default's: 2 x 113 MB)
+FRAMES_REUSE_MAX_BYTES = 512 << 20
 
 
 def _record(

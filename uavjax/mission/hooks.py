@@ -115,12 +115,13 @@ def believed_pos_w(s: SimState) -> jax.Array:
     return s.est.nav_pos_w if s.est is not None else s.data.qpos[0:3]
 
 
-def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
+def make_hooks(cfg, model: network.CrackCNN | None, frames: bool = False) -> Hooks:
     """Loop hooks: estimator (nav) and camera captures (slow), along the laps or at fault viewpoints.
 
     ``model`` is the CNN for ``mission.classifier = "cnn"`` (None for ``"truth_mask"``). Whether a
     rollout is the inspection or the revisit is a runtime flag of the capture buffer
-    (``Captures.revisit``), so both phases share one compiled loop.
+    (``Captures.revisit``), so both phases share one compiled loop. ``frames``: each capture's frame
+    and true crack pixels go into the buffer's frame slots too (:func:`uavjax.mission.types.with_frames`).
     """
     mc: MissionConfig = cfg.mission
     dt_c = 1.0 / cfg.sim.ctrl_hz
@@ -157,7 +158,12 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
     see = make_detector(cfg, model)
 
     def detect(params, scene, pos_w, quat, vel_w, key):
-        return see(params, scene, pos_w, quat, vel_w, key)[2]
+        image, crack_cov, probs = see(params, scene, pos_w, quat, vel_w, key)
+        if not frames:
+            return probs
+        # The PNG's 8-bit pixels (imagelog.to_png_u8), so a kept frame is the file a re-render writes.
+        image_u8 = jnp.clip(jnp.rint(image * 255.0), 0, 255).astype(jnp.uint8)
+        return probs, image_u8, crack_cov > 0, jnp.mean(crack_cov)
 
     def due_now(params, s: SimState, wps: Waypoints):
         """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""
@@ -181,9 +187,11 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         key = jax.random.fold_in(s.est.key if s.est is not None else jax.random.key(0), s.tick)
         return due, fault, key
 
-    def store(s: SimState, due, fault, probs, key):
-        """One world's capture buffer with this tick's capture (where ``due`` and a slot is free)."""
+    def store(s: SimState, due, fault, seen, key):
+        """One world's capture buffer with this tick's capture (where ``due`` and a slot is free);
+        ``seen``: what ``detect`` returned (the tile probabilities, and the frame when kept)."""
         c: Captures = s.aux
+        probs, image_u8, crack_px, crack_frac = seen if frames else (seen, None, None, None)
         d = s.data
         pos = d.qpos[0:3]
         # The pose the drone believes (the estimate; the truth under the truth switch).
@@ -210,6 +218,9 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
             last_t_s=jnp.where(due, s.t_s, c.last_t_s),
             last_pos_w=jnp.where(due, est_pos, c.last_pos_w),
         )
+        if frames:
+            c = c.replace(image_u8=put(c.image_u8, image_u8), crack_px=put(c.crack_px, crack_px))
+            c = c.replace(crack_frac=put(c.crack_frac, crack_frac))
         return s.replace(aux=c)
 
     def slow(params, mx, s: SimState, wps: Waypoints, mx_axes=None):
@@ -217,8 +228,8 @@ def make_hooks(cfg, model: network.CrackCNN | None) -> Hooks:
         due, fault, key = jax.vmap(due_now)(params, s, wps)
         d = s.data
         args = (params, s.aux.scene, d.qpos[:, 0:3], d.qpos[:, 3:7], d.qvel[:, 0:3], key)
-        probs = detect_due(detect, args, due, s.aux.probs.shape[-1], mc.render_bucket)
-        return jax.vmap(store)(s, due, fault, probs, key)
+        seen = detect_due(detect, args, due, mc.render_bucket)
+        return jax.vmap(store)(s, due, fault, seen, key)
 
     def probe(params, s: SimState) -> dict:
         """What a detailed record keeps of the estimator and the scanner at a record tick (one world)."""
@@ -264,8 +275,9 @@ def bucket_size(n_worlds: int, bucket: int = 0) -> int:
     return 1 if jax.default_backend() == "cpu" else min(64, n_worlds)
 
 
-def detect_due(detect, args, due, n_tiles: int, bucket: int = 0):
-    """Tile probabilities ``(W, n_tiles)`` of ``detect(*world_args)`` for the worlds where ``due`` (W,).
+def detect_due(detect, args, due, bucket: int = 0):
+    """``detect(*world_args)`` batched ``(W, ...)`` (e.g. tile probabilities ``(W, T)``) for the worlds
+    where ``due`` (W,).
 
     The due worlds are gathered into buckets of :func:`bucket_size` worlds and only as many buckets
     run as there are due worlds (the rows of the others are zeros or left-overs: never read). A
@@ -277,17 +289,19 @@ def detect_due(detect, args, due, n_tiles: int, bucket: int = 0):
     order = jnp.argsort(~due, stable=True).astype(jnp.int32)  # due worlds first
     order = jnp.concatenate([order, jnp.full(n_pad - w, w, jnp.int32)])  # padding: dropped on write
 
-    def one_bucket(j, probs):
+    def one_bucket(j, outs):
         idx = jax.lax.dynamic_slice_in_dim(order, j * b, b)
         sub = jax.tree_util.tree_map(lambda a: a[jnp.minimum(idx, w - 1)], args)
         if b == 1:
-            p = detect(*jax.tree_util.tree_map(lambda a: a[0], sub))[None]
+            got = jax.tree_util.tree_map(lambda x: x[None], detect(*jax.tree_util.tree_map(lambda a: a[0], sub)))
         else:
-            p = jax.vmap(detect)(*sub)
-        return probs.at[idx].set(p, mode="drop")
+            got = jax.vmap(detect)(*sub)
+        return jax.tree_util.tree_map(lambda o, g: o.at[idx].set(g, mode="drop"), outs, got)
 
+    one = jax.eval_shape(detect, *jax.tree_util.tree_map(lambda a: a[0], args))
+    outs0 = jax.tree_util.tree_map(lambda x: jnp.zeros((w,) + x.shape, x.dtype), one)
     n_buckets = (jnp.sum(due.astype(jnp.int32)) + b - 1) // b
-    return jax.lax.fori_loop(0, n_buckets, one_bucket, jnp.zeros((w, n_tiles), jnp.float32))
+    return jax.lax.fori_loop(0, n_buckets, one_bucket, outs0)
 
 
 def load_classifier(cfg) -> network.CrackCNN | None:

@@ -40,7 +40,7 @@ from uavjax.mission.hooks import (
     to_waypoints,
 )
 from uavjax.mission.metrics import metrics_table
-from uavjax.mission.types import Captures, MissionOutput, empty_captures
+from uavjax.mission.types import Captures, MissionOutput, empty_captures, with_frames, without_frames
 from uavjax.perception import localise
 from uavjax.sensing import lidar
 from uavjax.sim import loop
@@ -212,6 +212,13 @@ def _on_host(fn, *args):
     return jax.device_put(out, getattr(like, "sharding", None))
 
 
+def frame_bytes(cfg) -> int:
+    """Host and device memory one world's kept frames take (``Mission(frames=True)``), bytes: both
+    flights' capture buffers, each ``mission.max_captures`` slots of an 8-bit frame and its crack pixels."""
+    px = cfg.camera.height_px * cfg.camera.width_px
+    return 2 * cfg.mission.max_captures * (2 * px + 4)
+
+
 class Mission:
     """The mission for one static config, its stages and flight loop compiled once and reused.
 
@@ -221,16 +228,19 @@ class Mission:
     per-world values come with each batch's ``params``.
     """
 
-    def __init__(self, cfg, detail: bool = False):
+    def __init__(self, cfg, detail: bool = False, frames: bool = False):
         """``detail``: the flights keep a detailed record (``Trajectory.detail``: attitude estimate,
         covariance, NIS, scans, rotor thrusts), ~1.3 kB per record tick and world with the default
         271-beam scan (13 kB per second of ``sim.max_time_s`` at 10 Hz, per flight): for the few
-        worlds a recording shows. Its program is compiled apart from the plain one."""
+        worlds a recording shows. ``frames``: the capture buffers of the output also hold every
+        capture's frame (:func:`uavjax.mission.types.with_frames`; :func:`frame_bytes` per world), so a
+        recording need not render them again. Each adds a flight program of its own."""
         self.cfg = cfg
         self.detail = detail
+        self.frames = frames
         self.model = load_classifier(cfg)
         self.tile_px = tile_size(cfg, self.model)
-        self.hooks = make_hooks(cfg, self.model)
+        self.hooks = make_hooks(cfg, self.model, frames=frames)
         self.other_method = localise.other_method(cfg.localise.method)
         cfg_other = cfg.replace(localise=cfg.localise.replace(method=self.other_method))
         # What every stage's trace closes over besides its config (see uavjax.core.programs).
@@ -291,10 +301,17 @@ class Mission:
         return self._flight
 
     def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
+        """``(state, trajectory, captures)``: the flight from ``state`` (its capture buffer without
+        frames, as the stages make it) and its capture buffer, with the frames where kept; the state
+        returned holds the buffer without them."""
         if self._flight is None:
-            key = self._program_key(self.cfg)
+            key = self._program_key(self.cfg) + f"|frames={self.frames}"
             self._flight = loop.Flight(self.cfg, worlds, self.hooks, detail=self.detail, program_key=key)
-        return self._flight(params, worlds, to_waypoints(route), state)
+        if self.frames:
+            state = state.replace(aux=with_frames(state.aux, self.cfg.camera.height_px, self.cfg.camera.width_px))
+        s, tr = self._flight(params, worlds, to_waypoints(route), state)
+        caps = s.aux
+        return s.replace(aux=without_frames(caps)), tr, caps
 
     def flown_scenes(self, params, scenes: Scene, keys: jax.Array) -> Scene:
         """The scenes as the batch flies them (obstacles placed around the planned routes), ``(W, ...)``."""
@@ -308,7 +325,7 @@ class Mission:
         sizing.check_routes(routes)
         worlds = loop.build_worlds(cfg, scenes)
         state0 = _timed("prepare", self._prepare, params, scenes, keys, routes, movers, worlds.mx_single)
-        s1, tr1 = _timed("fly inspection", self._fly, params, worlds, routes, state0)
+        s1, tr1, c1_frames = _timed("fly inspection", self._fly, params, worlds, routes, state0)
         c1: Captures = s1.aux
         nf, (faults, conf, votes, fmask, fweight, fdropped) = self._faults(params, scenes, c1)
         nwp = cfg.route.max_waypoints
@@ -323,13 +340,13 @@ class Mission:
                 # A longer buffer only adds padding: the flight program compiles once more for its shape.
                 log.info("route.max_waypoints: %d -> %d for the fault visits", nwp, grown)
                 visit_routes, s2_0 = self._stages(nf, grown)[2](params, scenes, faults, fmask, s1)
-            s2, tr2 = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
+            s2, tr2, c2_frames = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
             refined, votes2, revisited, fmask2 = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
             visit = dict(
                 visits=visit_routes,
                 traj2=tr2,
                 state2=s2,
-                caps2=s2.aux,
+                caps2=c2_frames,
                 faults_refined=refined,
                 fault_revisit_votes=votes2,
                 fault_revisited=revisited,
@@ -346,7 +363,7 @@ class Mission:
             routes=routes,
             traj1=tr1,
             state1=s1,
-            caps1=c1,
+            caps1=c1_frames,
             faults=faults,
             fault_conf=conf,
             fault_votes=votes,
@@ -369,7 +386,7 @@ class Mission:
 
         Returns ``faults_w (W, F, 3)``, ``fault_mask (W, F)`` and ``dist_fc (W, F, C)`` (to the true
         cracks of the flown ``scenes``); ``params`` as :meth:`simulate` takes them."""
-        _, (faults, _, _, fmask, _, _) = self._faults(self.resolve(params), scenes, caps)
+        _, (faults, _, _, fmask, _, _) = self._faults(self.resolve(params), scenes, without_frames(caps))
         return faults, fmask, self._distances(scenes, faults)
 
     def run_with_traces(self, params, scenes: Scene, key: jax.Array) -> tuple[dict[str, np.ndarray], MissionOutput]:

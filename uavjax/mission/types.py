@@ -86,6 +86,11 @@ class Captures:
     wp_capture: jax.Array  # (N,) bool, capture waypoints of the route
     wp_fault: jax.Array  # (N,) int32, fault index of viewpoint waypoints
     revisit: jax.Array  # () bool: fault-visit phase (slot = fault index) instead of inspection
+    # The frames themselves, for flights that keep them (:func:`with_frames`; None otherwise): what a
+    # recording of a few worlds shows, so it need not render the captures again.
+    image_u8: jax.Array | None = None  # (M, H, W) uint8, the frame as its PNG holds it
+    crack_px: jax.Array | None = None  # (M, H, W) bool, pixels the true crack covers
+    crack_frac: jax.Array | None = None  # (M,) true crack coverage of the frame, area fraction
 
 
 def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, revisit: bool) -> Captures:
@@ -109,6 +114,22 @@ def empty_captures(m: int, n_tiles: int, scene: Scene, route: planning.Route, re
         wp_fault=route.fault_index,
         revisit=jnp.array(revisit),
     )
+
+
+def with_frames(caps: Captures, height_px: int, width_px: int) -> Captures:
+    """Batched capture buffers ``(W, M, ...)`` with empty frame slots of ``height_px x width_px``
+    (:attr:`Captures.image_u8` and the crack fields), for a flight that keeps its frames."""
+    w, m = caps.mask.shape
+    return caps.replace(
+        image_u8=jnp.zeros((w, m, height_px, width_px), jnp.uint8),
+        crack_px=jnp.zeros((w, m, height_px, width_px), bool),
+        crack_frac=jnp.zeros((w, m), jnp.float32),
+    )
+
+
+def without_frames(caps: Captures) -> Captures:
+    """``caps`` without its frames: the tree every stage after the flight is compiled for."""
+    return caps.replace(image_u8=None, crack_px=None, crack_frac=None)
 
 
 @struct.dataclass

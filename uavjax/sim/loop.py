@@ -415,9 +415,12 @@ def make_rollout(
             # batch no constraint-solver iterations.
             idle = s.done | s.diverged  # (W,)
             s_new, rows = batched_tick(mx, params, wps, s, idle, k)
+            s_new = jax.tree_util.tree_map(partial(keep, idle), s_new, s)
+            # The slow hook after the keep: it must leave a done or diverged world as it is (the capture
+            # hook does), and a buffer it alone writes (e.g. kept frames) is then never copied whole.
             if hooks.slow is not None:
                 s_new = hooks.slow(params, mx, s_new, wps, mx_axes)
-            return jax.tree_util.tree_map(partial(keep, idle), s_new, s), rows, idle
+            return s_new, rows, idle
 
         if n_slow is not None:
 

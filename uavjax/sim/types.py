@@ -242,7 +242,9 @@ class Hooks:
     slow(params, mx, s: SimState, wps, mx_axes) -> SimState  at every slow tick (e.g. camera capture), on the
                                                              whole batch: every argument has the leading (W,)
                                                              axis (mx: where mx_axes, its vmap axes, say so), so
-                                                             it can work on the worlds that need it only
+                                                             it can work on the worlds that need it only;
+                                                             it must leave a world that was done or diverged
+                                                             before the tick as it is
     """
 
     nav: Any = struct.field(pytree_node=False, default=None)
