@@ -5,8 +5,8 @@
 
 Flies the sweep's first ``--worlds`` worlds through the whole mission (both flights) once, keeps each
 fault's revisit evidence (whether a re-imaging capture viewed it, and the crack probabilities of the
-``TOP_K`` likeliest of its close-up tiles within ``localise.refine_radius_m``, and of all its close-up
-tiles on a wall: ``confirm_radius_m`` = ``VIEW_RADIUS_M``) and scores the reported
+``TOP_K`` likeliest of its close-up tiles within each of :data:`SCOPES`' radii: ``localise.refine_radius_m``,
+2 m, and every close-up tile on a wall, ``confirm_radius_m`` = ``VIEW_RADIUS_M``) and scores the reported
 faults for every ``confirm_threshold`` x ``confirm_votes`` of the grid (votes 0: every fault stays,
 the rule before) on the same flights: false alarms per world and recall after the revisit (mean and
 standard error over the worlds; recall over the worlds with a crack), beside the inspection's own
@@ -32,9 +32,12 @@ KEEP = ("dist_fc", "dist_fc_refined", "fault_mask", "fault_revisited")
 TOP_K = 16  # close-up tiles kept per fault: votes above this are not scored
 THRESHOLDS = (0.5, 0.7, 0.8, 0.9, 0.95, 0.97, 0.99, 0.995, 0.999)
 VIEW_RADIUS_M = 1e3  # a confirm_radius_m that takes every close-up tile on a wall
+# The scopes scored: (name, evidence key, confirm_radius_m; None: refine_radius_m). "wide" reaches a
+# fault localised near the matching gate's edge (1.5 m) from its crack, whose crack tiles land past 1 m.
+SCOPES = (("near", "near_probs", None), ("wide", "wide_probs", 2.0), ("view", "view_probs", VIEW_RADIUS_M))
 # Chunks are sized on their own worlds, so their fault-slot axis (1) can differ: padded with empty slots.
 PAD = dict(dist_fc=np.inf, dist_fc_refined=np.inf, fault_mask=False, fault_revisited=False)
-PAD.update(near_probs=-1.0, view_probs=-1.0, crack_mask=False, gate_m=0.0)
+PAD.update(near_probs=-1.0, wide_probs=-1.0, view_probs=-1.0, crack_mask=False, gate_m=0.0)
 
 
 def near_tile_probs(cfg, tile_px: int, params, scenes, caps2, faults, radius_m=None):
@@ -68,7 +71,7 @@ def fly(path: str, n_worlds: int, chunk: int, overrides) -> dict[str, np.ndarray
         _, tr, scenes = runner.fly_worlds(plan, worlds, chunk, devices, True, mission.run_with_traces, sp)
         part = {k: np.asarray(getattr(tr, k)) for k in KEEP}
         params = mission.resolve(sweepfile.world_inputs(plan, worlds, sp)[0])
-        for key, r in (("near_probs", None), ("view_probs", VIEW_RADIUS_M)):
+        for _, key, r in SCOPES:
             probs = near_tile_probs(plan.cfg, mission.tile_px, params, tr.scenes, tr.caps2, tr.faults, r)
             part[key] = np.asarray(probs)
         part["crack_mask"] = np.asarray(scenes.crack_mask)
@@ -92,12 +95,13 @@ def _mean_se(x: np.ndarray) -> tuple[float, float]:
 
 def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
     """One row per rule: the inspection's faults, the revisit without confirmation, then every
-    ``confirm_threshold`` x ``confirm_votes`` = 1 .. ``max_votes``, counting the close-up tiles within
-    ``refine_radius_m`` ("near") and, where stored, every close-up tile on a wall ("view")."""
+    ``confirm_threshold`` x ``confirm_votes`` = 1 .. ``max_votes``, counting the close-up tiles within each
+    stored scope's radius (:data:`SCOPES`)."""
     rows = []
     m = localise.match_metrics(ev["dist_fc"], ev["fault_mask"], ev["crack_mask"], ev["gate_m"])
     rules = [("inspection", None, None, None), ("revisit, no confirmation", None, 0, None)]
-    for scope, key in (("near", "near_probs"), ("view", "view_probs")):
+    radius = {key: r for _, key, r in SCOPES}
+    for scope, key, _ in SCOPES:
         if key in ev:
             ks = range(1, max_votes + 1)
             rules += [(f"revisit, {k} tile(s) > {t}, {scope}", t, k, key) for t in THRESHOLDS for k in ks]
@@ -116,7 +120,7 @@ def score(ev: dict[str, np.ndarray], max_votes: int) -> list[dict]:
                 rule=name,
                 confirm_threshold=t,
                 confirm_votes=k,
-                confirm_radius_m=VIEW_RADIUS_M if key == "view_probs" else None,
+                confirm_radius_m=radius.get(key),
                 worlds=len(m["false_alarms"]),
                 false_alarms_per_world=fa,
                 false_alarms_se=fa_se,
