@@ -33,6 +33,7 @@ import numpy as np
 from uavjax.core import programs
 from uavjax.mission import hooks
 from uavjax.mission.types import Captures, MissionOutput
+from uavjax.sensing import camera
 
 CSV_NAME = "captures.csv"
 RENDER_BATCH = 8  # captures rendered per call: every world's captures reuse one compiled program
@@ -145,7 +146,7 @@ def to_png_u8(image: np.ndarray) -> np.ndarray:
     """A [0, 1] grey frame as 8-bit pixels (what the PNG holds); 8-bit pixels (a kept frame) as they are."""
     if np.asarray(image).dtype == np.uint8:
         return np.asarray(image)
-    return np.clip(np.rint(np.asarray(image, np.float32) * 255.0), 0, 255).astype(np.uint8)
+    return camera.to_u8(np.asarray(image, np.float32), np)
 
 
 def capture_rows(cfg, params_w, out: MissionOutput, w: int, renderer: Renderer) -> list[dict[str, Any]]:

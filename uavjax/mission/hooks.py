@@ -161,9 +161,7 @@ def make_hooks(cfg, model: network.CrackCNN | None, frames: bool = False) -> Hoo
         image, crack_cov, probs = see(params, scene, pos_w, quat, vel_w, key)
         if not frames:
             return probs
-        # The PNG's 8-bit pixels (imagelog.to_png_u8), so a kept frame is the file a re-render writes.
-        image_u8 = jnp.clip(jnp.rint(image * 255.0), 0, 255).astype(jnp.uint8)
-        return probs, image_u8, crack_cov > 0, jnp.mean(crack_cov)
+        return probs, camera.to_u8(image), crack_cov > 0, jnp.mean(crack_cov)
 
     def due_now(params, s: SimState, wps: Waypoints):
         """Whether one world captures at this slow tick, the fault it re-images (-1: none), its noise key."""

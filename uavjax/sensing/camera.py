@@ -393,6 +393,12 @@ def render_window(cfg: CameraConfig, scene: Scene, pos_w, quat_wxyz, vel_w, key,
     )
 
 
+def to_u8(image, xp=jnp):
+    """A [0, 1] grey frame ``(H, W)`` as 8-bit pixels, with ``xp`` = ``jax.numpy`` (in a flight) or
+    ``numpy`` (on the host): one rounding for a frame a flight keeps and the PNG of a re-rendered one."""
+    return xp.clip(xp.rint(image * 255.0), 0, 255).astype(xp.uint8)
+
+
 def render(cfg: CameraConfig, scene: Scene, pos_w, quat_wxyz, vel_w, key):
     """Render one frame from the drone's true pose.
 

@@ -1,12 +1,14 @@
 """The capture hook's batching of due worlds and the frame slots of the capture buffer."""
 
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from uavjax.mission import hooks
-from uavjax.mission.types import Captures, with_frames, without_frames
+from uavjax.mission.types import empty_captures, with_frames, without_frames
 
 
 def _detect(x, k):
@@ -30,26 +32,9 @@ def test_detect_due_returns_every_output_of_the_due_worlds_only(bucket):
 
 def test_frame_slots_are_added_and_stripped_back_to_the_plain_tree():
     w, m, t = 3, 7, 5
-    caps = Captures(
-        n=jnp.zeros(w, jnp.int32),
-        overflow=jnp.zeros(w, jnp.int32),
-        t_s=jnp.zeros((w, m)),
-        true_pos_w=jnp.zeros((w, m, 3)),
-        true_quat=jnp.zeros((w, m, 4)),
-        true_vel_w=jnp.zeros((w, m, 3)),
-        render_key=jnp.zeros((w, m, 2), jnp.uint32),
-        est_pos_w=jnp.zeros((w, m, 3)),
-        est_quat=jnp.zeros((w, m, 4)),
-        probs=jnp.zeros((w, m, t)),
-        mask=jnp.zeros((w, m), bool),
-        fault=jnp.zeros((w, m), jnp.int32),
-        last_t_s=jnp.zeros(w),
-        last_pos_w=jnp.zeros((w, 3)),
-        scene=None,
-        wp_capture=jnp.zeros((w, 4), bool),
-        wp_fault=jnp.zeros((w, 4), jnp.int32),
-        revisit=jnp.zeros(w, bool),
-    )
+    route = SimpleNamespace(capture=jnp.zeros(4, bool), fault_index=jnp.zeros(4, jnp.int32))
+    one = empty_captures(m, t, None, route, False)
+    caps = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (w,) + x.shape), one)
     kept = with_frames(caps, 6, 8)
     assert kept.image_u8.shape == (w, m, 6, 8) and kept.image_u8.dtype == jnp.uint8
     assert kept.crack_px.shape == (w, m, 6, 8) and kept.crack_px.dtype == bool
