@@ -19,6 +19,7 @@ import sys
 import numpy as np
 from profile_frame import thunk_table
 
+from uavjax.core import programs
 from uavjax.experiments import runner, sweepfile
 from uavjax.mission import pipeline
 from uavjax.sim import loop
@@ -46,7 +47,8 @@ def main(argv: list[str]) -> None:
     runner.run_chunk(plan, worlds, n_worlds, runner._local_devices(), sweepfile._setting_params(plan), mission.run)
     flight, params, wl, wps, state = calls[which]
     wps, state = loop._like_batch((wps, state), wps.mask)
-    thunk_table(flight._fn, (wl.mx, params, wps, state), n_worlds, top, "world")
+    fn = flight._fn.jitted if isinstance(flight._fn, programs.Program) else flight._fn
+    thunk_table(fn, (wl.mx, params, wps, state), n_worlds, top, "world")
 
 
 if __name__ == "__main__":

@@ -120,6 +120,11 @@ class Program:
         self._failed = False
 
     @property
+    def jitted(self):
+        """The plain ``jax.jit(fn)`` (for ``.lower`` / ``.compile``: profiling, cost analysis)."""
+        return self._jit
+
+    @property
     def n_compiled(self) -> int:
         """Distinct input signatures called so far (one program each)."""
         return len(self._calls) + self._jit._cache_size()

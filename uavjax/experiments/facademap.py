@@ -16,13 +16,14 @@ it (matplotlib, Agg), :func:`facade_map_for_world` does both for one world of a 
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from uavjax.core import rotation
+from uavjax.core import programs, rotation
 from uavjax.core.geometry import closest_on_polygon, wall_frames
 from uavjax.experiments.imagelog import world_of
 from uavjax.experiments.plots import _plt
@@ -31,11 +32,19 @@ from uavjax.mission import coverage, hooks
 from uavjax.world import facade
 from uavjax.world.scene import Scene
 
-_best_gsd = jax.jit(coverage.best_gsd, static_argnames=("max_points", "max_columns", "chunk"))
-_crack_polylines = jax.jit(facade.crack_polyline_uv)
-_closest_on_walls = jax.jit(closest_on_polygon)
-_wall_frames = jax.jit(wall_frames)
-_grid_counts = jax.jit(coverage.grid_counts)
+# Stored programs (not plain jits): a recording's facade maps otherwise trace and lower these anew in
+# every process, ~1.5 s of a warm built-in default run.
+_crack_polylines = programs.Program(facade.crack_polyline_uv, "", "facademap_crack_polylines")
+_closest_on_walls = programs.Program(closest_on_polygon, "", "facademap_closest_on_walls")
+_wall_frames = programs.Program(wall_frames, "", "facademap_wall_frames")
+_grid_counts = programs.Program(coverage.grid_counts, "", "facademap_grid_counts")
+
+
+@functools.cache
+def _best_gsd(max_points: int, max_columns: int) -> programs.Program:
+    """:func:`coverage.best_gsd` for one static grid size."""
+    fn = functools.partial(coverage.best_gsd, max_points=max_points, max_columns=max_columns)
+    return programs.Program(fn, repr((max_points, max_columns)), "facademap_best_gsd")
 
 
 def _pow2(n: int) -> int:
@@ -96,7 +105,7 @@ def facade_map(
     cap_pos_w = np.asarray(cap_pos_w, np.float32).reshape(-1, 3)
     cap_mask = np.asarray(cap_mask, bool).reshape(-1)
     r = jax.device_get(
-        _best_gsd(
+        _best_gsd(max_points, max_columns)(
             scene_w,
             cap_pos_w,
             np.asarray(cap_yaw_rad, np.float32).reshape(-1),
@@ -106,8 +115,6 @@ def facade_map(
             np.float32(mount_pitch_rad),
             np.float32(width_px),
             np.float32(grid_m),
-            max_points=max_points,
-            max_columns=max_columns,
         )
     )
     grid = r["grid"]
@@ -275,20 +282,24 @@ def write_facade_map(path: str | Path, fmap: dict, title: str | None = None) -> 
     return path
 
 
-def facade_map_for_world(path: str | Path, cfg, params, out, w: int, title: str | None = None) -> Path:
+def facade_map_for_world(
+    path: str | Path, cfg, params, out, w: int, title: str | None = None, params_at: int | None = None
+) -> Path:
     """Facade map of world ``w`` of a mission's output, written as a PNG at ``path``; returns the path.
 
     Args:
       cfg: the mission's root config (static fields: the camera's ``width_px``).
       params: the batched per-world config (``uavjax.core.config.broadcast(cfg, W)`` or a sweep's).
       out: the batched :class:`uavjax.mission.types.MissionOutput` on the host (``Mission.run_with_traces``).
-      w: the world index.
+      w: the world's index into ``out``.
       title: the plot title (default: world, coverage, captures, faults).
+      params_at: the world's index into ``params`` where it differs from ``w``.
     """
+    p = w if params_at is None else params_at
     scene_w = world_of(out.scenes, w)
     caps = out.caps1
     yaw = np.asarray(jax.vmap(rotation.yaw_of)(jnp.asarray(np.asarray(caps.true_quat[w]))))
-    hfov, vfov, pitch = (float(np.asarray(a)[w]) for a in hooks.camera_angles(params))
+    hfov, vfov, pitch = (float(np.asarray(a)[p]) for a in hooks.camera_angles(params))
     refined = out.faults_refined is not None
     faults = out.faults_refined if refined else out.faults
     fmap = facade_map(
@@ -300,8 +311,8 @@ def facade_map_for_world(path: str | Path, cfg, params, out, w: int, title: str 
         vfov,
         pitch,
         cfg.camera.width_px,
-        float(np.asarray(params.mission.coverage_grid_m)[w]),
-        float(np.asarray(params.mission.coverage_max_gsd_m)[w]),
+        float(np.asarray(params.mission.coverage_grid_m)[p]),
+        float(np.asarray(params.mission.coverage_max_gsd_m)[p]),
         np.asarray(faults[w]),
         np.asarray((out.fault_mask_revisit if refined else out.fault_mask)[w]),
     )

@@ -554,6 +554,7 @@ def record_sweep(
     traces: Any,
     names: Sequence[str],
     rows: Any = None,
+    positions: Sequence[int] | None = None,
     rank_by: str = "loc_err_median_m",
     metrics: Mapping[str, np.ndarray] | None = None,
     frames: Sequence[Sequence[Mapping[str, Any]]] | None = None,
@@ -564,8 +565,9 @@ def record_sweep(
 
     Args:
       path: output ``.rrd`` file.
-      traces: mission output of ``len(names)`` worlds.
+      traces: mission output, batched over worlds.
       names: entity root of each world (e.g. ``best_w3``).
+      positions: each named world's index into ``traces`` (default: ``0 .. len(names) - 1``).
       rows: the results-table rows of these worlds (``DataFrame``, same order), shown as info.
       rank_by: the metric the worlds were picked by (shown first).
       metrics: the re-flown worlds' metrics (shown beside the table's).
@@ -592,7 +594,7 @@ def record_sweep(
             info[f"{rank_by} (re-flown)"] = float(np.asarray(metrics[rank_by])[i])
         fr = frames[i] if frames is not None else None
         ctx = contexts[i] if contexts is not None else None
-        sent.update(log_world(rec, name, trace_arrays(traces, i), info, fr, ctx))
+        sent.update(log_world(rec, name, trace_arrays(traces, i if positions is None else positions[i]), info, fr, ctx))
     rec.flush()
     rec.disconnect()
     return sent

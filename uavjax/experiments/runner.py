@@ -677,13 +677,15 @@ def _record(
         return
     have = np.concatenate([w for w, _ in cached]) if cached else np.zeros(0, np.int64)
     if np.isin(worlds, have).all():
+        # Indexed where they lie, not gathered into the picks' order: a gather copies every leaf
+        # (the kept frames too: ~0.7 s for the built-in default's 2 worlds).
         pos = {int(w): i for i, w in enumerate(have)}
         traces = _concat([tr for _, tr in cached])
-        idx = np.asarray([pos[int(w)] for w in worlds])
-        traces = jax.tree_util.tree_map(lambda x: x[idx] if np.ndim(x) else x, traces)
+        at = [pos[int(w)] for w in worlds]
         metrics = None
     else:
         metrics, traces, _ = fly_worlds(plan, worlds, traces=True, fn=traces_fn, setting_params=setting_params)
+        at = list(range(len(worlds)))
     rows = table.set_index("world").loc[worlds].reset_index()
     names = [f"{'_'.join(labels[int(w)])}_w{int(w)}" for w in worlds]
     params = jax.device_get(world_inputs(plan, worlds, setting_params)[0])
@@ -691,16 +693,19 @@ def _record(
     frames, contexts = [], []
     for i, name in enumerate(tqdm(names, desc="capture frames", unit=" worlds", disable=not progress)):
         p_w = renderer.resolve(imagelog.world_of(params, i))
-        frames.append(imagelog.capture_rows(plan.cfg, p_w, traces, i, renderer))
+        frames.append(imagelog.capture_rows(plan.cfg, p_w, traces, at[i], renderer))
         contexts.append(recording.world_context(plan.cfg, p_w, renderer.tile_px))
         if save_images:
             imagelog.write_image_log(out / "images" / name, frames[-1])
-        facademap.facade_map_for_world(out / "facade_maps" / f"{name}.png", plan.cfg, params, traces, i, title=name)
+        facademap.facade_map_for_world(
+            out / "facade_maps" / f"{name}.png", plan.cfg, params, traces, at[i], title=name, params_at=i
+        )
     recording.record_sweep(
         out / "recording.rrd",
         traces,
         names,
         rows,
+        positions=at,
         rank_by=plan.rank_by,
         metrics=metrics,
         frames=frames,
