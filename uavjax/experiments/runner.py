@@ -551,9 +551,6 @@ def run_sweep(
             todo.append((k, worlds))
     total = sum(len(w) for _, w in todo) + done_worlds
     cached: list[tuple[np.ndarray, Any]] = []
-    preload = None
-    if pid == 0 and not fly_only and (make_plots or recording):
-        preload = _import_in_background(make_plots, recording)
     bar = tqdm(total=total, initial=done_worlds, unit=" worlds", disable=not progress, desc="sweep", smoothing=0.3)
     timings = manifest["timings"]
     t_fly = time.perf_counter()
@@ -594,8 +591,6 @@ def run_sweep(
         _write_json(out / "manifest.json", manifest)
         return None
 
-    if preload is not None:
-        preload.join()
     # Imported here, not at the top: they need pandas / matplotlib, which a --fly-only machine may lack.
     from uavjax.experiments import plots, results
 
@@ -631,30 +626,6 @@ def run_sweep(
     )
     _write_json(out / "manifest.json", manifest)
     return table
-
-
-def _import_in_background(make_plots: bool, recording: bool):
-    """Import the output stage's libraries (matplotlib, rerun, OpenCV) on a daemon thread while the
-    chunks fly: the flight waits in XLA without the GIL, and these imports cost ~1-1.5 s of one core
-    that would otherwise come after it. Import errors are left for the output stage to raise."""
-    import threading
-
-    def work():
-        try:
-            if make_plots or recording:
-                from uavjax.experiments import plots
-
-                plots._plt()
-            if recording:
-                import cv2  # noqa: F401
-                import rerun  # noqa: F401
-                import rerun.blueprint  # noqa: F401
-        except ImportError:
-            pass
-
-    thread = threading.Thread(target=work, name="uavjax-import-outputs", daemon=True)
-    thread.start()
-    return thread
 
 
 def _concat(trees: list):
