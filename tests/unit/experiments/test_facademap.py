@@ -126,3 +126,12 @@ def test_facade_map_for_world(tmp_path, monkeypatch):
     np.testing.assert_array_equal(drawn[0], out.fault_mask_revisit[0])
     path = facademap.facade_map_for_world(tmp_path / "w1.png", cfg, params, out, 1)  # no captures: all grey
     _check_png(path, min_h=150)
+
+    # The world's config from another index than its output (the recording's picks): params_at.
+    gsd = np.array([0.002, 0.004], np.float32)
+    params = params.replace(mission=params.mission.replace(coverage_max_gsd_m=gsd))
+    seen = []
+    monkeypatch.setattr(facademap, "facade_map", lambda *a: seen.append(a[9]) or draw(*a))
+    facademap.facade_map_for_world(tmp_path / "w0.png", cfg, params, out, 0, params_at=1)
+    facademap.facade_map_for_world(tmp_path / "w0.png", cfg, params, out, 0)
+    assert seen == [float(gsd[1]), float(gsd[0])]

@@ -72,6 +72,15 @@ def test_record_sweep_reads_back(tmp_path):
     assert {k: v for k, v in counts.items() if k != "/__properties"} == sent
 
 
+def test_record_sweep_positions_index_the_traces(tmp_path):
+    """Worlds named in another order than the traces hold them: ``positions`` picks each one's trace."""
+    tr = _traces()
+    path = tmp_path / "recording.rrd"
+    counts = recording.record_sweep(path, tr, ["worst_w1", "best_w4"], positions=[2, 0])
+    assert counts["/worst_w1/drone/true"] == 7  # trace 2's 7 valid ticks
+    assert counts["/best_w4/drone/true"] == 25  # trace 0's 25
+
+
 def test_record_content_matches_the_traces(tmp_path):
     tr = _traces()
     path = tmp_path / "one.rrd"
