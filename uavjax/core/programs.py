@@ -21,6 +21,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import importlib.metadata
+import io
 import logging
 import os
 import pickle
@@ -104,6 +105,22 @@ def lowering_platform(device) -> str:
     return default if default in ("cuda", "rocm") else "cuda"
 
 
+def _tree_bytes(tree) -> bytes:
+    """A pickle of a tree's structure and static data that depends on their values only.
+
+    Pickle's memo writes a second reference to one object as a back-reference, but a copy equal to
+    it in full: two equal trees whose static data share objects differently (e.g. a numpy dtype the
+    exporting process had interned and a later process had not) pickled to different bytes, so the
+    run after a cold one exported the flight again (~16 s). Without the memo (``fast``: no
+    self-referencing data here) equal trees give equal bytes.
+    """
+    buf = io.BytesIO()
+    pickler = pickle.Pickler(buf, protocol=4)
+    pickler.fast = True
+    pickler.dump(tree)
+    return buf.getvalue()
+
+
 class Program:
     """``jax.jit(fn)`` whose per-signature trace is exported to disk and reused by later processes.
 
@@ -150,7 +167,7 @@ class Program:
         for part in (code_digest(), self._name, self._key, platform, "\n".join(sig[1])):
             h.update(part.encode())
             h.update(b"\0")
-        h.update(pickle.dumps(in_tree))  # the tree's static data (e.g. an mjx.Model's options)
+        h.update(_tree_bytes(in_tree))  # the tree's static data (e.g. an mjx.Model's options)
         for flag in ("jax_enable_x64", "jax_default_matmul_precision", "jax_numpy_rank_promotion"):
             h.update(repr(getattr(jax.config, flag)).encode())
         h.update(os.environ.get("XLA_FLAGS", "").encode())
@@ -159,7 +176,7 @@ class Program:
     def _load_or_export(self, root: Path, sig, in_tree, leaves, platform: str):
         try:
             path = root / f"{self._name}-{self._digest(sig, in_tree, platform)}.exported"
-        except (pickle.PicklingError, TypeError, AttributeError) as e:
+        except (pickle.PicklingError, TypeError, AttributeError, RecursionError) as e:
             log.warning("program %s: inputs not fingerprintable (%s); traced as a plain jit", self._name, e)
             return None
         if path.exists():

@@ -1,6 +1,7 @@
 """Stored program traces (uavjax.core.programs): same bits as jax.jit, reused without tracing, keyed safely."""
 
 import logging
+import pickle
 
 import jax
 import jax.numpy as jnp
@@ -85,6 +86,31 @@ def test_a_different_key_static_field_or_shape_is_a_different_program(store):
     np.testing.assert_array_equal(
         programs.Program(_step, "k", "step")(state4, gain)[0].pos_m, jax.jit(_step)(state4, gain)[0].pos_m
     )
+
+
+@struct.dataclass
+class _Tagged:
+    pos_m: jax.Array
+    tags: tuple = struct.field(pytree_node=False, default=())
+
+
+def test_equal_static_data_shared_differently_is_one_program(store):
+    """Equal static data whose objects are shared in one tree and copies in the other (as a dtype
+    one process had interned): pickle's memo writes them differently, the program digest must not."""
+    tag = ("joint", 1.5)
+    shared = _Tagged(pos_m=np.ones(3, np.float32), tags=(tag, tag))
+    copied = _Tagged(pos_m=np.ones(3, np.float32), tags=(tag, tuple(list(tag))))
+    assert shared.tags == copied.tags and shared.tags[1] is not copied.tags[1]
+    assert pickle.dumps(jax.tree_util.tree_structure(shared)) != pickle.dumps(jax.tree_util.tree_structure(copied))
+    calls = []
+
+    def fn(x):
+        calls.append(1)
+        return x.pos_m * 2.0
+
+    programs.Program(fn, "k", "tagged")(shared)
+    programs.Program(fn, "k", "tagged")(copied)  # a later process: loaded, not traced again
+    assert len(calls) == 1 and len(list(store.glob("tagged-*.exported"))) == 1
 
 
 def test_off_without_a_cache_dir_or_when_switched_off(store, monkeypatch):
