@@ -554,12 +554,12 @@ def record_sweep(
     traces: Any,
     names: Sequence[str],
     rows: Any = None,
-    positions: Sequence[int] | None = None,
     rank_by: str = "loc_err_median_m",
     metrics: Mapping[str, np.ndarray] | None = None,
     frames: Sequence[Sequence[Mapping[str, Any]]] | None = None,
     contexts: Sequence[Mapping[str, Any]] | None = None,
     progress: bool = False,
+    positions: Sequence[int] | None = None,
 ) -> dict[str, int]:
     """One ``.rrd`` with several worlds of a sweep.
 
@@ -567,13 +567,13 @@ def record_sweep(
       path: output ``.rrd`` file.
       traces: mission output, batched over worlds.
       names: entity root of each world (e.g. ``best_w3``).
-      positions: each named world's index into ``traces`` (default: ``0 .. len(names) - 1``).
       rows: the results-table rows of these worlds (``DataFrame``, same order), shown as info.
       rank_by: the metric the worlds were picked by (shown first).
       metrics: the re-flown worlds' metrics (shown beside the table's).
       frames: per world, its captures with frames (:func:`uavjax.experiments.imagelog.capture_rows`).
       contexts: per world, :func:`world_context`.
       progress: a tqdm bar over the worlds.
+      positions: each named world's index into ``traces`` (default: ``0 .. len(names) - 1``).
 
     Returns:
       Rows sent per entity path.
