@@ -109,10 +109,10 @@ def _tree_bytes(tree) -> bytes:
     """A pickle of a tree's structure and static data that depends on their values only.
 
     Pickle's memo writes a second reference to one object as a back-reference, but a copy equal to
-    it in full: two equal trees whose static data share objects differently (e.g. a numpy dtype the
-    exporting process had interned and a later process had not) pickled to different bytes, so the
-    run after a cold one exported the flight again (~16 s). Without the memo (``fast``: no
-    self-referencing data here) equal trees give equal bytes.
+    it in full: two equal trees whose static data share objects differently (e.g. a numpy dtype one
+    process has interned and another has not) pickle to different bytes, and a later process would
+    then miss the stored program and trace it again. Without the memo (``fast``: no self-referencing
+    data here) equal trees give equal bytes.
     """
     buf = io.BytesIO()
     pickler = pickle.Pickler(buf, protocol=4)
