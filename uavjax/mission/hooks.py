@@ -281,6 +281,9 @@ def detect_due(detect, args, due, bucket: int = 0):
     run as there are due worlds (the rows of the others are zeros or left-overs: never read). A
     bucket of one world runs unbatched, so the branches inside ``detect`` are real branches.
     """
+    # One trace of ``detect`` (a camera frame and the CNN: ~5,000 equations) for the output shapes
+    # below and the bucket loop both: ``eval_shape`` of a plain function traces it again.
+    detect = jax.jit(detect)
     w = due.shape[0]
     b = bucket_size(w, bucket)
     n_pad = -(-w // b) * b

@@ -349,7 +349,7 @@ def render_window(cfg: CameraConfig, scene: Scene, pos_w, quat_wxyz, vel_w, key,
       :class:`Frame` of the window.
     """
     look = facade.wall_look(scene.texture_seed)
-    geom = facade.crack_geometry(scene)
+    geom = facade.crack_geometry(scene, look)
     gx, gy = _pixel_grid(jnp.asarray(x0, jnp.float32), jnp.asarray(y0, jnp.float32), win_w, win_h)
     d_un = _ray_un(cfg, quat_wxyz, gx, gy)
     n = d_un.shape[0]

@@ -39,6 +39,11 @@ STEM_PTS = 17
 N_BRANCHES = 3
 BRANCH_PTS = 7
 N_PTS = STEM_PTS + N_BRANCHES * (BRANCH_PTS + 1)  # one invalid separator before each branch
+# Draws of `wall_look`, `_one_crack` and `_stepped_crack` (their `_Rng` blocks; a draw past a
+# block is hashed on its own, so a new field changes nothing else).
+_LOOK_DRAWS = 69
+_WALK_CRACK_DRAWS = 140
+_STEPPED_CRACK_DRAWS = 43
 
 KINDS = ("board_concrete", "panel_concrete", "plaster", "brick")
 
@@ -70,18 +75,27 @@ def hash01(ix: jax.Array, iy: jax.Array, seed: jax.Array) -> jax.Array:
 
 
 class _Rng:
-    """Counter-based uniform / normal draws from a uint32 seed (cheap to compile, unlike threefry)."""
+    """Counter-based uniform / normal draws from a uint32 seed (cheap to compile, unlike threefry).
 
-    def __init__(self, seed: jax.Array, stream: int = 0):
+    ``block``: the first ``block`` counters are hashed at once and draws slice them (the same
+    values): a caller of many small draws then traces one hash, not one per draw.
+    """
+
+    def __init__(self, seed: jax.Array, stream: int = 0, block: int = 0):
         self.seed = jnp.asarray(seed, jnp.uint32)
         self.stream = stream
         self.i = 0
+        self._block = hash01(jnp.arange(block, dtype=jnp.int32), jnp.int32(stream), self.seed) if block else None
 
     def uniform(self, shape=(), lo=0.0, hi=1.0) -> jax.Array:
         n = math.prod(shape)
-        idx = jnp.arange(self.i, self.i + n, dtype=jnp.int32).reshape(shape)
+        if self._block is not None and self.i + n <= self._block.shape[0]:
+            u = self._block[self.i : self.i + n].reshape(shape)
+        else:
+            idx = jnp.arange(self.i, self.i + n, dtype=jnp.int32).reshape(shape)
+            u = hash01(idx, jnp.int32(self.stream), self.seed)
         self.i += n
-        return lo + (hi - lo) * hash01(idx, jnp.int32(self.stream), self.seed)
+        return lo + (hi - lo) * u
 
     def normal(self, shape=()) -> jax.Array:
         u1 = self.uniform(shape)
@@ -106,8 +120,9 @@ def gnoise(x: jax.Array, y: jax.Array, seed: jax.Array) -> jax.Array:
 
     sx = fx * fx * fx * (fx * (fx * 6.0 - 15.0) + 10.0)
     sy = fy * fy * fy * (fy * (fy * 6.0 - 15.0) + 10.0)
-    n0 = corner(0, 0) + sx * (corner(1, 0) - corner(0, 0))
-    n1 = corner(0, 1) + sx * (corner(1, 1) - corner(0, 1))
+    c00, c01 = corner(0, 0), corner(0, 1)
+    n0 = c00 + sx * (corner(1, 0) - c00)
+    n1 = c01 + sx * (corner(1, 1) - c01)
     return 2.0 * (n0 + sy * (n1 - n0))
 
 
@@ -239,7 +254,7 @@ class WallLook:
 
 def wall_look(texture_seed: jax.Array) -> WallLook:
     """Draw a building's look from its texture seed. ``vmap``-able."""
-    rng = _Rng(texture_seed, 1)
+    rng = _Rng(texture_seed, 1, block=_LOOK_DRAWS)
     U = lambda lo, hi: rng.uniform((), lo, hi)  # noqa: N806
     P = lambda: rng.uniform()  # noqa: N806
     kind = jnp.searchsorted(jnp.array([0.3, 0.55, 0.75]), P(), side="right").astype(jnp.int32)
@@ -578,7 +593,7 @@ def _walk(rng: _Rng, n_seg: int, heading0, turn_sigma):
 
 
 def _one_crack(seed, center_uv, length, width, angle, present):
-    rng = _Rng(seed, 2)
+    rng = _Rng(seed, 2, block=_WALK_CRACK_DRAWS)
     n = STEM_PTS - 1
     turn = rng.uniform((), 0.12, 0.5)
     steps = _walk(rng, n, 0.0, turn)
@@ -644,7 +659,7 @@ def _stepped_crack(seed, center_uv, length, width, angle, present, pv, pu):
     and ends on a bed joint at the line's two ``u`` ends. At most ``(N_PTS - 2) // 2`` vertical
     steps: a crack of more courses steps several at a time (straight up through the bricks between).
     """
-    rng = _Rng(seed, 3)
+    rng = _Rng(seed, 3, block=_STEPPED_CRACK_DRAWS)
     n_max = (N_PTS - 2) // 2
     du = length * jnp.cos(angle) * jnp.where(jnp.sin(angle) < 0, -1.0, 1.0)  # walk upwards
     dv = jnp.abs(length * jnp.sin(angle))
@@ -676,11 +691,12 @@ def _stepped_crack(seed, center_uv, length, width, angle, present, pv, pu):
     return pts, w, arc, valid, depth, wig, jnp.float32(1.0 / 0.03)  # ... every ~3 cm along the joint
 
 
-def crack_geometry(scene: Scene) -> CrackGeom:
+def crack_geometry(scene: Scene, look: WallLook | None = None) -> CrackGeom:
     """Polylines, widths and appearance of one world's cracks (deterministic from the seeds).
 
     On brick walls a crack follows the mortar joints (:func:`_stepped_crack`) with the look's
-    ``step_p``; otherwise it is a random-walk stem with branches (:func:`_one_crack`).
+    ``step_p``; otherwise it is a random-walk stem with branches (:func:`_one_crack`). ``look``:
+    ``wall_look(scene.texture_seed)`` where the caller has it (drawn here otherwise).
     """
     args = (
         scene.crack_seed,
@@ -690,7 +706,7 @@ def crack_geometry(scene: Scene) -> CrackGeom:
         scene.crack_angle_rad,
         scene.crack_mask,
     )
-    look = wall_look(scene.texture_seed)
+    look = wall_look(scene.texture_seed) if look is None else look
     pv, pu = brick_pitch_m(look)
     walk = jax.vmap(_one_crack)(*args)
     step = jax.vmap(_stepped_crack, in_axes=(0, 0, 0, 0, 0, 0, None, None))(*args, pv, pu)
