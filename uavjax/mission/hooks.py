@@ -6,6 +6,7 @@ The camera renders at the TRUE pose; each capture is stored with the pose the dr
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -85,14 +86,17 @@ def init_estimator(params, scene: Scene, d, key, cfg_align_s: float = 0.0) -> Es
     )
 
 
+_SEEN_BY = ("camera", "mission")  # the config fields a detector reads (make_detector)
+
+
 def make_detector(cfg, model: network.CrackCNN | None):
     """The capture's camera and classifier: ``see(params, scene, pos_w, quat_wxyz, vel_w, key)``.
 
-    One world (``params`` its config tree; the TRUE pose ``pos_w (3,)``, ``quat_wxyz (4,)``,
-    ``vel_w (3,)``; ``key`` the sensor noise) -> ``(image (H, W), crack_cov (H, W), probs (T,))``:
-    the rendered frame, its true crack coverage and the tile crack probabilities (the CNN's, or
-    for ``mission.classifier = "truth_mask"`` 0/1 from the mask). The flight keeps ``probs``; a
-    recording re-renders the frame with the same arguments.
+    One world (``params`` its config tree, of which the camera and mission settings are read; the
+    TRUE pose ``pos_w (3,)``, ``quat_wxyz (4,)``, ``vel_w (3,)``; ``key`` the sensor noise) ->
+    ``(image (H, W), crack_cov (H, W), probs (T,))``: the rendered frame, its true crack coverage and
+    the tile crack probabilities (the CNN's, or for ``mission.classifier = "truth_mask"`` 0/1 from
+    the mask). The flight keeps ``probs``; a recording re-renders the frame with the same arguments.
     """
     mc: MissionConfig = cfg.mission
     tile_px = tile_size(cfg, model)
@@ -225,7 +229,10 @@ def make_hooks(cfg, model: network.CrackCNN | None, frames: bool = False) -> Hoo
         """Capture tick of the batch (every argument ``(W, ...)``): render and classify the due worlds only."""
         due, fault, key = jax.vmap(due_now)(params, s, wps)
         d = s.data
-        args = (params, s.aux.scene, d.qpos[:, 0:3], d.qpos[:, 3:7], d.qvel[:, 0:3], key)
+        # The detector reads the camera and mission settings only: the config's other ~170 leaves
+        # would be gathered into every bucket for nothing.
+        seen_by = params.replace(**{f.name: None for f in dataclasses.fields(params) if f.name not in _SEEN_BY})
+        args = (seen_by, s.aux.scene, d.qpos[:, 0:3], d.qpos[:, 3:7], d.qvel[:, 0:3], key)
         seen = detect_due(detect, args, due, mc.render_bucket)
         return jax.vmap(store)(s, due, fault, seen, key)
 
