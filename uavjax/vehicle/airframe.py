@@ -126,7 +126,8 @@ def build_model(n_obs_boxes: int, n_obs_cyls: int, dt_s: float, contacts: bool =
     """
     m = mujoco.MjModel.from_xml_string(world_xml(n_obs_boxes, n_obs_cyls, dt_s, contacts))
     mx = mjx.put_model(m, device=jax.local_devices()[0])
-    mx = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)) if isinstance(x, jax.Array) else x, mx)
+    # device_put, not jnp.asarray: the latter compiles a staging program per leaf shape (~40 here).
+    mx = jax.tree_util.tree_map(lambda x: jax.device_put(np.asarray(x)) if isinstance(x, jax.Array) else x, mx)
     return m, mx
 
 
@@ -162,25 +163,21 @@ def scene_geoms(scene: Scene):
     return pos, size, rbound, aabb
 
 
+@jax.jit
+def _world_geom_fields(fields: dict, scenes: Scene) -> dict:
+    """The geom fields ``{name: (NG, ...)}`` of the shared model with each world's static geoms put in:
+    ``{name: (W, NG, ...)}``. One program (eager, its ~25 small ops each traced and lowered anew)."""
+    pos, size, rbound, aabb = jax.vmap(scene_geoms)(scenes)
+    sl = slice(FIRST_BOX_GEOM, FIRST_BOX_GEOM + pos.shape[1])
+    w = pos.shape[0]
+    vals = {"geom_pos": pos, "geom_size": size, "geom_rbound": rbound, "geom_aabb": aabb}
+    return {k: jnp.broadcast_to(f, (w,) + f.shape).at[:, sl].set(vals[k].astype(f.dtype)) for k, f in fields.items()}
+
+
 def world_models(mx: mjx.Model, scenes: Scene):
     """Batched ``mjx.Model`` (per-world geoms) and its ``in_axes`` tree for ``jax.vmap``."""
-    pos, size, rbound, aabb = jax.vmap(scene_geoms)(scenes)
-    n = pos.shape[1]
-    sl = slice(FIRST_BOX_GEOM, FIRST_BOX_GEOM + n)
-    w = pos.shape[0]
-
-    def put(field, val):
-        base = jnp.broadcast_to(field, (w,) + field.shape)
-        return base.at[:, sl].set(val.astype(field.dtype))
-
-    batched = mx.tree_replace(
-        {
-            "geom_pos": put(mx.geom_pos, pos),
-            "geom_size": put(mx.geom_size, size),
-            "geom_rbound": put(mx.geom_rbound, rbound),
-            "geom_aabb": put(mx.geom_aabb, aabb),
-        }
-    )
+    fields = {k: getattr(mx, k) for k in ("geom_pos", "geom_size", "geom_rbound", "geom_aabb")}
+    batched = mx.tree_replace(_world_geom_fields(fields, scenes))
     in_axes = jax.tree_util.tree_map(lambda _: None, mx)
     in_axes = in_axes.tree_replace({"geom_pos": 0, "geom_size": 0, "geom_rbound": 0, "geom_aabb": 0})
     return batched, in_axes

@@ -115,7 +115,7 @@ def load_model(path: str | Path | None = None) -> CrackCNN:
             raise ValueError(f"{path}: missing array {name!r}")
         if data[name].shape != _var_value(var).shape:
             raise ValueError(f"{path}: {name!r} has shape {data[name].shape}, expected {_var_value(var).shape}")
-        var.set_value(jnp.asarray(data[name]))
+        var.set_value(jax.device_put(data[name]))  # not jnp.asarray: a staging program per shape
     if any(isinstance(x, jax.ShapeDtypeStruct) for x in jax.tree_util.tree_leaves(nnx.state(model))):
         raise ValueError(f"{path}: the model has state that the weights file does not hold")
     model.meta_json = json.dumps(meta)
