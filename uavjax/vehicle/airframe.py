@@ -166,7 +166,7 @@ def scene_geoms(scene: Scene):
 @jax.jit
 def _world_geom_fields(fields: dict, scenes: Scene) -> dict:
     """The geom fields ``{name: (NG, ...)}`` of the shared model with each world's static geoms put in:
-    ``{name: (W, NG, ...)}``. One program (eager, its ~25 small ops each traced and lowered anew)."""
+    ``{name: (W, NG, ...)}``. Jitted: as eager code, every process traced and lowered its ~25 small ops."""
     pos, size, rbound, aabb = jax.vmap(scene_geoms)(scenes)
     sl = slice(FIRST_BOX_GEOM, FIRST_BOX_GEOM + pos.shape[1])
     w = pos.shape[0]
