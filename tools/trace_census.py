@@ -4,7 +4,7 @@
 
 Prepares the first ``WORLDS`` (default 2) worlds of ``SWEEP`` (default ``-``: the built-in default
 sweep) as the sweep runner does, stops at the inspection flight's call (nothing is flown), traces
-the flight (``jax.make_jaxpr`` of the rollout, as an export of it does) and prints the trace's wall
+the flight (``jax.make_jaxpr`` of the jitted rollout, as an export of it does) and prints the trace's wall
 time, its equation count (sub-jaxprs of loops, branches and nested jits included) and the ``TOP``
 (default 30) source files and functions by equations, each equation charged to the innermost frame
 of uavjax or MJX that made it ("?": none, e.g. the selects and broadcasts of a batched loop).
@@ -20,17 +20,8 @@ import sys
 import time
 
 import jax
-import numpy as np
 from jax._src import source_info_util
-
-from uavjax.core import programs
-from uavjax.experiments import runner, sweepfile
-from uavjax.mission import pipeline
-from uavjax.sim import loop
-
-
-class _Stop(Exception):
-    pass
+from profile_flight import flight_call, parse_args
 
 
 def census(jaxpr, by_file: collections.Counter, by_fn: collections.Counter) -> int:
@@ -51,31 +42,10 @@ def census(jaxpr, by_file: collections.Counter, by_fn: collections.Counter) -> i
 
 
 def main(argv: list[str]) -> None:
-    sets = [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
-    pos = [a for i, a in enumerate(argv) if a != "--set" and (i == 0 or argv[i - 1] != "--set")]
-    path = None if not pos or pos[0] == "-" else pos[0]
-    n_worlds, top = (int(pos[i]) if len(pos) > i else d for i, d in ((1, 2), (2, 30)))
-    plan, _ = runner.size_plan(sweepfile.load_sweep(path, [sweepfile.parse_override(t) for t in sets]))
-    n_worlds = min(n_worlds, plan.n_worlds)
-    calls = []
-
-    def keep(self, params, worlds, wps, state):
-        calls.append((self, params, worlds, wps, state))
-        raise _Stop
-
-    loop.Flight.__call__ = keep
-    mission = pipeline.Mission(plan.cfg)
-    try:
-        runner.run_chunk(
-            plan, np.arange(n_worlds), n_worlds, runner._local_devices(), sweepfile._setting_params(plan), mission.run
-        )
-    except _Stop:
-        pass
-    flight, params, worlds, wps, state = calls[0]
-    wps, state = loop._like_batch((wps, state), wps.mask)
-    fn = flight._fn._fn if isinstance(flight._fn, programs.Program) else flight._fn
+    path, sets, (n_worlds, top) = parse_args(argv, (2, 30))
+    fn, args, n_worlds = flight_call(path, sets, n_worlds, fly=False)
     t0 = time.perf_counter()
-    closed = jax.make_jaxpr(fn)(worlds.mx, params, wps, state)
+    closed = jax.make_jaxpr(fn)(*args)
     trace_s = time.perf_counter() - t0
     by_file, by_fn = collections.Counter(), collections.Counter()
     total = census(closed.jaxpr, by_file, by_fn)
