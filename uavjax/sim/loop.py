@@ -18,10 +18,12 @@ cannot poison the others.
 
 from __future__ import annotations
 
+import logging
 from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from mujoco import mjx
 
 from uavjax.core import geometry, programs, rotation
@@ -30,6 +32,8 @@ from uavjax.sim.types import Hooks, Metrics, Nav, SimConfig, SimState, Trajector
 from uavjax.vehicle import airframe, control, rigid
 
 FLOOR = airframe.FLOOR_GEOM
+
+log = logging.getLogger(__name__)
 
 
 def truth_nav(d: mjx.Data | rigid.RigidState) -> Nav:
@@ -182,6 +186,10 @@ def make_rollout(
     ``n_slow`` flies exactly that many slow ticks with ``lax.scan`` instead of the ``while`` loop up
     to ``sim.max_time_s`` that stops once every world is done: the same steps (a done world is kept
     as it is either way), but reverse-differentiable, for gradients through a flight segment.
+
+    The returned function's ``segment`` attribute flies the ``while`` loop in pieces:
+    ``segment(mx, params, wps, state, traj, k0, stop_at) -> (state, traj, k)`` (:class:`Flight`
+    uses it to drop finished worlds from the batch).
     """
     hooks = Hooks() if hooks is None else hooks
     sim: SimConfig = cfg.sim
@@ -382,14 +390,15 @@ def make_rollout(
 
     n_ticks = sim.n_slow if n_slow is None else int(n_slow)
 
-    def rollout(mx, params, wps: Waypoints, state: SimState):
+    def fresh_trajectory(mx, params, wps: Waypoints, state: SimState) -> Trajectory:
+        """The empty record of a flight over the whole horizon, ``(W, n_slow * n_rec, ...)``."""
         t_all = n_ticks * n_rec
         w = state.t_s.shape[0]
         extra0 = None
         if detail:  # the detailed record's layout: one slow tick's rows (W, n_rec, ...) over the horizon
             rows = jax.eval_shape(batched_tick, mx, params, wps, state, state.done, jnp.array(0))[1]
             extra0 = jax.tree_util.tree_map(lambda r: jnp.zeros((w, t_all) + r.shape[2:], r.dtype), rows.detail)
-        traj0 = Trajectory(
+        return Trajectory(
             t_s=jnp.zeros((w, t_all)),
             pos_w=jnp.zeros((w, t_all, 3)),
             vel_w=jnp.zeros((w, t_all, 3)),
@@ -401,47 +410,63 @@ def make_rollout(
             detail=extra0,
         )
 
+    def keep(idle, new, old):
+        return jnp.where(idle.reshape(idle.shape + (1,) * (new.ndim - 1)), old, new)
+
+    def tick(mx, params, wps: Waypoints, k, s: SimState):
+        """Slow tick ``k`` of the batch: ``(state, rows (W, n_rec, ...), idle (W,))``."""
+        # A world done or diverged before this slow tick keeps its state and record (its new
+        # ones are thrown away); meanwhile it is parked out of every contact, so it costs the
+        # batch no constraint-solver iterations.
+        idle = s.done | s.diverged  # (W,)
+        s_new, rows = batched_tick(mx, params, wps, s, idle, k)
+        s_new = jax.tree_util.tree_map(partial(keep, idle), s_new, s)
+        # The slow hook after the keep: it must leave a done or diverged world as it is (the capture
+        # hook does), and a buffer it alone writes (e.g. kept frames) is then never copied whole.
+        if hooks.slow is not None:
+            s_new = hooks.slow(params, mx, s_new, wps, mx_axes)
+        return s_new, rows, idle
+
+    def segment(mx, params, wps: Waypoints, state: SimState, traj: Trajectory | None, k0, stop_at):
+        """Slow ticks from ``k0`` until every world is done, the horizon ends, or no more than
+        ``stop_at`` (int32 ``()``) worlds still fly: ``(state, traj, k)``, ``k`` the next slow tick.
+
+        ``traj`` None (and ``k0`` None) starts a flight: a fresh record, slow tick 0. A world's
+        steps depend on its own state and the slow tick alone, so a batch cut down to the worlds
+        still flying (:class:`Flight`) continues each of them as the whole batch would have.
+        """
+        if traj is None:
+            traj, k0 = fresh_trajectory(mx, params, wps, state), jnp.array(0)
+
         def cond(c):
             k, s, _ = c
-            return (k < n_ticks) & jnp.any(~(s.done | s.diverged))
-
-        def keep(idle, new, old):
-            return jnp.where(idle.reshape((w,) + (1,) * (new.ndim - 1)), old, new)
-
-        def tick(k, s):
-            """Slow tick ``k`` of the batch: ``(state, rows (W, n_rec, ...), idle (W,))``."""
-            # A world done or diverged before this slow tick keeps its state and record (its new
-            # ones are thrown away); meanwhile it is parked out of every contact, so it costs the
-            # batch no constraint-solver iterations.
-            idle = s.done | s.diverged  # (W,)
-            s_new, rows = batched_tick(mx, params, wps, s, idle, k)
-            s_new = jax.tree_util.tree_map(partial(keep, idle), s_new, s)
-            # The slow hook after the keep: it must leave a done or diverged world as it is (the capture
-            # hook does), and a buffer it alone writes (e.g. kept frames) is then never copied whole.
-            if hooks.slow is not None:
-                s_new = hooks.slow(params, mx, s_new, wps, mx_axes)
-            return s_new, rows, idle
-
-        if n_slow is not None:
-
-            def scan_body(s, k):
-                s, rows, idle = tick(k, s)
-                return s, jax.tree_util.tree_map(lambda r: keep(idle, r, jnp.zeros_like(r)), rows)
-
-            state, rows = jax.lax.scan(scan_body, state, jnp.arange(n_ticks))  # rows (n_ticks, W, n_rec, ...)
-            flat = lambda r: jnp.moveaxis(r, 0, 1).reshape((w, t_all) + r.shape[3:])  # noqa: E731
-            return state, jax.tree_util.tree_map(flat, rows)
+            return (k < n_ticks) & (jnp.sum(~(s.done | s.diverged)) > stop_at)
 
         def body(c):
             k, s, tr = c
-            s, rows, idle = tick(k, s)
+            s, rows, idle = tick(mx, params, wps, k, s)
             put = lambda a, b: jax.lax.dynamic_update_slice_in_dim(a, b, k * n_rec, 1)  # noqa: E731
             tr_new = jax.tree_util.tree_map(put, tr, rows)
             return k + 1, s, jax.tree_util.tree_map(partial(keep, idle), tr_new, tr)
 
-        _, state, traj = jax.lax.while_loop(cond, body, (jnp.array(0), state, traj0))
-        return state, traj
+        k, state, traj = jax.lax.while_loop(cond, body, (jnp.asarray(k0, jnp.int32), state, traj))
+        return state, traj, k
 
+    def rollout(mx, params, wps: Waypoints, state: SimState):
+        if n_slow is None:
+            state, traj, _ = segment(mx, params, wps, state, None, None, jnp.array(0))
+            return state, traj
+        w = state.t_s.shape[0]
+
+        def scan_body(s, k):
+            s, rows, idle = tick(mx, params, wps, k, s)
+            return s, jax.tree_util.tree_map(lambda r: keep(idle, r, jnp.zeros_like(r)), rows)
+
+        state, rows = jax.lax.scan(scan_body, state, jnp.arange(n_ticks))  # rows (n_ticks, W, n_rec, ...)
+        flat = lambda r: jnp.moveaxis(r, 0, 1).reshape((w, n_ticks * n_rec) + r.shape[3:])  # noqa: E731
+        return state, jax.tree_util.tree_map(flat, rows)
+
+    rollout.segment = segment
     return rollout
 
 
@@ -476,12 +501,41 @@ def _like_batch(tree, like: jax.Array):
     return tree if sharding is None else jax.device_put(tree, sharding)
 
 
+def shrunk_size(w: int, n_flying: int, w_min: int) -> int:
+    """The batch a flight continues with: ``w`` halved while the ``n_flying`` worlds still fit and it
+    stays at least ``w_min`` (so at most ``log2(w / w_min)`` sizes, each a compiled program)."""
+    while w // 2 >= max(n_flying, w_min, 1):
+        w //= 2
+    return w
+
+
+def _stop_at(w: int, w_min: int) -> int:
+    """Flying worlds at or below which a batch of ``w`` stops to shrink (0: it flies to the end)."""
+    return w // 2 if w_min > 0 and w // 2 >= w_min else 0
+
+
+def _take(tree, sel):
+    """Worlds ``sel`` (K,) of a batched tree ``(W, ...)``."""
+    return jax.tree_util.tree_map(lambda a: a[sel], tree)
+
+
+def _put(full, part, where):
+    """``full`` ``(W, ...)`` with its worlds ``where`` (K,) set from ``part`` ``(K, ...)``."""
+    return jax.tree_util.tree_map(lambda f, p: f.at[where].set(p), full, part)
+
+
 class Flight:
     """The batched rollout of one static config and hook set, jitted once and reused.
 
     ``jax.jit`` compiles it on the first call and again only for new input shapes; hold one
     per mission (as :class:`uavjax.mission.pipeline.Mission` does) so both flights and every
     chunk of a sweep share the compiled program.
+
+    With ``sim.shrink_min_worlds`` > 0 no world waits for the slowest: once at most half the batch
+    still flies (at a slow tick), the flight stops, keeps the worlds still flying (padded with
+    finished ones up to :func:`shrunk_size`) and flies them on as a smaller batch, down to
+    ``shrink_min_worlds``; the finished worlds' states and records are put back in place. Each
+    size is a program of its own (compiled once, then cached like the first).
     """
 
     def __init__(
@@ -490,17 +544,52 @@ class Flight:
         """``program_key``: what ``hooks`` close over besides ``cfg`` (e.g. the weights' digest); with
         it the rollout's trace persists between runs (:class:`uavjax.core.programs.Program`)."""
         hooks = Hooks() if hooks is None else hooks
-        rollout = make_rollout(cfg, *worlds.ids, hooks=hooks, mx_axes=worlds.in_axes, detail=detail)
+        segment = make_rollout(cfg, *worlds.ids, hooks=hooks, mx_axes=worlds.in_axes, detail=detail).segment
+        self._w_min = int(cfg.sim.shrink_min_worlds)
+        self._n_ticks = cfg.sim.n_slow
         if program_key is None:
-            self._fn = jax.jit(rollout)
+            self._fn = jax.jit(segment)
         else:
             key = f"{program_key}|ids={worlds.ids}|axes={worlds.in_axes!r}|detail={detail}"
-            self._fn = programs.Program(rollout, key, "rollout")
+            self._fn = programs.Program(segment, key, "rollout")
+        axes = worlds.in_axes
+        self._take_model = jax.jit(
+            lambda mx, sel: jax.tree_util.tree_map(
+                lambda ax, a: a if ax is None else a[sel], axes, mx, is_leaf=lambda x: x is None
+            )
+        )
+        self._take, self._put = jax.jit(_take), jax.jit(_put)
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
         wps, state = _like_batch((wps, state), wps.mask)
-        return self._fn(worlds.mx, params, wps, state)
+        w = state.t_s.shape[0]
+        w_min = self._w_min if len(getattr(state.t_s.sharding, "device_set", ())) <= 1 else 0
+        stop = _stop_at(w, w_min)
+        mx = worlds.mx
+        state, traj, k = self._fn(mx, params, wps, state, None, None, np.int32(stop))
+        if stop == 0:
+            return state, traj
+        full_state, full_traj = state, traj
+        where = np.arange(w, dtype=np.int32)  # the full batch's index of every world flying now
+        while True:
+            flying = ~(np.asarray(state.done) | np.asarray(state.diverged))
+            if not flying.any() or int(k) >= self._n_ticks:
+                break
+            w_new = shrunk_size(flying.shape[0], int(flying.sum()), w_min)
+            # The flying worlds first, then finished ones as padding (they stay as they are).
+            sel = np.concatenate([np.flatnonzero(flying), np.flatnonzero(~flying)])[:w_new].astype(np.int32)
+            if where.shape[0] < w:
+                full_state, full_traj = self._put((full_state, full_traj), (state, traj), where)
+            log.debug("flight: %d of %d worlds fly on at slow tick %d", int(flying.sum()), w, int(k))
+            mx = self._take_model(mx, sel)
+            params, wps, state, traj = self._take((params, wps, state, traj), sel)
+            where = where[sel]
+            stop = _stop_at(w_new, w_min)
+            state, traj, k = self._fn(mx, params, wps, state, traj, k, np.int32(stop))
+        if where.shape[0] == w:
+            return state, traj
+        return self._put((full_state, full_traj), (state, traj), where)
 
     @property
     def n_compiled(self) -> int:

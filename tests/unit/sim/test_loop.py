@@ -284,3 +284,48 @@ def test_mixer_inverts_allocation():
     f = control.mix(jnp.array([30.0, 5.0, 5.0, 5.0]))
     assert float(f.min()) >= 0.0 and float(f.max()) <= airframe.THRUST_MAX_N + 1e-6
     assert math.isclose(airframe.THRUST_MAX_N, 4.179, rel_tol=1e-3)
+
+
+def test_finished_worlds_leave_the_batch_and_the_rest_fly_on_as_before(monkeypatch):
+    """``sim.shrink_min_worlds``: once at most half of the batch flies, the flying worlds go on as a
+    batch of half the size. Cutting the flight at a slow tick and flying on (the worlds reordered)
+    gives the whole batch's states and records bit for bit; smaller batches compile to other
+    programs, whose float32 rounding differs in the last bits (as a batch of four against 64 above)."""
+    w = 4
+    flight = {"sim": {"max_time_s": 24.0, "physics": "analytic"}, "scene": FLIGHT["scene"]}
+    cfg, scenes, worlds = _setup(flight, w, seed=2)
+    home = scenes.home_w
+    hover_s = jnp.array([1.0, 7.0, 3.0, 12.0])  # done at different slow ticks
+    wps = jax.vmap(lambda h, t: _hover_wps(h, jnp.array([2.0, 1.0, 3.0]), t))(home, hover_s)
+    params = broadcast(cfg, w)
+
+    def fly(c):
+        st, tr = loop.Flight(c, worlds)(params, worlds, wps, loop.initial_states(worlds, home))
+        return jax.device_get((st, tr))
+
+    st0, tr0 = fly(cfg)
+    done_t = np.asarray(st0.metrics.done_time_s)
+    assert np.all(np.isfinite(done_t)) and len(np.unique(np.round(done_t))) == w
+    shrink = cfg.replace(sim=cfg.sim.replace(shrink_min_worlds=1))
+    sizes = []
+
+    # Same size: stop once at most half flies, then fly on whole (the flying worlds first).
+    first = iter([True])
+    monkeypatch.setattr(loop, "_stop_at", lambda n, w_min: n // 2 if next(first, False) else 0)
+    monkeypatch.setattr(loop, "shrunk_size", lambda n, n_flying, w_min: sizes.append(n) or n)
+    st1, tr1 = fly(shrink)
+    assert sizes == [w]
+    for a, b in zip(jax.tree_util.tree_leaves((st0, tr0)), jax.tree_util.tree_leaves((st1, tr1)), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    monkeypatch.undo()
+    real = loop.shrunk_size
+    sizes.clear()
+    monkeypatch.setattr(loop, "shrunk_size", lambda *a: sizes.append(real(*a)) or sizes[-1])
+    st2, tr2 = fly(shrink)
+    assert sizes == [2, 1]  # 4 worlds -> 2 once two are done -> 1 for the last
+    np.testing.assert_array_equal(st2.done, st0.done)
+    np.testing.assert_allclose(st2.metrics.done_time_s, done_t, atol=1e-6)
+    np.testing.assert_allclose(st2.data.qpos, st0.data.qpos, atol=1e-4)
+    np.testing.assert_array_equal(tr2.valid, tr0.valid)
+    np.testing.assert_allclose(tr2.pos_w, tr0.pos_w, atol=1e-4)
