@@ -572,6 +572,7 @@ class Flight:
             return state, traj
         full_state, full_traj = state, traj
         where = np.arange(w, dtype=np.int32)  # the full batch's index of every world flying now
+        cut = False
         while True:
             flying = ~(np.asarray(state.done) | np.asarray(state.diverged))
             if not flying.any() or int(k) >= self._n_ticks:
@@ -579,15 +580,15 @@ class Flight:
             w_new = shrunk_size(flying.shape[0], int(flying.sum()), w_min)
             # The flying worlds first, then finished ones as padding (they stay as they are).
             sel = np.concatenate([np.flatnonzero(flying), np.flatnonzero(~flying)])[:w_new].astype(np.int32)
-            if where.shape[0] < w:
+            if cut:
                 full_state, full_traj = self._put((full_state, full_traj), (state, traj), where)
             log.debug("flight: %d of %d worlds fly on at slow tick %d", int(flying.sum()), w, int(k))
             mx = self._take_model(mx, sel)
             params, wps, state, traj = self._take((params, wps, state, traj), sel)
-            where = where[sel]
+            where, cut = where[sel], True
             stop = _stop_at(w_new, w_min)
             state, traj, k = self._fn(mx, params, wps, state, traj, k, np.int32(stop))
-        if where.shape[0] == w:
+        if not cut:
             return state, traj
         return self._put((full_state, full_traj), (state, traj), where)
 
