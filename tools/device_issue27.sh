@@ -6,6 +6,8 @@
 #   bash tools/device_issue27.sh plan      the plan stage's parts, compile apart from run, at 512 and 4,096
 #                                          worlds on the GPU and on the host's CPU backend (tools/profile_plan.py)
 #   bash tools/device_issue27.sh evaluate  the same for the evaluation stage, on the GPU
+#   bash tools/device_issue27.sh shrink    SHRINK_WORLDS (default 512) default worlds in one chunk, whole batch,
+#                                          then with sim.shrink_min_worlds = SHRINK_MIN (default 64)
 # JSON lines to $OUT/bench.jsonl; every run stops by a common deadline (DEADLINE_S, default 570 s after
 # the start), so a slow row leaves the ones before it.
 set -uo pipefail
@@ -35,5 +37,11 @@ case "${1:-loop}" in
     done ;;
   evaluate)
     timeout 250 python3 tools/profile_plan.py - 512,4096 --only-evaluate 2>&1 | grep -v -i warp | tee -a "${OUT:-/tmp}/plan.jsonl" ;;
-  *) echo "usage: $0 loop|missions|plan|evaluate" >&2; exit 2 ;;
+  shrink)
+    n=${SHRINK_WORLDS:-512}
+    sed "s/^buildings = 512\$/buildings = $n/" sweeps/default_512_wall_projection.toml > /tmp/whole_$n.toml
+    sed "s/^max_time_s = 240.0\$/max_time_s = 240.0\nshrink_min_worlds = ${SHRINK_MIN:-64}/" /tmp/whole_$n.toml > /tmp/shrink_$n.toml
+    run --stages sweep --sweep /tmp/whole_$n.toml --worlds "$n" --chunk "$n"
+    run --stages sweep --sweep /tmp/shrink_$n.toml --worlds "$n" --chunk "$n" ;;
+  *) echo "usage: $0 loop|missions|plan|evaluate|shrink" >&2; exit 2 ;;
 esac

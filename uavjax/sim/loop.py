@@ -501,6 +501,15 @@ def _like_batch(tree, like: jax.Array):
     return tree if sharding is None else jax.device_put(tree, sharding)
 
 
+def shrink_min_worlds(sim: SimConfig) -> int:
+    """``sim.shrink_min_worlds`` resolved: its automatic value (-1) is 8 on a CPU, where a world's
+    steps cost in proportion to the batch, and 0 (off) on an accelerator, where a batch below its
+    width costs about the same per step and every size is one more compile of the flight."""
+    if sim.shrink_min_worlds >= 0:
+        return int(sim.shrink_min_worlds)
+    return 8 if jax.default_backend() == "cpu" else 0
+
+
 def shrunk_size(w: int, n_flying: int, w_min: int) -> int:
     """The batch a flight continues with: ``w`` halved while the ``n_flying`` worlds still fit and it
     stays at least ``w_min`` (so at most ``log2(w / w_min)`` sizes, each a compiled program)."""
@@ -531,11 +540,11 @@ class Flight:
     per mission (as :class:`uavjax.mission.pipeline.Mission` does) so both flights and every
     chunk of a sweep share the compiled program.
 
-    With ``sim.shrink_min_worlds`` > 0 no world waits for the slowest: once at most half the batch
-    still flies (at a slow tick), the flight stops, keeps the worlds still flying (padded with
-    finished ones up to :func:`shrunk_size`) and flies them on as a smaller batch, down to
-    ``shrink_min_worlds``; the finished worlds' states and records are put back in place. Each
-    size is a program of its own (compiled once, then cached like the first).
+    No world waits for the slowest at full width (a minimum of :func:`shrink_min_worlds` > 0):
+    once at most half the batch still flies (at a slow tick), the flight stops, keeps the worlds
+    still flying (padded with finished ones up to :func:`shrunk_size`) and flies them on as a
+    smaller batch, down to that minimum; the finished worlds' states and records are put back in
+    place. Each size is a program of its own (compiled once, then cached like the first).
     """
 
     def __init__(
@@ -545,7 +554,7 @@ class Flight:
         it the rollout's trace persists between runs (:class:`uavjax.core.programs.Program`)."""
         hooks = Hooks() if hooks is None else hooks
         segment = make_rollout(cfg, *worlds.ids, hooks=hooks, mx_axes=worlds.in_axes, detail=detail).segment
-        self._w_min = int(cfg.sim.shrink_min_worlds)
+        self._w_min = shrink_min_worlds(cfg.sim)
         self._n_ticks = cfg.sim.n_slow
         if program_key is None:
             self._fn = jax.jit(segment)

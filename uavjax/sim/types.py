@@ -34,11 +34,12 @@ class SimConfig:
         doc="body dynamics: MuJoCo MJX, or the same rigid body in closed form with hard contacts (vehicle.rigid)",
     )
     shrink_min_worlds: int = param(
-        0,
-        lo=0,
+        -1,
+        lo=-1,
         static=True,
         doc="finished worlds leave the flight batch: once at most half of it flies, the rest fly on as a batch "
-        "half the size, down to this many worlds (each size compiles the flight once more); 0: the batch flies whole",
+        "half the size, down to this many worlds (each size compiles the flight once more); 0: the batch flies "
+        "whole; -1: 8 on a CPU, 0 on an accelerator",
     )
 
     def check(self, path: str = "") -> None:
