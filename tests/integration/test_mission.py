@@ -46,10 +46,12 @@ def truth_run():
     mission = pipeline.Mission(cfg)
     metrics, out = mission.run_with_traces(params, scenes, jax.random.key(4))
     _SIGNATURES_ADDED["truth_run"] = mission.flight.n_compiled
+    _SEGMENTS_FLOWN["truth_run"] = sorted(mission.flight.segments_flown)
     return cfg, scenes, metrics, out
 
 
 _SIGNATURES_ADDED: dict[str, int] = {}
+_SEGMENTS_FLOWN: dict[str, list[tuple[int, bool]]] = {}
 
 
 def test_both_phases_complete_without_collisions(truth_run):
@@ -75,12 +77,15 @@ def test_both_phases_complete_without_collisions(truth_run):
 
 
 def test_both_flights_share_one_compiled_rollout(truth_run):
-    """The fault-visit flight reuses the inspection flight's compiled rollout: the truth run adds one
-    signature to the jitted rollouts of its config (a weak-typed, replicated prepared state made it
-    compile twice, about 100 s more per mission program on a 2-core CPU; so did uncommitted route
-    arrays beside committed visit arrays)."""
+    """The fault-visit flight reuses the inspection flight's compiled rollouts: the truth run adds one
+    signature to the jitted rollouts of its config per batch size it flies (a weak-typed, replicated
+    prepared state made it compile twice, about 100 s more per mission program on a 2-core CPU; so
+    did uncommitted route arrays beside committed visit arrays). Both flights start at full width
+    and, on a CPU, as finished worlds leave the batch (``sim.shrink_min_worlds``), fly on in halves
+    of it (32 worlds: 16, then 8), one signature each."""
     assert truth_run[2]["time_visit_s"].max() > 0  # the second flight flew
-    assert _SIGNATURES_ADDED["truth_run"] == 1
+    assert _SEGMENTS_FLOWN["truth_run"][-1] == (N_WORLDS, False)
+    assert _SIGNATURES_ADDED["truth_run"] == len(_SEGMENTS_FLOWN["truth_run"])
 
 
 def test_coverage_is_bounded_by_the_reachable_wall(truth_run):

@@ -568,6 +568,8 @@ class Flight:
             )
         )
         self._take, self._put = jax.jit(_take), jax.jit(_put)
+        # (batch size, resumed) of every segment flown: each is one input signature of the rollout.
+        self.segments_flown: set[tuple[int, bool]] = set()
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
@@ -576,6 +578,7 @@ class Flight:
         w_min = self._w_min if len(getattr(state.t_s.sharding, "device_set", ())) <= 1 else 0
         stop = _stop_at(w, w_min)
         mx = worlds.mx
+        self.segments_flown.add((w, False))
         state, traj, k = self._fn(mx, params, wps, state, None, None, np.int32(stop))
         if stop == 0:
             return state, traj
@@ -596,6 +599,7 @@ class Flight:
             params, wps, state, traj = self._take((params, wps, state, traj), sel)
             where, cut = where[sel], True
             stop = _stop_at(w_new, w_min)
+            self.segments_flown.add((w_new, True))
             state, traj, k = self._fn(mx, params, wps, state, traj, k, np.int32(stop))
         if not cut:
             return state, traj
