@@ -300,6 +300,12 @@ class Mission:
         """The compiled flight loop, built on the first batch (None before)."""
         return self._flight
 
+    def _log_segments(self, name: str) -> None:
+        """With ``UAVJAX_TIMING=1``, the batch sizes the flight just flew and the slow tick each began at."""
+        if os.environ.get("UAVJAX_TIMING") == "1" and len(self._flight.last_segments) > 1:
+            sizes = ", ".join(f"{w} from slow tick {k}" for w, k in self._flight.last_segments)
+            log.info("[uavjax timing] %s batches: %s", name, sizes)
+
     def _fly(self, params, worlds: Worlds, route: planning.Route, state: SimState):
         """``(state, trajectory, captures)``: the flight from ``state`` (its capture buffer without
         frames, as the stages make it) and its capture buffer, with the frames where kept; the state
@@ -326,6 +332,7 @@ class Mission:
         worlds = loop.build_worlds(cfg, scenes)
         state0 = _timed("prepare", self._prepare, params, scenes, keys, routes, movers, worlds.mx_single)
         s1, tr1, c1_frames = _timed("fly inspection", self._fly, params, worlds, routes, state0)
+        self._log_segments("fly inspection")
         c1: Captures = s1.aux
         nf, (faults, conf, votes, fmask, fweight, fdropped) = self._faults(params, scenes, c1)
         nwp = cfg.route.max_waypoints
@@ -341,6 +348,7 @@ class Mission:
                 log.info("route.max_waypoints: %d -> %d for the fault visits", nwp, grown)
                 visit_routes, s2_0 = self._stages(nf, grown)[2](params, scenes, faults, fmask, s1)
             s2, tr2, c2_frames = _timed("fly visits", self._fly, params, worlds, visit_routes, s2_0)
+            self._log_segments("fly visits")
             refined, votes2, revisited, fmask2 = self._refine(params, scenes, s2.aux, faults, fmask, fweight)
             visit = dict(
                 visits=visit_routes,

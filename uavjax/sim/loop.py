@@ -570,6 +570,8 @@ class Flight:
         self._take, self._put = jax.jit(_take), jax.jit(_put)
         # (batch size, resumed) of every segment flown: each is one input signature of the rollout.
         self.segments_flown: set[tuple[int, bool]] = set()
+        # (batch size, first slow tick) of each segment of the latest call.
+        self.last_segments: list[tuple[int, int]] = []
 
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
@@ -579,6 +581,7 @@ class Flight:
         stop = _stop_at(w, w_min)
         mx = worlds.mx
         self.segments_flown.add((w, False))
+        self.last_segments = [(w, 0)]
         state, traj, k = self._fn(mx, params, wps, state, None, None, np.int32(stop))
         if stop == 0:
             return state, traj
@@ -600,6 +603,7 @@ class Flight:
             where, cut = where[sel], True
             stop = _stop_at(w_new, w_min)
             self.segments_flown.add((w_new, True))
+            self.last_segments.append((w_new, int(k)))
             state, traj, k = self._fn(mx, params, wps, state, traj, k, np.int32(stop))
         if not cut:
             return state, traj

@@ -299,8 +299,11 @@ def test_finished_worlds_leave_the_batch_and_the_rest_fly_on_as_before(monkeypat
     wps = jax.vmap(lambda h, t: _hover_wps(h, jnp.array([2.0, 1.0, 3.0]), t))(home, hover_s)
     params = broadcast(cfg, w)
 
+    flights = []
+
     def fly(c):
-        st, tr = loop.Flight(c, worlds)(params, worlds, wps, loop.initial_states(worlds, home))
+        flights.append(loop.Flight(c, worlds))
+        st, tr = flights[-1](params, worlds, wps, loop.initial_states(worlds, home))
         return jax.device_get((st, tr))
 
     st0, tr0 = fly(cfg)
@@ -324,6 +327,9 @@ def test_finished_worlds_leave_the_batch_and_the_rest_fly_on_as_before(monkeypat
     monkeypatch.setattr(loop, "shrunk_size", lambda *a: sizes.append(real(*a)) or sizes[-1])
     st2, tr2 = fly(shrink)
     assert sizes == [2, 1]  # 4 worlds -> 2 once two are done -> 1 for the last
+    (w4, k4), (w2, k2), (w1, k1) = flights[-1].last_segments
+    assert (w4, w2, w1) == (4, 2, 1) and k4 == 0 < k2 < k1
+    assert sorted(flights[-1].segments_flown) == [(1, True), (2, True), (4, False)]
     np.testing.assert_array_equal(st2.done, st0.done)
     np.testing.assert_allclose(st2.metrics.done_time_s, done_t, atol=1e-6)
     np.testing.assert_allclose(st2.data.qpos, st0.data.qpos, atol=1e-4)
