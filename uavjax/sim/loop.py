@@ -573,21 +573,26 @@ class Flight:
         # (batch size, first slow tick) of each segment of the latest call.
         self.last_segments: list[tuple[int, int]] = []
 
+    def _segment(self, w_min: int, mx, params, wps, state: SimState, traj=None, k=None):
+        """One segment of the batch as it is now, recorded: ``(state, traj, k, stop_at)``."""
+        w = state.t_s.shape[0]
+        stop = _stop_at(w, w_min)
+        self.segments_flown.add((w, traj is not None))
+        self.last_segments.append((w, 0 if k is None else int(k)))
+        return *self._fn(mx, params, wps, state, traj, k, np.int32(stop)), stop
+
     def __call__(self, params, worlds: Worlds, wps: Waypoints, state: SimState):
         """Fly ``worlds`` (batched) from ``state`` along ``wps``. Returns ``(SimState, Trajectory)``."""
         wps, state = _like_batch((wps, state), wps.mask)
         w = state.t_s.shape[0]
         w_min = self._w_min if len(getattr(state.t_s.sharding, "device_set", ())) <= 1 else 0
-        stop = _stop_at(w, w_min)
         mx = worlds.mx
-        self.segments_flown.add((w, False))
-        self.last_segments = [(w, 0)]
-        state, traj, k = self._fn(mx, params, wps, state, None, None, np.int32(stop))
-        if stop == 0:
+        self.last_segments = []
+        state, traj, k, stop = self._segment(w_min, mx, params, wps, state)
+        if stop == 0:  # flown to the end (no host sync)
             return state, traj
         full_state, full_traj = state, traj
         where = np.arange(w, dtype=np.int32)  # the full batch's index of every world flying now
-        cut = False
         while True:
             flying = ~(np.asarray(state.done) | np.asarray(state.diverged))
             if not flying.any() or int(k) >= self._n_ticks:
@@ -595,17 +600,14 @@ class Flight:
             w_new = shrunk_size(flying.shape[0], int(flying.sum()), w_min)
             # The flying worlds first, then finished ones as padding (they stay as they are).
             sel = np.concatenate([np.flatnonzero(flying), np.flatnonzero(~flying)])[:w_new].astype(np.int32)
-            if cut:
+            if len(self.last_segments) > 1:  # a cut batch: its worlds go back before the next cut
                 full_state, full_traj = self._put((full_state, full_traj), (state, traj), where)
             log.debug("flight: %d of %d worlds fly on at slow tick %d", int(flying.sum()), w, int(k))
             mx = self._take_model(mx, sel)
             params, wps, state, traj = self._take((params, wps, state, traj), sel)
-            where, cut = where[sel], True
-            stop = _stop_at(w_new, w_min)
-            self.segments_flown.add((w_new, True))
-            self.last_segments.append((w_new, int(k)))
-            state, traj, k = self._fn(mx, params, wps, state, traj, k, np.int32(stop))
-        if not cut:
+            where = where[sel]
+            state, traj, k, _ = self._segment(w_min, mx, params, wps, state, traj, k)
+        if len(self.last_segments) == 1:
             return state, traj
         return self._put((full_state, full_traj), (state, traj), where)
 
